@@ -1,0 +1,214 @@
+"""Episode-aware replay storage.
+
+A :class:`ReplayStore` is a fixed-capacity ring of transitions held as tensors on the agent's
+device. Every row records its episode id (unique over the run), its step within the episode and
+its task, so that
+
+- history windows are gathered for any sampled row without crossing an episode start
+  (:meth:`ReplayStore.gather`, the training side of :mod:`tacrl.models.history`), and
+- whole episodes can be moved and evicted task by task (:meth:`ReplayStore.absorb`, the
+  "balanced FIFO" used by experience replay when its old-task store is full).
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import deque
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from tacrl.batch import Batch
+from tacrl.models.history import make_tuples
+
+_FIELDS = (
+    "obs",
+    "action",
+    "reward",
+    "next_obs",
+    "terminated",
+    "task",
+    "episode",
+    "step",
+    "prev_action",
+    "prev_reward",
+)
+
+
+@dataclass
+class Transition:
+    """One environment step, as stored. ``prev_*`` are a_{t-1}, r_{t-1} (0 at an episode start)."""
+
+    obs: Tensor  # [O]
+    action: Tensor  # [A]
+    reward: float
+    next_obs: Tensor  # [O]
+    terminated: bool
+    task: int
+    episode: int
+    step: int
+    prev_action: Tensor  # [A]
+    prev_reward: float
+
+
+class ReplayStore:
+    """A ring buffer of at most ``capacity`` transitions; the oldest row is overwritten first."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
+        self.capacity = capacity
+        self.device = device
+        self.obs = torch.zeros(capacity, obs_dim, device=device)
+        self.action = torch.zeros(capacity, act_dim, device=device)
+        self.reward = torch.zeros(capacity, device=device)
+        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
+        self.terminated = torch.zeros(capacity, device=device)
+        self.task = torch.zeros(capacity, dtype=torch.long, device=device)
+        # -1 marks rows never written, so they never match a real episode in a window.
+        self.episode = torch.full((capacity,), -1, dtype=torch.long, device=device)
+        self.step = torch.zeros(capacity, dtype=torch.long, device=device)
+        self.prev_action = torch.zeros(capacity, act_dim, device=device)
+        self.prev_reward = torch.zeros(capacity, device=device)
+        self.size = 0
+        self.pos = 0  # next row to write
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, t: Transition) -> None:
+        """Write one transition, overwriting the oldest row when full."""
+        i = self.pos
+        self.obs[i] = t.obs
+        self.action[i] = t.action
+        self.reward[i] = t.reward
+        self.next_obs[i] = t.next_obs
+        self.terminated[i] = float(t.terminated)
+        self.task[i] = t.task
+        self.episode[i] = t.episode
+        self.step[i] = t.step
+        self.prev_action[i] = t.prev_action
+        self.prev_reward[i] = t.prev_reward
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def clear(self) -> None:
+        self.episode.fill_(-1)
+        self.size = 0
+        self.pos = 0
+
+    def sample_rows(self, n: int, generator: torch.Generator) -> Tensor:
+        """``n`` row indices drawn uniformly (with replacement) from the stored rows."""
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty replay store")
+        return torch.randint(0, self.size, (n,), generator=generator, device=generator.device).to(
+            self.device
+        )
+
+    def gather(self, rows: Tensor, history_length: int | None, with_task: bool) -> Batch:
+        """The batch of ``rows``, with history windows of ``history_length`` when asked.
+
+        Window position ``k`` of row ``j`` holds row ``j - (h-1-k)``, kept only when it lies in
+        the same episode (offset <= step-in-episode and the same episode id), else zeros. The
+        next window is the same window shifted by one with ``(s', a, r)`` of row ``j`` appended.
+        """
+        batch = Batch(
+            obs=self.obs[rows],
+            action=self.action[rows],
+            reward=self.reward[rows],
+            next_obs=self.next_obs[rows],
+            terminated=self.terminated[rows],
+            task=self.task[rows] if with_task else None,
+        )
+        if history_length is not None:
+            offsets = torch.arange(history_length - 1, -1, -1, device=self.device)  # [h]
+            window_rows = (rows.unsqueeze(1) - offsets) % self.capacity  # [B, h]
+            valid = (offsets <= self.step[rows].unsqueeze(1)) & (
+                self.episode[window_rows] == self.episode[rows].unsqueeze(1)
+            )
+            tuples = make_tuples(
+                self.obs[window_rows], self.prev_action[window_rows], self.prev_reward[window_rows]
+            ) * valid.unsqueeze(-1)
+            newest = make_tuples(batch.next_obs, batch.action, batch.reward).unsqueeze(1)
+            batch.history = tuples
+            batch.next_history = torch.cat([tuples[:, 1:], newest], dim=1)
+        return batch
+
+    def chronological_rows(self) -> Tensor:
+        """Physical indices of the stored rows, oldest first."""
+        if self.size < self.capacity:
+            return torch.arange(self.size, device=self.device)
+        return (torch.arange(self.capacity, device=self.device) + self.pos) % self.capacity
+
+    def absorb(self, other: ReplayStore) -> None:
+        """Append all rows of ``other`` (oldest first), then evict down to capacity.
+
+        Eviction is balanced FIFO: while over capacity, drop the oldest episode of the task that
+        holds the most rows. When dropping a whole episode would overshoot, only its oldest rows
+        are dropped. The result is compact and chronological.
+        """
+        parts = {
+            name: torch.cat(
+                [
+                    getattr(self, name)[self.chronological_rows()],
+                    getattr(other, name)[other.chronological_rows()].to(self.device),
+                ]
+            )
+            for name in _FIELDS
+        }
+        keep = _balanced_fifo_keep(parts["episode"], parts["task"], self.capacity)
+        n = int(keep.numel())
+        self.clear()
+        for name in _FIELDS:
+            getattr(self, name)[:n] = parts[name][keep]
+        self.size = n
+        self.pos = n % self.capacity
+
+    def state_dict(self) -> dict[str, Tensor | int]:
+        """The stored rows (oldest first) and nothing else; capacity comes from the config."""
+        rows = self.chronological_rows()
+        state: dict[str, Tensor | int] = {name: getattr(self, name)[rows].cpu() for name in _FIELDS}
+        state["size"] = self.size
+        return state
+
+    def load_state_dict(self, state: dict[str, Tensor | int]) -> None:
+        self.clear()
+        n = int(state["size"])
+        for name in _FIELDS:
+            getattr(self, name)[:n] = state[name].to(self.device)  # type: ignore[union-attr]
+        self.size = n
+        self.pos = n % self.capacity
+
+
+def _balanced_fifo_keep(episode: Tensor, task: Tensor, capacity: int) -> Tensor:
+    """Indices (ascending) of the rows kept by balanced FIFO eviction down to ``capacity``."""
+    total = int(episode.numel())
+    if total <= capacity:
+        return torch.arange(total, device=episode.device)
+    # Episodes are runs of equal ids in chronological order.
+    change = torch.nonzero(episode[1:] != episode[:-1]).flatten() + 1
+    starts = torch.cat([change.new_zeros(1), change]).tolist()
+    ends = [*starts[1:], total]
+    seg_task = task[starts].tolist() if starts else []
+    queues: dict[int, deque[int]] = {}
+    count: dict[int, int] = {}
+    for s, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        queues.setdefault(seg_task[s], deque()).append(s)
+        count[seg_task[s]] = count.get(seg_task[s], 0) + (b - a)
+    heap = [(-c, t) for t, c in count.items()]
+    heapq.heapify(heap)
+    start_cut = list(starts)  # first kept row of each segment
+    excess = total - capacity
+    while excess > 0:
+        neg_count, t = heapq.heappop(heap)
+        s = queues[t][0]
+        seg_len = ends[s] - start_cut[s]
+        dropped = min(seg_len, excess)
+        start_cut[s] += dropped
+        if dropped == seg_len:
+            queues[t].popleft()
+        excess -= dropped
+        heapq.heappush(heap, (neg_count + dropped, t))
+    kept = [
+        torch.arange(start_cut[s], ends[s]) for s in range(len(starts)) if start_cut[s] < ends[s]
+    ]
+    return torch.cat(kept).to(episode.device) if kept else torch.zeros(0, dtype=torch.long)

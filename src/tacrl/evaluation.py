@@ -1,0 +1,127 @@
+"""Evaluation: deterministic episodes on every task, on environments separate from training.
+
+All evaluation episodes of all tasks run in lockstep: one policy forward pass per step for the
+whole ``[tasks * episodes]`` batch (per agent, for strategies that keep one agent per task).
+Success is ``info["success"]`` true at any step of the episode, where the env reports it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from tacrl.agents.sac import SAC
+from tacrl.envs.base import Benchmark
+from tacrl.models.history import RollingHistory
+
+
+@dataclass
+class TaskEvaluation:
+    """Results on one task: mean and std of the episode return, success rate (or None)."""
+
+    task: int
+    return_mean: float
+    return_std: float
+    success: float | None
+
+
+class Evaluator:
+    """Holds ``episodes`` evaluation envs per task, seeded once from ``seed``."""
+
+    def __init__(
+        self, benchmark: Benchmark, episodes: int, seed: int, device: torch.device
+    ) -> None:
+        self.benchmark = benchmark
+        self.episodes = episodes
+        self.device = device
+        self.env_task = [t for t in range(benchmark.num_tasks) for _ in range(episodes)]
+        self.envs = [benchmark.tasks[t].make_env() for t in self.env_task]
+        seeds = np.random.SeedSequence(seed).generate_state(len(self.envs))
+        self._reset_seeds: list[int | None] = [int(s) for s in seeds]
+
+    def evaluate(self, agent_for_task: Callable[[int], SAC]) -> list[TaskEvaluation]:
+        """Run one episode on every eval env with the deterministic policy of its task's agent."""
+        groups: dict[int, tuple[SAC, list[int]]] = {}
+        for i, t in enumerate(self.env_task):
+            agent = agent_for_task(t)
+            groups.setdefault(id(agent), (agent, []))[1].append(i)
+        returns = np.zeros(len(self.envs))
+        success = np.zeros(len(self.envs), dtype=bool)
+        for agent, env_ids in groups.values():
+            r, s = self._run(agent, env_ids)
+            returns[env_ids] = r
+            success[env_ids] = s
+        self._reset_seeds = [None] * len(self.envs)  # later evaluations continue the env RNGs
+        results = []
+        for t in range(self.benchmark.num_tasks):
+            mask = np.asarray(self.env_task) == t
+            results.append(
+                TaskEvaluation(
+                    task=t,
+                    return_mean=float(returns[mask].mean()),
+                    return_std=float(returns[mask].std()),
+                    success=float(success[mask].mean()) if self.benchmark.has_success else None,
+                )
+            )
+        return results
+
+    def _run(self, agent: SAC, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        envs = [self.envs[i] for i in env_ids]
+        n = len(envs)
+        obs = np.stack(
+            [env.reset(seed=self._reset_seeds[i])[0] for i, env in zip(env_ids, envs, strict=True)]
+        )
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        task_t = torch.as_tensor([self.env_task[i] for i in env_ids], device=self.device)
+        history = None
+        if agent.uses_history:
+            history = RollingHistory(
+                n, agent.model.history_length, obs.shape[1], self.benchmark.act_dim, self.device
+            )
+            history.start_episodes(slice(None), obs_t)
+        returns = np.zeros(n)
+        success = np.zeros(n, dtype=bool)
+        active = np.ones(n, dtype=bool)
+        while active.any():
+            action = agent.act(
+                obs_t,
+                task_t if agent.uses_task_id else None,
+                None if history is None else history.window,
+                deterministic=True,
+            )
+            action_np = action.cpu().numpy()
+            rewards = np.zeros(n, dtype=np.float32)
+            next_obs = obs.copy()
+            for j in np.flatnonzero(active):
+                o, r, terminated, truncated, info = envs[j].step(action_np[j])
+                next_obs[j] = o
+                rewards[j] = r
+                returns[j] += r
+                success[j] |= bool(info.get("success", False))
+                if terminated or truncated:
+                    active[j] = False
+            obs = next_obs
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            if history is not None:
+                history.push(obs_t, action, torch.as_tensor(rewards, device=self.device))
+        return returns, success
+
+
+def aggregate(results: list[TaskEvaluation], current_task: int) -> dict[str, float]:
+    """Global (mean over all tasks) and current-task return and success."""
+    row = {
+        "global_return": float(np.mean([r.return_mean for r in results])),
+        "current_return": results[current_task].return_mean,
+    }
+    if results[0].success is not None:
+        row["global_success"] = float(np.mean([r.success for r in results]))
+        row["current_success"] = float(results[current_task].success)
+    for r in results:
+        row[f"return_task_{r.task}"] = r.return_mean
+    for r in results:
+        if r.success is not None:
+            row[f"success_task_{r.task}"] = r.success
+    return row

@@ -1,0 +1,157 @@
+"""Continual-learning strategies: what is kept, what is replayed, which network acts.
+
+A strategy is a few hooks called by the runner:
+
+- ``on_task_start(task)``: the scenario moved to a new task (continual runs only);
+- ``store(transition)``: keep one environment step;
+- ``sample_batch(batch_size)``: the training batch for the next SAC update;
+- ``agent`` / ``agent_for_task(task)``: the agent that trains now / that is evaluated on a task.
+
+Strategies know about tasks only through the task index the scenario passes them (buffers need it
+to balance old tasks); whether the *networks* see the task ID is the model's business, enforced
+by ``include_task`` below.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from tacrl.agents.sac import SAC
+from tacrl.batch import Batch
+from tacrl.buffers import ReplayStore, Transition
+from tacrl.config import StrategyConfig
+
+
+class Strategy:
+    """Base class: one agent, one replay store, uniform sampling."""
+
+    name = "base"
+
+    def __init__(
+        self,
+        config: StrategyConfig,
+        make_agent: Callable[[], SAC],
+        obs_dim: int,
+        act_dim: int,
+        device: torch.device,
+        generator: torch.Generator,
+    ) -> None:
+        self.config = config
+        self.make_agent = make_agent
+        self.agent = make_agent()
+        self.generator = generator
+        self.history_length = self.agent.model.history_length if self.agent.uses_history else None
+        self.include_task = self.agent.uses_task_id
+        self.store_ = ReplayStore(config.buffer_size, obs_dim, act_dim, device)
+
+    def on_task_start(self, task: int) -> None:
+        """Called when the scenario switches to ``task`` (not for the first task)."""
+
+    def agent_for_task(self, task: int) -> SAC:
+        """The agent evaluated on ``task``."""
+        return self.agent
+
+    def store(self, transition: Transition) -> None:
+        self.store_.add(transition)
+
+    def num_stored(self) -> int:
+        return len(self.store_)
+
+    def sample_batch(self, batch_size: int) -> Batch:
+        rows = self.store_.sample_rows(batch_size, self.generator)
+        return self.store_.gather(rows, self.history_length, self.include_task)
+
+    def state_dict(self) -> dict:
+        return {"agent": self.agent.state_dict(), "store": self.store_.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.store_.load_state_dict(state["store"])
+
+
+class FineTuning(Strategy):
+    """Trains on the current task only: the buffer is emptied at every task switch."""
+
+    name = "finetuning"
+
+    def on_task_start(self, task: int) -> None:
+        self.store_.clear()
+
+
+class MultiTask(Strategy):
+    """All tasks are collected round-robin into one buffer and sampled uniformly (MTL)."""
+
+    name = "mtl"
+
+
+class ExperienceReplay(Strategy):
+    """Experience replay with a replay cap ``beta`` (Algorithm 1 of the paper).
+
+    Two stores: the current task's and the old tasks'. With ``n`` tasks seen so far, each batch
+    draws a share ``min((n-1)/n, beta)`` from the old store and the rest from the current one:
+    ``beta = 1`` replays uniformly over all data, ``beta = 0.8`` spends at least 20% of every
+    batch on the current task. The expected old count ``b * share`` is rounded stochastically so
+    the share is exact on average for any batch size. At a task switch the current store moves
+    into the old one, which keeps at most ``buffer_size`` rows by balanced FIFO eviction.
+    """
+
+    name = "er"
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.old_store = ReplayStore(
+            self.config.buffer_size,
+            self.store_.obs.shape[1],
+            self.store_.action.shape[1],
+            self.store_.device,
+        )
+        self.tasks_seen = 1
+
+    def on_task_start(self, task: int) -> None:
+        self.old_store.absorb(self.store_)
+        self.store_.clear()
+        self.tasks_seen += 1
+
+    def num_stored(self) -> int:
+        return len(self.store_) + len(self.old_store)
+
+    def old_share(self) -> float:
+        """Fraction of each batch drawn from old tasks: ``min((n-1)/n, beta)``."""
+        if len(self.old_store) == 0:
+            return 0.0
+        n = self.tasks_seen
+        return min((n - 1) / n, self.config.replay_cap)
+
+    def sample_batch(self, batch_size: int) -> Batch:
+        expected_old = batch_size * self.old_share()
+        n_old = math.floor(expected_old)
+        if torch.rand((), generator=self.generator).item() < expected_old - n_old:
+            n_old += 1
+        if len(self.store_) == 0:  # right after a switch, before the first new step is stored
+            n_old = batch_size
+        parts = []
+        if n_old < batch_size:
+            rows = self.store_.sample_rows(batch_size - n_old, self.generator)
+            parts.append(self.store_.gather(rows, self.history_length, self.include_task))
+        if n_old > 0:
+            rows = self.old_store.sample_rows(n_old, self.generator)
+            parts.append(self.old_store.gather(rows, self.history_length, self.include_task))
+        return Batch.cat(parts)
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        state.update(old_store=self.old_store.state_dict(), tasks_seen=self.tasks_seen)
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.old_store.load_state_dict(state["old_store"])
+        self.tasks_seen = int(state["tasks_seen"])
+
+
+STRATEGIES: dict[str, type[Strategy]] = {
+    cls.name: cls for cls in (FineTuning, ExperienceReplay, MultiTask)
+}
