@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	$(BIN)/tacrl compare --benchmark quadratic --methods 3rl,er,finetuning --tasks 3 --dims 2 \
-		--steps 6000 --seeds 0,1,2 --out runs/make-run
+		--steps 6000 --eval-every 500 --seeds 0,1,2 --out runs/make-run --overwrite
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

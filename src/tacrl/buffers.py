@@ -107,9 +107,10 @@ class ReplayStore:
     def gather(self, rows: Tensor, history_length: int | None, with_task: bool) -> Batch:
         """The batch of ``rows``, with history windows of ``history_length`` when asked.
 
-        Window position ``k`` of row ``j`` holds row ``j - (h-1-k)``, kept only when it lies in
-        the same episode (offset <= step-in-episode and the same episode id), else zeros. The
-        next window is the same window shifted by one with ``(s', a, r)`` of row ``j`` appended.
+        Window position ``k`` of row ``j`` holds row ``j - (h-1-k)``, kept only when it holds the
+        same episode at step ``step_j - (h-1-k)`` (so never before the episode start), else
+        zeros. The next window is the same window shifted by one with ``(s', a, r)`` of row ``j``
+        appended.
         """
         batch = Batch(
             obs=self.obs[rows],
@@ -122,8 +123,12 @@ class ReplayStore:
         if history_length is not None:
             offsets = torch.arange(history_length - 1, -1, -1, device=self.device)  # [h]
             window_rows = (rows.unsqueeze(1) - offsets) % self.capacity  # [B, h]
-            valid = (offsets <= self.step[rows].unsqueeze(1)) & (
-                self.episode[window_rows] == self.episode[rows].unsqueeze(1)
+            # A window row is used only if it holds the same episode at exactly the expected
+            # step: an episode id alone is not enough once the ring (or an absorb) has kept
+            # only part of an episode longer than the capacity, where row j - k may hold a
+            # *later* step of the same episode.
+            valid = (self.episode[window_rows] == self.episode[rows].unsqueeze(1)) & (
+                self.step[window_rows] == self.step[rows].unsqueeze(1) - offsets
             )
             tuples = make_tuples(
                 self.obs[window_rows], self.prev_action[window_rows], self.prev_reward[window_rows]

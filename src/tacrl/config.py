@@ -74,7 +74,7 @@ class SACConfig:
 
     gamma: float = field(default=0.99, metadata=_range(0.0, 1.0))
     tau: float = field(default=5e-3, metadata=_range(0.0, 1.0))
-    lr: float = field(default=3e-4, metadata=_range(1e-8, 1.0))
+    lr: float = field(default=1e-3, metadata=_range(1e-8, 1.0))
     batch_size: int = field(default=128, metadata=_range(1))
     auto_entropy: bool | None = None
     alpha: float = field(default=0.2, metadata=_range(0.0))
@@ -182,6 +182,10 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
     if hint is int:
         if isinstance(value, bool):
             raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, str) and value.strip().lstrip("+-").isdigit():
+            return int(value)
         try:
             as_float = float(value)
         except (TypeError, ValueError):
@@ -197,7 +201,9 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
         except (TypeError, ValueError):
             raise ConfigError(f"{name}: expected a number, got {value!r}") from None
     if hint is str:
-        return str(value)
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
     raise ConfigError(f"{name}: unsupported value {value!r}")
 
 

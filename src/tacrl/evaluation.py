@@ -9,13 +9,53 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
+from torch import Tensor
 
-from tacrl.agents.sac import SAC
 from tacrl.envs.base import Benchmark
 from tacrl.models.history import RollingHistory
+from tacrl.models.networks import ModelSpec
+
+
+class Policy(Protocol):
+    """What evaluation needs of an agent (:class:`tacrl.agents.SAC` is one)."""
+
+    model: ModelSpec
+    uses_task_id: bool
+    uses_history: bool
+
+    def act(
+        self,
+        obs: Tensor,
+        task: Tensor | None = None,
+        history: Tensor | None = None,
+        deterministic: bool = False,
+    ) -> Tensor: ...
+
+
+class UniformRandomPolicy:
+    """Uniform actions in [-1, 1]: the reference every learning curve should clear."""
+
+    uses_task_id = False
+    uses_history = False
+
+    def __init__(self, act_dim: int, seed: int = 0) -> None:
+        self.act_dim = act_dim
+        self.model = ModelSpec("none", "single", ())
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def act(
+        self,
+        obs: Tensor,
+        task: Tensor | None = None,
+        history: Tensor | None = None,
+        deterministic: bool = False,
+    ) -> Tensor:
+        noise = torch.rand(obs.shape[0], self.act_dim, generator=self.generator)
+        return (2.0 * noise - 1.0).to(obs.device)
 
 
 @dataclass
@@ -42,9 +82,9 @@ class Evaluator:
         seeds = np.random.SeedSequence(seed).generate_state(len(self.envs))
         self._reset_seeds: list[int | None] = [int(s) for s in seeds]
 
-    def evaluate(self, agent_for_task: Callable[[int], SAC]) -> list[TaskEvaluation]:
+    def evaluate(self, agent_for_task: Callable[[int], Policy]) -> list[TaskEvaluation]:
         """Run one episode on every eval env with the deterministic policy of its task's agent."""
-        groups: dict[int, tuple[SAC, list[int]]] = {}
+        groups: dict[int, tuple[Policy, list[int]]] = {}
         for i, t in enumerate(self.env_task):
             agent = agent_for_task(t)
             groups.setdefault(id(agent), (agent, []))[1].append(i)
@@ -68,7 +108,7 @@ class Evaluator:
             )
         return results
 
-    def _run(self, agent: SAC, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    def _run(self, agent: Policy, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
         envs = [self.envs[i] for i in env_ids]
         n = len(envs)
         obs = np.stack(

@@ -58,6 +58,14 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 
+# ``--model`` shorthands: the (encoder, head) pair each names.
+MODELS: dict[str, tuple[str, str]] = {
+    "mlp": ("none", "single"),
+    "taskid": ("taskid", "single"),
+    "rnn": ("rnn", "single"),
+}
+
+
 def get_method(name: str) -> MethodSpec:
     """The registry row for ``name``, or a ConfigError listing the valid names."""
     if name not in METHODS:

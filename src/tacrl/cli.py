@@ -1,0 +1,224 @@
+"""The ``tacrl`` command line: ``run``, ``compare`` and ``list``.
+
+Errors a user can cause (bad flags, impossible configs, an existing run directory) are printed as
+one line without a traceback, and the command exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from tacrl.config import RunConfig, set_by_path
+from tacrl.errors import ConfigError, TacrlError
+from tacrl.registry import METHODS, MODELS, resolve
+
+# flag -> dotted config path; each flag's value is applied on top of --config.
+_FLAG_PATHS = {
+    "method": "method",
+    "seed": "seed",
+    "steps": "total_steps",
+    "device": "device",
+    "threads": "torch_threads",
+    "benchmark": "benchmark.name",
+    "dims": "benchmark.dims",
+    "task_seed": "benchmark.task_seed",
+    "episode_length": "benchmark.episode_length",
+    "strategy": "strategy.name",
+    "replay_cap": "strategy.replay_cap",
+    "buffer_size": "strategy.buffer_size",
+    "hidden": "model.hidden_sizes",
+    "history_length": "model.history_length",
+    "context_size": "model.context_size",
+    "lr": "sac.lr",
+    "batch_size": "sac.batch_size",
+    "gamma": "sac.gamma",
+    "tau": "sac.tau",
+    "warmup_steps": "sac.warmup_steps",
+    "burnin_steps": "sac.burnin_steps",
+    "max_grad_norm": "sac.max_grad_norm",
+    "auto_entropy": "sac.auto_entropy",
+    "alpha": "sac.alpha",
+    "eval_every": "eval.every",
+    "eval_episodes": "eval.episodes",
+    "log_every": "log_every",
+}
+
+
+def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
+    p.add_argument("--config", type=Path, help="YAML file of RunConfig fields (flags override it)")
+    if not multi_method:
+        p.add_argument("--method", help="a method name from `tacrl list` (default: 3rl)")
+        p.add_argument("--seed", type=int, help="run seed (default: 0)")
+    p.add_argument("--benchmark", help="quadratic | gym")
+    p.add_argument(
+        "--tasks", help="quadratic: number of tasks; gym: comma-separated env ids, in order"
+    )
+    p.add_argument("--dims", type=int, help="quadratic: observation/action dimension")
+    p.add_argument("--task-seed", type=int, help="seed of the task parameters (default: 0)")
+    p.add_argument("--episode-length", type=int, help="episode horizon (quadratic default: 100)")
+    p.add_argument("--steps", type=int, help="total environment steps over all tasks")
+    p.add_argument("--strategy", help="override the method's strategy: finetuning | er | mtl")
+    p.add_argument("--model", choices=sorted(MODELS), help="override the method's model")
+    p.add_argument("--replay-cap", type=float, help="ER replay cap beta in [0, 1]")
+    p.add_argument("--buffer-size", type=int, help="capacity of each replay store (transitions)")
+    p.add_argument("--hidden", help="hidden layer sizes, e.g. 64,64")
+    p.add_argument("--history-length", type=int, help="RNN window length h")
+    p.add_argument("--context-size", type=int, help="RNN context size")
+    p.add_argument("--lr", type=float, help="learning rate")
+    p.add_argument("--batch-size", type=int, help="SAC batch size")
+    p.add_argument("--gamma", type=float, help="discount")
+    p.add_argument("--tau", type=float, help="Polyak coefficient of the target critic")
+    p.add_argument("--warmup-steps", type=int, help="steps of uniformly random actions at start")
+    p.add_argument("--burnin-steps", type=int, help="steps before the first update")
+    p.add_argument("--max-grad-norm", type=float, help="gradient-norm clip (0: off)")
+    p.add_argument("--auto-entropy", choices=["on", "off"], help="automatic entropy tuning")
+    p.add_argument("--alpha", type=float, help="(initial) entropy coefficient")
+    p.add_argument("--eval-every", type=int, help="steps between evaluations")
+    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
+    p.add_argument("--log-every", type=int, help="steps between training-diagnostic rows")
+    p.add_argument("--device", help="cpu | cuda | auto")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any config field by dotted path, e.g. --set sac.gamma=0.95 (repeatable)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def build_config(args: argparse.Namespace) -> RunConfig:
+    """Merge ``--config``, the flags and ``--set`` into a RunConfig (not yet resolved)."""
+    data: dict[str, Any] = RunConfig.from_yaml(args.config).to_dict() if args.config else {}
+    for flag, path in _FLAG_PATHS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            set_by_path(data, path, value)
+    if args.tasks is not None:
+        bench = data.get("benchmark", {}).get("name", "quadratic")
+        if bench == "gym":
+            set_by_path(data, "benchmark.env_ids", [t for t in args.tasks.split(",") if t])
+        else:
+            set_by_path(data, "benchmark.num_tasks", args.tasks)
+    if getattr(args, "model", None):
+        encoder, head = MODELS[args.model]
+        set_by_path(data, "model.encoder", encoder)
+        set_by_path(data, "model.head", head)
+    for item in args.set:
+        if "=" not in item:
+            raise ConfigError(f"--set: expected KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        set_by_path(data, key.strip(), value.strip())
+    return RunConfig.from_dict(data)
+
+
+def _default_out(config: RunConfig) -> Path:
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{config.method}-{config.benchmark.name}-seed{config.seed}-{stamp}"
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tacrl.runner import Runner
+
+    config = build_config(args)
+    out = args.out or _default_out(config)
+    result = Runner(config, out, overwrite=args.overwrite, progress=not args.no_progress).run()
+    s = result.summary
+    print(f"run directory: {out}")
+    print(
+        f"{s['method']}: final global return {s['final_global_return']:.2f}, "
+        f"final current return {s['final_current_return']:.2f}, "
+        f"{s['steps_per_s']:.0f} steps/s"
+    )
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from tacrl.compare import compare
+
+    base = build_config(args)
+    methods = [m for m in args.methods.split(",") if m]
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    compare(
+        base,
+        methods,
+        seeds,
+        Path(args.out),
+        workers=args.workers,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    print(f"{'method':<16} {'setting':<8} {'task info':<13} {'strategy':<11} {'model':<16} about")
+    for m in METHODS.values():
+        aware = "task-aware" if m.task_aware else "task-agnostic"
+        model = f"{m.encoder}/{m.head}"
+        print(
+            f"{m.name:<16} {m.setting:<8} {aware:<13} {m.strategy:<11} {model:<16} {m.description}"
+        )
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tacrl", description="Task-agnostic continual RL: SAC, 3RL and baselines."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="train one method on one task sequence")
+    _add_config_flags(run, multi_method=False)
+    run.add_argument("--out", type=Path, help="run directory (default: runs/<method>-...-<time>)")
+    run.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    run.set_defaults(func=cmd_run)
+
+    comp = sub.add_parser("compare", help="train several methods x seeds and compare them")
+    _add_config_flags(comp, multi_method=True)
+    comp.add_argument("--methods", required=True, help="comma-separated method names")
+    comp.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default: 0,1,2)")
+    comp.add_argument("--out", required=True, help="output directory")
+    comp.add_argument("--workers", type=int, default=0, help="parallel runs (default: CPU count)")
+    comp.add_argument("--overwrite", action="store_true", help="replace existing run directories")
+    comp.set_defaults(func=cmd_compare)
+
+    lst = sub.add_parser("list", help="list the available methods")
+    lst.set_defaults(func=cmd_list)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command in ("run", "compare"):
+            resolve_check(args)
+        return int(args.func(args))
+    except TacrlError as exc:
+        print(f"tacrl: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tacrl: interrupted", file=sys.stderr)
+        return 130
+
+
+def resolve_check(args: argparse.Namespace) -> None:
+    """Validate the config of ``run``/``compare`` up front, so errors come before any work."""
+    config = build_config(args)
+    if args.command == "compare":
+        for method in [m for m in args.methods.split(",") if m]:
+            config.method = method
+            resolve(config)
+    else:
+        resolve(config)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,157 @@
+"""Train several methods over several seeds on one task sequence and compare them.
+
+Each (method, seed) is an ordinary run directory under ``out/<method>/seed_<k>``; the comparison
+reads them back and writes ``results.csv`` (one row per run), ``summary.csv`` (one row per
+method), ``curves.csv`` (all evaluation rows) and ``comparison.png``. Runs execute in parallel
+worker processes, each with its share of the CPU threads.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from tacrl.config import RunConfig
+from tacrl.envs.factory import make_benchmark
+from tacrl.evaluation import Evaluator, UniformRandomPolicy
+from tacrl.io import atomic_write_text, prepare_run_dir
+from tacrl.plotting import plot_comparison
+from tacrl.registry import resolve
+
+
+def _run_one(config: dict[str, Any], out_dir: str) -> dict[str, Any]:
+    from tacrl.runner import Runner
+
+    result = Runner(RunConfig.from_dict(config), out_dir, overwrite=True, progress=False).run()
+    return result.summary
+
+
+def compare(
+    base: RunConfig,
+    methods: list[str],
+    seeds: list[int],
+    out: Path,
+    *,
+    workers: int = 0,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> pd.DataFrame:
+    """Run every method with every seed; return the per-method summary table."""
+    jobs: list[tuple[str, int, RunConfig, Path]] = []
+    for method in methods:
+        for seed in seeds:
+            cfg = copy.deepcopy(base)
+            cfg.method, cfg.seed = method, seed
+            resolved = resolve(cfg)  # every config is checked before any run starts
+            jobs.append((method, seed, resolved, out / method / f"seed_{seed}"))
+    benchmark = make_benchmark(jobs[0][2].benchmark)
+    for *_, run_dir in jobs:
+        prepare_run_dir(run_dir, overwrite)
+
+    cpus = os.cpu_count() or 1
+    workers = workers or min(cpus, len(jobs))
+    threads = max(1, cpus // workers)
+    for _, _, cfg, _ in jobs:
+        cfg.torch_threads = threads
+
+    summaries: dict[tuple[str, int], dict[str, Any]] = {}
+    bar = tqdm(total=len(jobs), disable=not progress, unit="run", desc="runs")
+    if workers == 1:
+        for method, seed, cfg, run_dir in jobs:
+            summaries[(method, seed)] = _run_one(cfg.to_dict(), str(run_dir))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {
+                pool.submit(_run_one, cfg.to_dict(), str(run_dir)): (method, seed)
+                for method, seed, cfg, run_dir in jobs
+            }
+            for future in as_completed(futures):
+                summaries[futures[future]] = future.result()
+                bar.update(1)
+    bar.close()
+
+    curves = []
+    for method, seed, _, run_dir in jobs:
+        metrics = pd.read_csv(run_dir / "metrics.csv")
+        metrics.insert(0, "seed", seed)
+        metrics.insert(0, "method", method)
+        curves.append(metrics)
+    curves_df = pd.concat(curves, ignore_index=True)
+    results = pd.DataFrame(
+        [
+            {
+                "method": method,
+                "seed": seed,
+                "final_global_return": summaries[(method, seed)]["final_global_return"],
+                "final_current_return": summaries[(method, seed)]["final_current_return"],
+                "mean_global_return": summaries[(method, seed)]["mean_global_return"],
+                "steps_per_s": summaries[(method, seed)]["steps_per_s"],
+                "run_dir": str(run_dir),
+            }
+            for method, seed, _, run_dir in jobs
+        ]
+    )
+    numeric = ["final_global_return", "final_current_return", "mean_global_return", "steps_per_s"]
+    grouped = results.groupby("method", sort=False)[numeric]
+    summary = grouped.mean().add_suffix("_mean").join(grouped.sem().add_suffix("_sem"))
+    summary.insert(0, "runs", results.groupby("method", sort=False).size())
+    summary = summary.reset_index()
+    random_return = random_policy_return(jobs[0][2])
+    summary["random_policy_return"] = random_return
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name, frame in [("results", results), ("summary", summary), ("curves", curves_df)]:
+        buffer = io.StringIO()
+        frame.to_csv(buffer, index=False)
+        atomic_write_text(out / f"{name}.csv", buffer.getvalue())
+    total = jobs[0][2].total_steps
+    boundaries = [i * total // benchmark.num_tasks for i in range(benchmark.num_tasks)]
+    title = f"{benchmark.name}: {benchmark.num_tasks} tasks, {total} steps, {len(seeds)} seeds"
+    plot_comparison(curves_df, boundaries, out / "comparison.png", title)
+
+    print(format_summary(summary, len(seeds)))
+    print(f"uniformly random policy: global return {random_return:.2f} (same evaluation)")
+    print(f"\nwrote {out}/summary.csv, results.csv, curves.csv and comparison.png")
+    return summary
+
+
+def random_policy_return(config: RunConfig) -> float:
+    """Global return of uniform random actions, with the run's evaluation settings."""
+    benchmark = make_benchmark(config.benchmark)
+    evaluator = Evaluator(
+        benchmark, config.eval.episodes, seed=config.seed, device=torch.device("cpu")
+    )
+    policy = UniformRandomPolicy(benchmark.act_dim, seed=config.seed)
+    results = evaluator.evaluate(lambda task: policy)
+    return float(sum(r.return_mean for r in results) / len(results))
+
+
+def format_summary(summary: pd.DataFrame, n_seeds: int) -> str:
+    """The per-method table as text: mean ± standard error over seeds."""
+    header = (
+        f"{'method':<14} {'final global return':>22} {'final current return':>22} "
+        f"{'mean global return':>21} {'steps/s':>8}"
+    )
+    lines = [f"Results over {n_seeds} seeds (mean ± standard error)", header, "-" * len(header)]
+    for _, row in summary.iterrows():
+
+        def cell(name: str, row: pd.Series = row) -> str:
+            sem = 0.0 if pd.isna(row[f"{name}_sem"]) else row[f"{name}_sem"]
+            return f"{row[f'{name}_mean']:.2f} ± {sem:.2f}"
+
+        lines.append(
+            f"{row['method']:<14} {cell('final_global_return'):>22} "
+            f"{cell('final_current_return'):>22} {cell('mean_global_return'):>21} "
+            f"{row['steps_per_s_mean']:>8.0f}"
+        )
+    return "\n".join(lines)

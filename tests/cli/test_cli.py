@@ -1,0 +1,119 @@
+"""End-to-end tests of the ``tacrl`` command line on tiny runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from tacrl.cli import main
+from tacrl.registry import METHODS
+
+TINY = [
+    "--benchmark", "quadratic", "--tasks", "2", "--dims", "2", "--steps", "240",
+    "--eval-every", "120", "--eval-episodes", "2", "--warmup-steps", "20",
+    "--burnin-steps", "20", "--batch-size", "16", "--hidden", "16,16",
+    "--history-length", "3", "--log-every", "20", "--no-progress",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_runs_end_to_end(method: str, tmp_path: Path) -> None:
+    out = tmp_path / method
+    assert main(["run", "--method", method, "--out", str(out), *TINY]) == 0
+    for name in ("config.yaml", "metrics.csv", "train.csv", "episodes.csv", "summary.json"):
+        assert (out / name).is_file(), name
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    metrics = pd.read_csv(out / "metrics.csv")
+    assert list(metrics["step"]) == [120, 240]
+    assert {"global_return", "current_return", "return_task_0", "return_task_1"} <= set(metrics)
+    # global return is the mean over all tasks, current the live task's
+    per_task = metrics[["return_task_0", "return_task_1"]].mean(axis=1)
+    assert metrics["global_return"].to_numpy() == pytest.approx(per_task.to_numpy())
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed"
+    assert summary["method"] == method
+    train = pd.read_csv(out / "train.csv")
+    assert {"critic_loss", "actor_loss", "alpha", "q_mean"} <= set(train)
+    assert train["step"].iloc[-1] == 240
+
+
+def test_continual_run_switches_task_and_cuts_the_episode(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    # 250 steps over 2 tasks: the switch at step 125 falls inside the second 100-step episode.
+    args = [*TINY, "--steps", "250", "--eval-every", "125"]
+    assert main(["run", "--method", "er", "--out", str(out), *args]) == 0
+    metrics = pd.read_csv(out / "metrics.csv")
+    assert list(metrics["current_task"]) == [0, 1]
+    episodes = pd.read_csv(out / "episodes.csv")
+    cut = episodes[episodes["cut_by_task_switch"]]
+    assert len(cut) == 1 and cut.iloc[0]["task"] == 0 and cut.iloc[0]["length"] == 25
+    assert set(episodes[episodes["end_step"] > 125]["task"]) == {1}
+
+
+def test_yaml_config_and_flags(tmp_path: Path) -> None:
+    config = tmp_path / "run.yaml"
+    config.write_text("method: er\nstrategy:\n  replay_cap: 0.5\nsac:\n  gamma: 0.9\n")
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(config), "--lr", "0.001", "--out", str(out), *TINY]) == 0
+    text = (out / "config.yaml").read_text()
+    assert "replay_cap: 0.5" in text and "gamma: 0.9" in text and "lr: 0.001" in text
+
+
+def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name, spec in METHODS.items():
+        line = next(line for line in out.splitlines() if line.startswith(name + " "))
+        assert ("task-aware" if spec.task_aware else "task-agnostic") in line
+        assert spec.setting in line
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--method", "4rl"], "method: unknown method '4rl'"),
+        (["--benchmark", "atari"], "benchmark.name: unknown value 'atari'"),
+        (["--steps", "1", "--tasks", "2"], "total_steps"),
+        (["--replay-cap", "1.5"], "strategy.replay_cap"),
+        (["--history-length", "0"], "model.history_length"),
+        (["--buffer-size", "-5"], "strategy.buffer_size"),
+        (["--set", "sac.gama=0.9"], "did you mean 'sac.gamma'"),
+        (["--benchmark", "gym", "--tasks", "NoSuchEnv-v0"], "tasks"),
+    ],
+)
+def test_bad_input_is_one_line_error_before_work(
+    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "never"
+    assert main(["run", *TINY, *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err
+    assert len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_existing_run_directory_is_not_overwritten(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("precious")
+    assert main(["run", *TINY, "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "precious"
+
+
+def test_compare_writes_table_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cmp"
+    args = ["compare", "--methods", "er,finetuning", "--seeds", "0,1", "--workers", "1"]
+    assert main([*args, "--out", str(out), *TINY]) == 0
+    summary = pd.read_csv(out / "summary.csv")
+    assert list(summary["method"]) == ["er", "finetuning"]
+    assert list(summary["runs"]) == [2, 2]
+    results = pd.read_csv(out / "results.csv")
+    assert len(results) == 4
+    assert (out / "comparison.png").is_file()
+    assert "final global return" in capsys.readouterr().out

@@ -1,0 +1,325 @@
+"""ReplayStore: ring storage, sampling, state round-trip and balanced FIFO ``absorb``."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+import torch
+
+from tacrl.buffers import ReplayStore, Transition, _balanced_fifo_keep
+
+OBS, ACT = 2, 1
+CPU = torch.device("cpu")
+
+
+def _transition(task: int, episode: int, step: int, gen: torch.Generator) -> Transition:
+    return Transition(
+        obs=torch.randn(OBS, generator=gen),
+        action=torch.rand(ACT, generator=gen) * 2 - 1,
+        reward=float(torch.randn((), generator=gen)),
+        next_obs=torch.randn(OBS, generator=gen),
+        terminated=False,
+        task=task,
+        episode=episode,
+        step=step,
+        prev_action=torch.zeros(ACT) if step == 0 else torch.rand(ACT, generator=gen),
+        prev_reward=0.0 if step == 0 else float(torch.randn((), generator=gen)),
+    )
+
+
+def _fill(store: ReplayStore, episodes: list[tuple[int, int, int]], seed: int = 0) -> None:
+    """Add whole episodes ``(task, episode_id, length)`` in order."""
+    gen = torch.Generator().manual_seed(seed)
+    for task, ep, length in episodes:
+        for t in range(length):
+            store.add(_transition(task, ep, t, gen))
+
+
+def _rows(store: ReplayStore) -> list[tuple[int, int, int]]:
+    """``(task, episode, step)`` of the stored rows, oldest first."""
+    rows = store.chronological_rows()
+    return list(
+        zip(
+            store.task[rows].tolist(),
+            store.episode[rows].tolist(),
+            store.step[rows].tolist(),
+            strict=True,
+        )
+    )
+
+
+def _episodes(store: ReplayStore) -> dict[int, list[int]]:
+    """Episode id -> kept steps, in stored order."""
+    out: dict[int, list[int]] = {}
+    for _, ep, step in _rows(store):
+        out.setdefault(ep, []).append(step)
+    return out
+
+
+def _count_by_task(store: ReplayStore) -> dict[int, int]:
+    out: dict[int, int] = {}
+    for task, _, _ in _rows(store):
+        out[task] = out.get(task, 0) + 1
+    return out
+
+
+def _assert_compact_chronological(store: ReplayStore) -> None:
+    n = len(store)
+    assert n <= store.capacity
+    assert store.pos == n % store.capacity
+    # Compact: rows 0..n-1 in physical order are the chronological order.
+    assert store.chronological_rows().tolist() == list(range(n))
+    keys = [(ep, step) for _, ep, step in _rows(store)]
+    assert keys == sorted(keys), "rows are not in (episode, step) order"
+    assert torch.all(store.episode[n:] == -1), "rows past the end must be marked unused"
+
+
+# --- add / sample / clear / order -----------------------------------------------------------
+
+
+def test_add_fills_then_overwrites_oldest() -> None:
+    store = ReplayStore(5, OBS, ACT, CPU)
+    _fill(store, [(0, 0, 3)])
+    assert len(store) == 3 and store.pos == 3
+    assert _rows(store) == [(0, 0, 0), (0, 0, 1), (0, 0, 2)]
+    _fill(store, [(1, 1, 4)], seed=1)
+    assert len(store) == 5 and store.pos == 2
+    # The two oldest rows (episode 0, steps 0-1) were overwritten; order is still oldest first.
+    assert _rows(store) == [(0, 0, 2), (1, 1, 0), (1, 1, 1), (1, 1, 2), (1, 1, 3)]
+    assert store.chronological_rows().tolist() == [2, 3, 4, 0, 1]
+
+
+def test_add_stores_every_field() -> None:
+    store = ReplayStore(4, OBS, ACT, CPU)
+    gen = torch.Generator().manual_seed(3)
+    t = _transition(2, 7, 5, gen)
+    t.terminated = True
+    store.add(t)
+    torch.testing.assert_close(store.obs[0], t.obs)
+    torch.testing.assert_close(store.action[0], t.action)
+    torch.testing.assert_close(store.next_obs[0], t.next_obs)
+    torch.testing.assert_close(store.prev_action[0], t.prev_action)
+    assert store.reward[0].item() == pytest.approx(t.reward)
+    assert store.prev_reward[0].item() == pytest.approx(t.prev_reward)
+    assert store.terminated[0].item() == 1.0
+    assert (store.task[0].item(), store.episode[0].item(), store.step[0].item()) == (2, 7, 5)
+
+
+def test_sample_rows_is_uniform_over_stored_rows_and_seeded() -> None:
+    store = ReplayStore(50, OBS, ACT, CPU)
+    _fill(store, [(0, 0, 10)])
+    rows = store.sample_rows(20_000, torch.Generator().manual_seed(0))
+    assert rows.min() >= 0 and rows.max() < 10  # never an unwritten row
+    counts = torch.bincount(rows, minlength=10).float() / rows.numel()
+    assert torch.allclose(counts, torch.full((10,), 0.1), atol=0.01)
+    again = store.sample_rows(20_000, torch.Generator().manual_seed(0))
+    assert torch.equal(rows, again)
+    other = store.sample_rows(20_000, torch.Generator().manual_seed(1))
+    assert not torch.equal(rows, other)
+
+
+def test_sample_from_empty_store_raises() -> None:
+    store = ReplayStore(5, OBS, ACT, CPU)
+    with pytest.raises(RuntimeError, match="empty"):
+        store.sample_rows(3, torch.Generator().manual_seed(0))
+
+
+def test_clear_empties_and_forgets_episodes() -> None:
+    store = ReplayStore(6, OBS, ACT, CPU)
+    _fill(store, [(0, 0, 4), (0, 1, 4)])
+    store.clear()
+    assert len(store) == 0 and store.pos == 0
+    assert torch.all(store.episode == -1)
+    with pytest.raises(RuntimeError):
+        store.sample_rows(1, torch.Generator().manual_seed(0))
+    # After a clear, a new episode's window cannot reach stale rows of the old one.
+    _fill(store, [(1, 5, 2)], seed=2)
+    batch = store.gather(torch.tensor([0, 1]), 4, with_task=False)
+    assert batch.history is not None
+    assert torch.all(batch.history[0, :3] == 0) and torch.all(batch.history[1, :2] == 0)
+
+
+def test_state_dict_round_trip_preserves_rows_and_order() -> None:
+    store = ReplayStore(7, OBS, ACT, CPU)
+    _fill(store, [(0, 0, 5), (1, 1, 6)])  # wraps: 11 rows into 7
+    state = store.state_dict()
+    assert state["size"] == 7
+    assert all(
+        isinstance(v, torch.Tensor) and v.device.type == "cpu"
+        for k, v in state.items()
+        if k != "size"
+    )
+    restored = ReplayStore(7, OBS, ACT, CPU)
+    restored.load_state_dict(state)
+    assert len(restored) == 7
+    assert _rows(restored) == _rows(store)
+    for name in ("obs", "action", "reward", "next_obs", "prev_action", "prev_reward"):
+        a = getattr(store, name)[store.chronological_rows()]
+        b = getattr(restored, name)[restored.chronological_rows()]
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # Windows are the same too (restored rows are compact, so indices differ).
+    h_a = store.gather(store.chronological_rows(), 4, False).history
+    h_b = restored.gather(restored.chronological_rows(), 4, False).history
+    torch.testing.assert_close(h_a, h_b, rtol=0, atol=0)
+    # Writing continues after the restored rows, overwriting the oldest one.
+    _fill(restored, [(1, 2, 1)], seed=9)
+    assert _rows(restored)[-1] == (1, 2, 0)
+    assert _rows(restored)[0] == _rows(store)[1]
+
+
+def test_state_dict_of_partly_filled_store() -> None:
+    store = ReplayStore(10, OBS, ACT, CPU)
+    _fill(store, [(3, 0, 4)])
+    restored = ReplayStore(10, OBS, ACT, CPU)
+    restored.load_state_dict(store.state_dict())
+    assert len(restored) == 4 and restored.pos == 4
+    assert _rows(restored) == _rows(store)
+
+
+# --- absorb: balanced FIFO --------------------------------------------------------------------
+
+
+def test_absorb_without_overflow_appends_everything() -> None:
+    old, new = ReplayStore(20, OBS, ACT, CPU), ReplayStore(20, OBS, ACT, CPU)
+    _fill(old, [(0, 0, 3), (0, 1, 4)])
+    _fill(new, [(1, 2, 5)], seed=1)
+    expected = _rows(old) + _rows(new)
+    obs = torch.cat([old.obs[:7], new.obs[:5]])
+    old.absorb(new)
+    assert _rows(old) == expected
+    torch.testing.assert_close(old.obs[:12], obs, rtol=0, atol=0)
+    _assert_compact_chronological(old)
+    assert len(new) == 5  # absorb copies; the caller clears the source
+
+
+def test_absorb_evicts_oldest_episode_of_largest_task() -> None:
+    old, new = ReplayStore(20, OBS, ACT, CPU), ReplayStore(20, OBS, ACT, CPU)
+    # Task 1 holds the oldest episode, but task 0 holds the most rows (15 vs 4).
+    _fill(old, [(1, 0, 4), (0, 1, 5), (0, 2, 5), (0, 3, 5)])
+    # Task 2 arrives with 11 rows: 30 in total, 10 too many.
+    _fill(new, [(2, 4, 5), (2, 5, 6)], seed=1)
+    old.absorb(new)
+    _assert_compact_chronological(old)
+    assert len(old) == 20
+    # Task 0 (15) loses its oldest episode 1; then task 2 (11 > 10) loses its oldest, episode 4.
+    # Plain FIFO would have dropped episode 0 (task 1) first.
+    assert sorted(_episodes(old)) == [0, 2, 3, 5]
+    assert _count_by_task(old) == {0: 10, 1: 4, 2: 6}
+    assert all(steps == list(range(len(steps))) for steps in _episodes(old).values())
+
+
+def test_absorb_evicts_from_the_incoming_task_when_it_is_largest() -> None:
+    old, new = ReplayStore(12, OBS, ACT, CPU), ReplayStore(12, OBS, ACT, CPU)
+    _fill(old, [(0, 0, 3), (1, 1, 3)])
+    _fill(new, [(2, 2, 3), (2, 3, 3), (2, 4, 3), (2, 5, 3)], seed=1)  # 12 rows of task 2
+    old.absorb(new)  # 18 rows, 6 too many
+    _assert_compact_chronological(old)
+    assert sorted(_episodes(old)) == [0, 1, 4, 5]
+    assert _count_by_task(old) == {0: 3, 1: 3, 2: 6}
+
+
+def test_absorb_trims_partially_when_a_whole_episode_would_overshoot() -> None:
+    old, new = ReplayStore(8, OBS, ACT, CPU), ReplayStore(8, OBS, ACT, CPU)
+    _fill(old, [(0, 0, 3), (0, 1, 7)])  # task 0: 10 rows into a ring of 8
+    # The ring already dropped episode 0's first two rows.
+    assert _episodes(old) == {0: [2], 1: list(range(7))}
+    _fill(new, [(1, 2, 3)], seed=1)
+    old.absorb(new)  # 11 rows, 3 too many, all from task 0 (8 rows vs 3)
+    _assert_compact_chronological(old)
+    # Episode 0 (1 row left) goes whole, then only the 2 oldest rows of episode 1.
+    assert _episodes(old) == {1: [2, 3, 4, 5, 6], 2: [0, 1, 2]}
+    # The trimmed episode's windows never reach into another episode's rows (here through
+    # the ring: row 0 minus one is row 7, episode 2).
+    batch = old.gather(torch.arange(len(old)), 4, with_task=False)
+    assert batch.history is not None
+    assert torch.all(batch.history[0, :3] == 0)  # step 2, whose steps 0-1 are gone
+    assert torch.all(batch.history[1, :2] == 0)
+    assert torch.all(batch.history[5, :3] == 0)  # episode 2, step 0
+    torch.testing.assert_close(batch.history[4, 0, :OBS], old.obs[1])  # same episode: kept
+
+
+def test_absorb_of_an_episode_longer_than_capacity_keeps_its_newest_rows() -> None:
+    old, new = ReplayStore(10, OBS, ACT, CPU), ReplayStore(20, OBS, ACT, CPU)
+    _fill(new, [(0, 0, 14)])
+    old.absorb(new)
+    assert len(old) == 10 and old.pos == 0
+    _assert_compact_chronological(old)
+    assert _episodes(old) == {0: list(range(4, 14))}
+    # Row j holds step 4 + j; only rows 0..j of it are left, so the window of length 10 holds
+    # j + 1 tuples: the ring must not wrap row 0 onto the later steps in rows 9, 8, ...
+    batch = old.gather(torch.arange(10), 10, with_task=False)
+    assert batch.history is not None
+    for j in range(10):
+        filled = (batch.history[j] != 0).any(-1)
+        assert torch.equal(filled, torch.arange(10) >= 9 - j), j
+        torch.testing.assert_close(batch.history[j, 10 - 1 - j :, :OBS], old.obs[: j + 1])
+
+
+def _naive_balanced_fifo(
+    segments: list[tuple[int, int, int]], capacity: int
+) -> list[tuple[int, int, int]]:
+    """Reference eviction over ``(task, episode, length)`` segments; returns kept
+    ``(task, episode, first_kept_step)``. Largest task first, ties to the lowest task id."""
+    first = {ep: 0 for _, ep, _ in segments}
+    excess = sum(n for *_, n in segments) - capacity
+    while excess > 0:
+        counts: dict[int, int] = {}
+        for task, ep, n in segments:
+            counts[task] = counts.get(task, 0) + max(n - first[ep], 0)
+        task = min(counts, key=lambda t: (-counts[t], t))
+        ep, n = next((e, n) for t, e, n in segments if t == task and first[e] < n)
+        drop = min(n - first[ep], excess)
+        first[ep] += drop
+        excess -= drop
+    return [(t, e, first[e]) for t, e, n in segments if first[e] < n]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_balanced_fifo_matches_reference_on_random_layouts(seed: int) -> None:
+    rng = random.Random(seed)
+    segments = [(rng.randrange(4), ep, rng.randint(1, 9)) for ep in range(rng.randint(3, 15))]
+    total = sum(n for *_, n in segments)
+    capacity = rng.randint(1, total)
+    episode = torch.tensor([ep for _, ep, n in segments for _ in range(n)])
+    task = torch.tensor([t for t, _, n in segments for _ in range(n)])
+    keep = _balanced_fifo_keep(episode, task, capacity)
+    assert keep.numel() == capacity
+    assert torch.all(keep[1:] > keep[:-1])  # ascending: chronological order kept
+    starts = {}
+    pos = 0
+    for _, ep, n in segments:
+        starts[ep] = pos
+        pos += n
+    length = {ep: n for _, ep, n in segments}
+    got = []
+    for ep in dict.fromkeys(episode[keep].tolist()):
+        rows = keep[episode[keep] == ep].tolist()
+        got.append((int(task[rows[0]]), ep, rows[0] - starts[ep]))
+        # A kept episode is a suffix of it: contiguous up to its last row.
+        assert rows == list(range(rows[0], starts[ep] + length[ep]))
+    assert got == _naive_balanced_fifo(segments, capacity)
+    # Whole episodes go first: at most one episode is kept only in part.
+    assert sum(1 for _, _, first in got if first > 0) <= 1
+
+
+def test_repeated_absorbs_stay_balanced_and_within_capacity() -> None:
+    """ER's use: the current store moves into the old one at every task switch."""
+    capacity, ep_len = 60, 10
+    old = ReplayStore(capacity, OBS, ACT, CPU)
+    ep = 0
+    for task in range(6):
+        current = ReplayStore(capacity, OBS, ACT, CPU)
+        episodes = []
+        for _ in range(4):
+            episodes.append((task, ep, ep_len))
+            ep += 1
+        _fill(current, episodes, seed=task)
+        old.absorb(current)
+        _assert_compact_chronological(old)
+        assert len(old) == min(capacity, 40 * (task + 1))
+        counts = _count_by_task(old)
+        assert set(counts) == set(range(task + 1)), "a task was evicted entirely"
+        assert max(counts.values()) - min(counts.values()) <= ep_len
+        for steps in _episodes(old).values():  # whole episodes only (60 = 6 x 10)
+            assert steps == list(range(ep_len))
