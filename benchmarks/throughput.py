@@ -261,7 +261,7 @@ def wait_until_quiet(max_other: float, timeout_s: float) -> float | None:
             return other
 
 
-def run_isolated(case: Case, s: Settings, can_abort: bool) -> tuple[float | None, float | None]:
+def run_isolated(case: Case, s: Settings) -> tuple[float | None, float | None]:
     """One run in a fresh process: ``(wall seconds or None if stopped, others' cores)``."""
     spec = json.dumps({"case": dataclasses.asdict(case), "settings": dataclasses.asdict(s)})
     proc = subprocess.Popen(
@@ -276,7 +276,7 @@ def run_isolated(case: Case, s: Settings, can_abort: bool) -> tuple[float | None
             break
         except subprocess.TimeoutExpired:
             recent = load.recent(ABORT_WINDOW_S)
-            if can_abort and recent is not None and recent > ABORT_OTHER_CORES:
+            if recent is not None and recent > ABORT_OTHER_CORES:
                 proc.kill()
                 proc.communicate()
                 return None, load.overall(child_done=True)
@@ -312,7 +312,10 @@ def measure(
 
     Before every run the machine gets up to ``quiet_timeout_s`` to fall quiet; a run during which
     other processes used more than ``max_other`` cores on average is repeated, at most
-    ``retries`` times (the last attempt runs to the end and is kept whatever it saw, flagged).
+    ``retries`` times; a run is also stopped early when they take more than
+    ``ABORT_OTHER_CORES`` for ``ABORT_WINDOW_S``. A completed last attempt is kept whatever it
+    saw (and flagged as contended); when every attempt was stopped, that repeat of that
+    configuration is missing from the summary.
     """
     rows: list[dict] = []
     for r in range(repeats):
@@ -321,7 +324,7 @@ def measure(
             for attempt in range(retries + 1):
                 last = attempt == retries
                 wait_until_quiet(max_other, quiet_timeout_s)
-                wall, other = run_isolated(case, s, can_abort=not last)
+                wall, other = run_isolated(case, s)
                 clean = wall is not None and (other is None or other <= max_other)
                 kept = wall is not None and (clean or last)
                 seen = "?" if other is None else f"{other:.2f}"
@@ -388,6 +391,9 @@ def summarize(rows: list[dict], cases: list[Case], max_other: float) -> list[dic
     table = []
     for case in cases:
         values = by_case[case]
+        if not values:
+            table.append({"config": case.label, "median": None, "contended": 0})
+            continue
         entry: dict[str, Any] = {
             "config": case.label,
             "median": statistics.median(values.values()),
@@ -398,7 +404,7 @@ def summarize(rows: list[dict], cases: list[Case], max_other: float) -> list[dic
             "contended": contended[case],
         }
         base = by_case.get(Case(SB3, case.hidden))
-        if case.impl != SB3 and base:
+        if case.impl != SB3 and base and set(base) & set(values):
             entry["ratio"] = entry["median"] / statistics.median(base.values())
             pairs = [v / base[r] for r, v in values.items() if r in base]
             entry["paired_ratio"] = statistics.median(pairs)
@@ -413,6 +419,9 @@ def format_table(table: list[dict]) -> str:
     )
     lines = [header, "-" * len(header)]
     for e in table:
+        if e["median"] is None:
+            lines.append(f"{e['config']:<22} {'n/a (every run was disturbed)':>40}")
+            continue
         ratio = "" if e["ratio"] is None else f"{e['ratio']:.2f}x"
         paired = "" if e["paired_ratio"] is None else f"{e['paired_ratio']:.2f}x"
         span = f"{e['min']:.1f}-{e['max']:.1f}"
@@ -473,7 +482,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         default=0.15,
         help="rerun a run during which other processes used more cores than this (0.15)",
     )
-    p.add_argument("--retries", type=int, default=3, help="reruns of a contended run (3)")
+    p.add_argument("--retries", type=int, default=6, help="reruns of a contended run (6)")
     p.add_argument(
         "--quiet-timeout",
         type=float,

@@ -148,7 +148,7 @@ def test_state_dict_round_trip_preserves_rows_and_order() -> None:
     assert all(
         isinstance(v, torch.Tensor) and v.device.type == "cpu"
         for k, v in state.items()
-        if k != "size"
+        if k not in ("size", "pos")
     )
     restored = ReplayStore(7, OBS, ACT, CPU)
     restored.load_state_dict(state)
@@ -158,7 +158,11 @@ def test_state_dict_round_trip_preserves_rows_and_order() -> None:
         a = getattr(store, name)[store.chronological_rows()]
         b = getattr(restored, name)[restored.chronological_rows()]
         torch.testing.assert_close(a, b, rtol=0, atol=0)
-    # Windows are the same too (restored rows are compact, so indices differ).
+    # The physical layout is kept too (sampling indexes rows physically): same ring position.
+    assert restored.pos == store.pos
+    for name in ("obs", "episode", "step"):
+        torch.testing.assert_close(getattr(store, name), getattr(restored, name), rtol=0, atol=0)
+    # Windows are the same too.
     h_a = store.gather(store.chronological_rows(), 4, False).history
     h_b = restored.gather(restored.chronological_rows(), 4, False).history
     torch.testing.assert_close(h_a, h_b, rtol=0, atol=0)

@@ -169,10 +169,15 @@ class ReplayStore:
         self.pos = n % self.capacity
 
     def state_dict(self) -> dict[str, Tensor | int]:
-        """The stored rows (oldest first) and nothing else; capacity comes from the config."""
-        rows = self.chronological_rows()
-        state: dict[str, Tensor | int] = {name: getattr(self, name)[rows].cpu() for name in _FIELDS}
+        """The stored rows in their physical layout (sampling indexes rows physically, so an
+        exact resume needs the same layout) and the write position."""
+        state: dict[str, Tensor | int] = {
+            # clone: a slice would drag the whole preallocated storage into the file
+            name: getattr(self, name)[: self.size].detach().cpu().clone()
+            for name in _FIELDS
+        }
         state["size"] = self.size
+        state["pos"] = self.pos
         return state
 
     def load_state_dict(self, state: dict[str, Tensor | int]) -> None:
@@ -181,7 +186,11 @@ class ReplayStore:
         for name in _FIELDS:
             getattr(self, name)[:n] = state[name].to(self.device)  # type: ignore[union-attr]
         self.size = n
-        self.pos = n % self.capacity
+        self.pos = int(state["pos"])
+
+    def nbytes(self) -> int:
+        """Bytes held by the full-capacity tensors (the upper bound of a checkpoint's share)."""
+        return sum(getattr(self, name).nbytes for name in _FIELDS)
 
 
 def _balanced_fifo_keep(episode: Tensor, task: Tensor, capacity: int) -> Tensor:

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from tacrl.config import RunConfig, set_by_path
-from tacrl.errors import ConfigError, TacrlError
+from tacrl.errors import ConfigError, DivergenceError, RunDirectoryError, TacrlError
 from tacrl.registry import METHODS, MODELS, resolve
 
 # flag -> dotted config path; each flag's value is applied on top of --config.
@@ -46,6 +47,7 @@ _FLAG_PATHS = {
     "eval_every": "eval.every",
     "eval_episodes": "eval.episodes",
     "log_every": "log_every",
+    "checkpoint_every": "checkpoint_every",
 }
 
 
@@ -126,17 +128,66 @@ def _default_out(config: RunConfig) -> Path:
 def cmd_run(args: argparse.Namespace) -> int:
     from tacrl.runner import Runner
 
-    config = build_config(args)
-    out = args.out or _default_out(config)
-    result = Runner(config, out, overwrite=args.overwrite, progress=not args.no_progress).run()
+    if args.resume is not None:
+        config = _resume_config(args)
+        out = args.resume
+        status = _run_status(out)
+        if status == "completed":
+            print(f"run {out} has already completed; nothing to resume")
+            return 0
+        runner = Runner(config, out, resume=True, progress=not args.no_progress)
+    else:
+        config = build_config(args)
+        out = args.out or _default_out(config)
+        runner = Runner(config, out, overwrite=args.overwrite, progress=not args.no_progress)
+    if runner.step:
+        print(f"resuming {out} at step {runner.step}")
+    result = runner.run()
     s = result.summary
     print(f"run directory: {out}")
+    if s["status"] == "interrupted":
+        print(f"interrupted at step {s['steps_done']}; continue with: tacrl run --resume {out}")
+        return 130
     print(
         f"{s['method']}: final global return {s['final_global_return']:.2f}, "
         f"final current return {s['final_current_return']:.2f}, "
         f"{s['steps_per_s']:.0f} steps/s"
     )
     return 0
+
+
+_RESUME_FLAGS = ("device", "threads", "no_progress", "resume")
+
+
+def _resume_config(args: argparse.Namespace) -> RunConfig:
+    """The run directory's own config; only device and threads may be changed on resume."""
+    defaults = make_parser().parse_args(["run"])
+    for name, value in vars(args).items():
+        if name not in _RESUME_FLAGS and name != "func" and value != getattr(defaults, name, None):
+            flag = "--" + name.replace("_", "-")
+            raise ConfigError(
+                f"resume: {flag} cannot be combined with --resume (the run keeps its config; "
+                "only --device and --threads may change)"
+            )
+    config_file = Path(args.resume) / "config.yaml"
+    if not config_file.is_file():
+        raise RunDirectoryError(
+            f"resume: {args.resume} is not a tacrl run directory (no config.yaml)"
+        )
+    config = RunConfig.from_yaml(config_file)
+    if args.device is not None:
+        config.device = args.device
+    if args.threads is not None:
+        config.torch_threads = args.threads
+    return config
+
+
+def _run_status(run_dir: Path) -> str | None:
+    summary = Path(run_dir) / "summary.json"
+    try:
+        return json.loads(summary.read_text()).get("status")
+    except (OSError, ValueError):
+        return None
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -178,6 +229,10 @@ def make_parser() -> argparse.ArgumentParser:
     _add_config_flags(run, multi_method=False)
     run.add_argument("--out", type=Path, help="run directory (default: runs/<method>-...-<time>)")
     run.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    run.add_argument(
+        "--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run from its checkpoint"
+    )
+    run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (0: off)")
     run.set_defaults(func=cmd_run)
 
     comp = sub.add_parser("compare", help="train several methods x seeds and compare them")
@@ -198,9 +253,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command in ("run", "compare"):
+        if args.command == "compare" or (args.command == "run" and args.resume is None):
             resolve_check(args)
         return int(args.func(args))
+    except DivergenceError as exc:
+        print(
+            f"tacrl: {exc} (status 'diverged' in summary.json; last checkpoint kept)",
+            file=sys.stderr,
+        )
+        return 3
     except TacrlError as exc:
         print(f"tacrl: error: {exc}", file=sys.stderr)
         return 2

@@ -100,6 +100,7 @@ class RunConfig:
     total_steps: int = field(default=20_000, metadata=_range(1))
     device: str = field(default="cpu", metadata=_choices(*DEVICES))
     log_every: int = field(default=100, metadata=_range(1))
+    checkpoint_every: int = field(default=10_000, metadata=_range(0))
     torch_threads: int | None = field(default=None, metadata=_range(1))
     benchmark: BenchmarkConfig = field(default_factory=BenchmarkConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

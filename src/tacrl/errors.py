@@ -15,3 +15,17 @@ class ConfigError(TacrlError, ValueError):
 
 class RunDirectoryError(TacrlError):
     """A run directory that cannot be used as asked (exists already, missing, not writable)."""
+
+
+class CheckpointError(TacrlError):
+    """A checkpoint that is missing, truncated, corrupted, foreign, or does not match the run."""
+
+
+class DivergenceError(TacrlError):
+    """Training produced a non-finite loss, Q-value or parameter."""
+
+    def __init__(self, quantity: str, step: int | None = None) -> None:
+        self.quantity = quantity
+        self.step = step
+        where = "" if step is None else f" at step {step}"
+        super().__init__(f"diverged: {quantity} became non-finite{where}")

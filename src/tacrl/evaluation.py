@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -107,6 +107,25 @@ class Evaluator:
                 )
             )
         return results
+
+    def state_dict(self) -> dict[str, Any]:
+        """Whether the first (seeded) evaluation happened, and each env's RNG state."""
+        seeded = self._reset_seeds[0] is None
+        return {
+            "seeded": seeded,
+            "env_rng": [e.unwrapped.np_random.bit_generator.state for e in self.envs]
+            if seeded
+            else [],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if not state["seeded"]:
+            return
+        for env, rng_state in zip(self.envs, state["env_rng"], strict=True):
+            rng = np.random.Generator(getattr(np.random, rng_state["bit_generator"])())
+            rng.bit_generator.state = rng_state
+            env.unwrapped.np_random = rng
+        self._reset_seeds = [None] * len(self.envs)
 
     def _run(self, agent: Policy, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
         envs = [self.envs[i] for i in env_ids]

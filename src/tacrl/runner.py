@@ -4,10 +4,21 @@ Per environment step: the scenario says which task is live (a switch cuts the ep
 acts (uniformly random during warm-up), the strategy stores the transition and, after the
 burn-in, draws a batch for one SAC update. Every ``eval.every`` steps the evaluator runs
 deterministic episodes on every task; results go to the run directory (see :mod:`tacrl.io`).
+
+Reliability: every ``checkpoint_every`` steps, and when SIGTERM/SIGINT arrives, the whole run
+state is checkpointed (networks, optimiser, buffers, every RNG, the scenario position and the
+running episode). ``Runner(..., resume=True)`` continues from it and produces exactly the metrics
+of an uninterrupted run: the running episode is restored by resetting its env from the saved RNG
+state and replaying the episode's actions, which works for any deterministic env without
+serialising env internals. A non-finite loss, Q-value or parameter stops the run with status
+``diverged``; the last good checkpoint is kept.
 """
 
 from __future__ import annotations
 
+import random
+import shutil
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,9 +32,11 @@ from tqdm.auto import tqdm
 from tacrl import __version__
 from tacrl.agents.sac import SAC
 from tacrl.buffers import Transition
+from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tacrl.config import RunConfig
 from tacrl.envs.base import Benchmark
 from tacrl.envs.factory import make_benchmark
+from tacrl.errors import CheckpointError, ConfigError, DivergenceError, RunDirectoryError
 from tacrl.evaluation import Evaluator, aggregate
 from tacrl.io import atomic_write_text, prepare_run_dir, write_csv, write_json
 from tacrl.models.history import RollingHistory
@@ -33,23 +46,30 @@ from tacrl.registry import resolve
 from tacrl.scenarios import make_scenario
 from tacrl.strategies import STRATEGIES
 
+# Config fields that may differ between a checkpoint and the run resuming it: they do not change
+# what is computed on CPU.
+RESUMABLE_CHANGES = ("device", "torch_threads")
+
 
 @dataclass
 class _Episode:
-    """The running training episode."""
+    """The running training episode (``start_rng``: env RNG state before its reset, or None
+    when the reset was the env's first, seeded one)."""
 
     task: int
     index: int
-    obs: np.ndarray
+    obs: torch.Tensor
+    prev_action: torch.Tensor
+    start_rng: dict[str, Any] | None
     step: int = 0
     ret: float = 0.0
-    prev_action: torch.Tensor | None = None
     prev_reward: float = 0.0
+    actions: list[torch.Tensor] = field(default_factory=list)
 
 
 @dataclass
 class RunResult:
-    """What a finished run returns (and writes to ``summary.json``)."""
+    """What a run returns (and writes to ``summary.json``)."""
 
     summary: dict[str, Any]
     metrics: pd.DataFrame
@@ -60,10 +80,18 @@ def select_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        from tacrl.errors import ConfigError
-
         raise ConfigError("device: 'cuda' was asked for but no CUDA device is available")
     return torch.device(name)
+
+
+def _env_rng(env: Any) -> dict[str, Any]:
+    return env.unwrapped.np_random.bit_generator.state
+
+
+def _set_env_rng(env: Any, state: dict[str, Any]) -> None:
+    rng = np.random.Generator(getattr(np.random, state["bit_generator"])())
+    rng.bit_generator.state = state
+    env.unwrapped.np_random = rng
 
 
 class Runner:
@@ -75,13 +103,19 @@ class Runner:
         out_dir: str | Path | None = None,
         *,
         overwrite: bool = False,
+        resume: bool = False,
         progress: bool = True,
         benchmark: Benchmark | None = None,
     ) -> None:
         self.config = cfg = resolve(config)
         self.device = select_device(cfg.device)
         self.benchmark = benchmark if benchmark is not None else make_benchmark(cfg.benchmark)
-        self.out_dir = None if out_dir is None else prepare_run_dir(Path(out_dir), overwrite)
+        if resume:
+            if out_dir is None or not (Path(out_dir) / "config.yaml").is_file():
+                raise RunDirectoryError(f"resume: {out_dir} is not a tacrl run directory")
+            self.out_dir: Path | None = Path(out_dir)
+        else:
+            self.out_dir = None if out_dir is None else prepare_run_dir(Path(out_dir), overwrite)
         self.progress = progress
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
@@ -91,10 +125,11 @@ class Runner:
             int(s) for s in np.random.SeedSequence(cfg.seed).generate_state(5)
         )
         torch.manual_seed(torch_seed)
+        random.seed(torch_seed)
         self.action_rng = np.random.default_rng(action_seed)
         self.env_seed = env_seed
-        generator = torch.Generator(device=self.device)
-        generator.manual_seed(sample_seed)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(sample_seed)
 
         bench = self.benchmark
         self.model_spec = ModelSpec(
@@ -106,136 +141,324 @@ class Runner:
         )
         self.scenario = make_scenario(cfg.strategy.name, bench, cfg.total_steps)
         self.strategy = STRATEGIES[cfg.strategy.name](
-            cfg.strategy, self._make_agent, bench.obs_dim, bench.act_dim, self.device, generator
+            cfg.strategy,
+            self._make_agent,
+            bench.obs_dim,
+            bench.act_dim,
+            self.device,
+            self.generator,
         )
         self.evaluator = Evaluator(bench, cfg.eval.episodes, eval_seed, self.device)
         self.train_envs: dict[int, Any] = {}
+        self.history = (
+            RollingHistory(1, cfg.model.history_length, bench.obs_dim, bench.act_dim, self.device)
+            if self.strategy.agent.uses_history
+            else None
+        )
+
+        # Loop state (all of it is in the checkpoint).
+        self.step = 0
+        self.episodes_started = 0
+        self.episode: _Episode | None = None
+        self.metrics_rows: list[dict[str, Any]] = []
+        self.train_rows: list[dict[str, Any]] = []
+        self.episode_rows: list[dict[str, Any]] = []
+        self._stop_signal: int | None = None
+
+        if self.out_dir is not None and cfg.checkpoint_every:
+            self._check_disk_space()
+        if resume and self.out_dir is not None and (self.out_dir / CHECKPOINT_NAME).is_file():
+            self._restore(load_checkpoint(self.out_dir / CHECKPOINT_NAME))
 
     def _make_agent(self) -> SAC:
-        cfg = self.config
+        bench = self.benchmark
         return SAC(
-            self.benchmark.obs_dim,
-            self.benchmark.act_dim,
+            bench.obs_dim,
+            bench.act_dim,
             self.model_spec,
-            cfg.sac,
-            self.benchmark.num_tasks,
+            self.config.sac,
+            bench.num_tasks,
             self.device,
         )
 
-    def _start_episode(self, task: int, index: int) -> _Episode:
-        if task not in self.train_envs:
-            env = self.benchmark.tasks[task].make_env()
-            obs, _ = env.reset(seed=self.env_seed + task)
-            self.train_envs[task] = env
-        else:
-            obs, _ = self.train_envs[task].reset()
-        return _Episode(task=task, index=index, obs=obs)
+    # --- the loop ----------------------------------------------------------------------------
 
     def run(self) -> RunResult:
-        """Train for ``total_steps`` steps; write and return the results."""
+        """Train until ``total_steps``; write and return the results.
+
+        Raises :class:`DivergenceError` (after writing the outputs, with status ``diverged``)
+        if training becomes non-finite. On SIGTERM/SIGINT it checkpoints and returns with
+        status ``interrupted``.
+        """
         cfg = self.config
-        sac_cfg = cfg.sac
-        device = self.device
-        act_dim = self.benchmark.act_dim
-        uses_history = self.strategy.agent.uses_history
-        history = (
-            RollingHistory(1, cfg.model.history_length, self.benchmark.obs_dim, act_dim, device)
-            if uses_history
-            else None
-        )
-        metrics_rows: list[dict[str, Any]] = []
-        train_rows: list[dict[str, Any]] = []
-        episode_rows: list[dict[str, Any]] = []
         self._write_start()
-
-        episode: _Episode | None = None
-        episodes_started = 0
-        diagnostics: dict[str, torch.Tensor] = {}
+        previous_handlers = self._install_signal_handlers()
         started = time.perf_counter()
+        start_step = self.step
         bar = tqdm(
-            total=cfg.total_steps, disable=not self.progress, unit="step", dynamic_ncols=True
+            total=cfg.total_steps,
+            initial=self.step,
+            disable=not self.progress,
+            unit="step",
+            dynamic_ncols=True,
         )
-        for step in range(cfg.total_steps):
-            live_task = self.scenario.task_at(
-                step, episodes_started, None if episode is None else episode.task
-            )
-            if episode is not None and live_task != episode.task:
-                # A task switch truncates the running episode.
-                episode_rows.append(_episode_row(episode, step, truncated_by_switch=True))
-                self.strategy.on_task_start(live_task)
-                episode = None
-            if episode is None:
-                live_task = self.scenario.task_at(step, episodes_started, None)
-                episode = self._start_episode(live_task, episodes_started)
-                episodes_started += 1
-                episode.prev_action = torch.zeros(act_dim, device=device)
-                obs_t = torch.as_tensor(episode.obs, dtype=torch.float32, device=device)
-                if history is not None:
-                    history.start_episodes(slice(None), obs_t.unsqueeze(0))
-            agent = self.strategy.agent
+        try:
+            while self.step < cfg.total_steps:
+                self._train_step()
+                self.step += 1
+                bar.update(1)
+                if self.step % cfg.eval.every == 0 or self.step == cfg.total_steps:
+                    row = self._evaluate()
+                    bar.set_postfix(global_return=f"{row['global_return']:.1f}")
+                if self.step < cfg.total_steps and self.out_dir is not None:
+                    if self._stop_signal is not None:
+                        self._save_checkpoint()
+                        return self._stop("interrupted", time.perf_counter() - started, start_step)
+                    if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                        self._save_checkpoint()
+        except DivergenceError as exc:
+            exc.step = self.step
+            exc.args = (f"diverged: {exc.quantity} became non-finite at step {self.step}",)
+            self._stop("diverged", time.perf_counter() - started, start_step, divergence=exc)
+            raise
+        finally:
+            bar.close()
+            self._restore_signal_handlers(previous_handlers)
+        return self._finish(time.perf_counter() - started, start_step)
 
-            if step < sac_cfg.warmup_steps:
-                action = torch.as_tensor(
-                    self.action_rng.uniform(-1.0, 1.0, act_dim), dtype=torch.float32, device=device
-                )
-            else:
-                task_t = torch.tensor([episode.task], device=device) if agent.uses_task_id else None
-                action = agent.act(
-                    obs_t.unsqueeze(0), task_t, None if history is None else history.window
-                )[0]
-            next_obs, reward, terminated, truncated, _ = self.train_envs[episode.task].step(
-                action.cpu().numpy()
-            )
-            next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
-            reward = float(reward)
-            self.strategy.store(
-                Transition(
-                    obs=obs_t,
-                    action=action,
-                    reward=reward,
-                    next_obs=next_obs_t,
-                    terminated=bool(terminated),
-                    task=episode.task,
-                    episode=episode.index,
-                    step=episode.step,
-                    prev_action=episode.prev_action,
-                    prev_reward=episode.prev_reward,
-                )
-            )
-            if history is not None:
-                history.push(
-                    next_obs_t.unsqueeze(0),
-                    action.unsqueeze(0),
-                    torch.tensor([reward], device=device),
-                )
-            episode.ret += reward
-            episode.step += 1
-            episode.prev_action, episode.prev_reward = action, reward
-            obs_t = next_obs_t
-            if terminated or truncated:
-                episode_rows.append(_episode_row(episode, step + 1, truncated_by_switch=False))
-                episode = None
+    def _train_step(self) -> None:
+        cfg, device, act_dim = self.config, self.device, self.benchmark.act_dim
+        step = self.step
+        episode = self.episode
+        live_task = self.scenario.task_at(
+            step, self.episodes_started, None if episode is None else episode.task
+        )
+        if episode is not None and live_task != episode.task:
+            # A task switch truncates the running episode.
+            self.episode_rows.append(_episode_row(episode, step, cut_by_task_switch=True))
+            self.strategy.on_task_start(live_task)
+            episode = None
+        if episode is None:
+            episode = self._start_episode(self.scenario.task_at(step, self.episodes_started, None))
+        agent = self.strategy.agent
 
-            if step >= sac_cfg.burnin_steps:
-                batch = self.strategy.sample_batch(sac_cfg.batch_size)
-                diagnostics = agent.update(batch)
+        if step < cfg.sac.warmup_steps:
+            action = torch.as_tensor(
+                self.action_rng.uniform(-1.0, 1.0, act_dim), dtype=torch.float32, device=device
+            )
+        else:
+            task_t = torch.tensor([episode.task], device=device) if agent.uses_task_id else None
+            window = None if self.history is None else self.history.window
+            action = agent.act(episode.obs.unsqueeze(0), task_t, window)[0]
+        next_obs, reward, terminated, truncated, _ = self.train_envs[episode.task].step(
+            action.cpu().numpy()
+        )
+        next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+        reward = float(reward)
+        self.strategy.store(
+            Transition(
+                obs=episode.obs,
+                action=action,
+                reward=reward,
+                next_obs=next_obs_t,
+                terminated=bool(terminated),
+                task=episode.task,
+                episode=episode.index,
+                step=episode.step,
+                prev_action=episode.prev_action,
+                prev_reward=episode.prev_reward,
+            )
+        )
+        if self.history is not None:
+            reward_t = torch.tensor([reward], device=device)
+            self.history.push(next_obs_t.unsqueeze(0), action.unsqueeze(0), reward_t)
+        episode.actions.append(action)
+        episode.ret += reward
+        episode.step += 1
+        episode.prev_action, episode.prev_reward = action, reward
+        episode.obs = next_obs_t
+        self.episode = episode
+        if terminated or truncated:
+            self.episode_rows.append(_episode_row(episode, step + 1, cut_by_task_switch=False))
+            self.episode = None
 
-            done = step + 1
-            if done % cfg.log_every == 0 and diagnostics:
-                train_rows.append({"step": done, **{k: float(v) for k, v in diagnostics.items()}})
-            if done % cfg.eval.every == 0 or done == cfg.total_steps:
-                current = self.scenario.task_at(
-                    step, episodes_started, None if episode is None else episode.task
+        if step >= cfg.sac.burnin_steps:
+            diagnostics = agent.update(self.strategy.sample_batch(cfg.sac.batch_size))
+            if (step + 1) % cfg.log_every == 0:
+                agent.check_parameters()
+                self.train_rows.append(
+                    {"step": step + 1, **{k: float(v) for k, v in diagnostics.items()}}
                 )
-                results = self.evaluator.evaluate(self.strategy.agent_for_task)
-                row = {"step": done, "current_task": current, **aggregate(results, current)}
-                metrics_rows.append(row)
-                self._write_tables(metrics_rows, train_rows, episode_rows)
-                bar.set_postfix(global_return=f"{row['global_return']:.1f}")
-            bar.update(1)
-        bar.close()
-        elapsed = time.perf_counter() - started
-        return self._finish(metrics_rows, train_rows, episode_rows, elapsed)
+
+    def _start_episode(self, task: int) -> _Episode:
+        if task in self.train_envs:
+            env = self.train_envs[task]
+            start_rng: dict[str, Any] | None = _env_rng(env)
+            obs, _ = env.reset()
+        else:
+            env = self.train_envs[task] = self.benchmark.tasks[task].make_env()
+            start_rng = None
+            obs, _ = env.reset(seed=self.env_seed + task)
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        if self.history is not None:
+            self.history.start_episodes(slice(None), obs_t.unsqueeze(0))
+        episode = _Episode(
+            task=task,
+            index=self.episodes_started,
+            obs=obs_t,
+            prev_action=torch.zeros(self.benchmark.act_dim, device=self.device),
+            start_rng=start_rng,
+        )
+        self.episodes_started += 1
+        self.episode = episode
+        return episode
+
+    def _evaluate(self) -> dict[str, Any]:
+        current = self.scenario.task_at(
+            self.step - 1,
+            self.episodes_started,
+            None if self.episode is None else self.episode.task,
+        )
+        results = self.evaluator.evaluate(self.strategy.agent_for_task)
+        row = {"step": self.step, "current_task": current, **aggregate(results, current)}
+        self.metrics_rows.append(row)
+        self._write_tables()
+        return row
+
+    # --- checkpoints -------------------------------------------------------------------------
+
+    def _state(self) -> dict[str, Any]:
+        ep = self.episode
+        episode_state = None
+        if ep is not None:
+            episode_state = {
+                "task": ep.task,
+                "index": ep.index,
+                "obs": ep.obs.cpu(),
+                "prev_action": ep.prev_action.cpu(),
+                "start_rng": ep.start_rng,
+                "step": ep.step,
+                "ret": ep.ret,
+                "prev_reward": ep.prev_reward,
+                "actions": torch.stack(ep.actions).cpu(),
+            }
+        return {
+            "tacrl_version": __version__,
+            "config": self.config.to_dict(),
+            "step": self.step,
+            "episodes_started": self.episodes_started,
+            "episode": episode_state,
+            "history": None if self.history is None else self.history.window.cpu(),
+            "strategy": self.strategy.state_dict(),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "sampling": self.generator.get_state(),
+                "actions": self.action_rng.bit_generator.state,
+                "python": random.getstate(),
+            },
+            "train_envs": {task: _env_rng(env) for task, env in self.train_envs.items()},
+            "evaluator": self.evaluator.state_dict(),
+            "metrics_rows": self.metrics_rows,
+            "train_rows": self.train_rows,
+            "episode_rows": self.episode_rows,
+        }
+
+    def _save_checkpoint(self) -> None:
+        assert self.out_dir is not None
+        save_checkpoint(self.out_dir / CHECKPOINT_NAME, self._state())
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        path = self.out_dir / CHECKPOINT_NAME if self.out_dir else "checkpoint"
+        if state["tacrl_version"] != __version__:
+            raise CheckpointError(
+                f"checkpoint: {path} was written by tacrl {state['tacrl_version']}, "
+                f"this is {__version__}; exact resumption is only guaranteed within one version"
+            )
+        _check_same_config(state["config"], self.config.to_dict())
+        self.step = int(state["step"])
+        self.episodes_started = int(state["episodes_started"])
+        self.strategy.load_state_dict(state["strategy"])
+        for task, rng_state in state["train_envs"].items():
+            env = self.train_envs[int(task)] = self.benchmark.tasks[int(task)].make_env()
+            _set_env_rng(env, rng_state)
+        if state["episode"] is not None:
+            self.episode = self._replay_episode(state["episode"])
+        if self.history is not None:
+            self.history.window = state["history"].to(self.device)
+        self.evaluator.load_state_dict(state["evaluator"])
+        self.metrics_rows = list(state["metrics_rows"])
+        self.train_rows = list(state["train_rows"])
+        self.episode_rows = list(state["episode_rows"])
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        self.generator.set_state(rng["sampling"])
+        self.action_rng.bit_generator.state = rng["actions"]
+        random.setstate(rng["python"])
+
+    def _replay_episode(self, saved: dict[str, Any]) -> _Episode:
+        """Bring the running episode's env back to where it was: reset it from its saved RNG
+        state and replay the episode's actions; then check the observation matches."""
+        task = int(saved["task"])
+        env = self.train_envs[task]
+        current_rng = _env_rng(env)
+        if saved["start_rng"] is None:
+            obs, _ = env.reset(seed=self.env_seed + task)
+        else:
+            _set_env_rng(env, saved["start_rng"])
+            obs, _ = env.reset()
+        actions = saved["actions"]
+        for action in actions:
+            obs, *_ = env.step(action.numpy())
+        _set_env_rng(env, current_rng)
+        if not np.array_equal(np.asarray(obs, dtype=np.float32), saved["obs"].numpy()):
+            raise CheckpointError(
+                f"checkpoint: replaying the running episode of task {task} did not reproduce "
+                "its state (the environment is not deterministic), so it cannot resume exactly"
+            )
+        return _Episode(
+            task=task,
+            index=int(saved["index"]),
+            obs=saved["obs"].to(self.device),
+            prev_action=saved["prev_action"].to(self.device),
+            start_rng=saved["start_rng"],
+            step=int(saved["step"]),
+            ret=float(saved["ret"]),
+            prev_reward=float(saved["prev_reward"]),
+            actions=[a.to(self.device) for a in actions],
+        )
+
+    def _check_disk_space(self) -> None:
+        assert self.out_dir is not None
+        needed = 2 * self.strategy.checkpoint_bytes() + (64 << 20)  # new + previous + slack
+        free = shutil.disk_usage(self.out_dir).free
+        if free < needed:
+            raise RunDirectoryError(
+                f"out: not enough free disk space in {self.out_dir} for checkpoints of the "
+                f"configured buffers: need about {needed / 2**20:.0f} MiB, "
+                f"{free / 2**20:.0f} MiB free (lower strategy.buffer_size or checkpoint_every=0)"
+            )
+
+    # --- signals -----------------------------------------------------------------------------
+
+    def _install_signal_handlers(self) -> dict[int, Any]:
+        if self.out_dir is None:
+            return {}
+
+        def request_stop(signum: int, frame: Any) -> None:
+            self._stop_signal = signum
+
+        previous = {}
+        try:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous[sig] = signal.signal(sig, request_stop)
+        except ValueError:  # not the main thread: leave signals alone
+            return {}
+        return previous
+
+    @staticmethod
+    def _restore_signal_handlers(previous: dict[int, Any]) -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
     # --- outputs -----------------------------------------------------------------------------
 
@@ -258,54 +481,89 @@ class Runner:
             "tasks": [t.name for t in self.benchmark.tasks],
             "task_boundaries": self.scenario.boundaries,
             "total_steps": cfg.total_steps,
+            "steps_done": self.step,
             "seed": cfg.seed,
         }
 
-    def _write_tables(
-        self,
-        metrics_rows: list[dict[str, Any]],
-        train_rows: list[dict[str, Any]],
-        episode_rows: list[dict[str, Any]],
-    ) -> None:
+    def _write_tables(self) -> None:
         if self.out_dir is None:
             return
-        write_csv(self.out_dir / "metrics.csv", metrics_rows)
-        write_csv(self.out_dir / "train.csv", train_rows)
-        write_csv(self.out_dir / "episodes.csv", episode_rows)
+        write_csv(self.out_dir / "metrics.csv", self.metrics_rows)
+        write_csv(self.out_dir / "train.csv", self.train_rows)
+        write_csv(self.out_dir / "episodes.csv", self.episode_rows)
 
-    def _finish(
+    def _stop(
         self,
-        metrics_rows: list[dict[str, Any]],
-        train_rows: list[dict[str, Any]],
-        episode_rows: list[dict[str, Any]],
+        status: str,
         elapsed: float,
+        start_step: int,
+        divergence: DivergenceError | None = None,
     ) -> RunResult:
-        metrics = pd.DataFrame(metrics_rows)
+        summary = self._summary_base(status)
+        summary.update(_timing(self.step - start_step, elapsed))
+        if divergence is not None:
+            summary["divergence"] = {"quantity": divergence.quantity, "step": divergence.step}
+        if self.out_dir is not None:
+            self._write_tables()
+            write_json(self.out_dir / "summary.json", summary)
+        return RunResult(summary, pd.DataFrame(self.metrics_rows), pd.DataFrame(self.train_rows))
+
+    def _finish(self, elapsed: float, start_step: int) -> RunResult:
+        metrics = pd.DataFrame(self.metrics_rows)
         last = metrics.iloc[-1]
         summary = self._summary_base("completed")
         summary.update(
             final_global_return=float(last["global_return"]),
             final_current_return=float(last["current_return"]),
             mean_global_return=float(metrics["global_return"].mean()),
-            wall_time_s=round(elapsed, 3),
-            steps_per_s=round(self.config.total_steps / elapsed, 2),
+            **_timing(self.step - start_step, elapsed),
         )
         if "global_success" in metrics:
             summary["final_global_success"] = float(last["global_success"])
         if self.out_dir is not None:
-            self._write_tables(metrics_rows, train_rows, episode_rows)
+            self._write_tables()
             title = f"{self.config.method} on {self.benchmark.name} (seed {self.config.seed})"
             plot_run(metrics, self.scenario.boundaries, self.out_dir / "curves.png", title)
             write_json(self.out_dir / "summary.json", summary)
-        return RunResult(summary=summary, metrics=metrics, train=pd.DataFrame(train_rows))
+            (self.out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)
+        return RunResult(summary=summary, metrics=metrics, train=pd.DataFrame(self.train_rows))
 
 
-def _episode_row(episode: _Episode, end_step: int, truncated_by_switch: bool) -> dict[str, Any]:
+def _timing(steps: int, elapsed: float) -> dict[str, float]:
+    return {
+        "wall_time_s": round(elapsed, 3),
+        "steps_per_s": round(steps / elapsed, 2) if elapsed > 0 else 0.0,
+    }
+
+
+def _check_same_config(saved: dict[str, Any], current: dict[str, Any]) -> None:
+    """Refuse to resume with a config that differs in anything but RESUMABLE_CHANGES."""
+    old, new = _flatten(saved), _flatten(current)
+    for key in sorted(set(old) | set(new)):
+        if key not in RESUMABLE_CHANGES and old.get(key) != new.get(key):
+            raise CheckpointError(
+                f"checkpoint: resuming with a changed config field '{key}' "
+                f"({old.get(key)!r} -> {new.get(key)!r}) is not allowed; "
+                f"only {', '.join(RESUMABLE_CHANGES)} may change"
+            )
+
+
+def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _episode_row(episode: _Episode, end_step: int, cut_by_task_switch: bool) -> dict[str, Any]:
     return {
         "end_step": end_step,
         "task": episode.task,
         "episode": episode.index,
         "return": episode.ret,
         "length": episode.step,
-        "cut_by_task_switch": truncated_by_switch,
+        "cut_by_task_switch": cut_by_task_switch,
     }

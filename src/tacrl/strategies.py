@@ -64,6 +64,10 @@ class Strategy:
         rows = self.store_.sample_rows(batch_size, self.generator)
         return self.store_.gather(rows, self.history_length, self.include_task)
 
+    def checkpoint_bytes(self) -> int:
+        """Upper bound of the bytes a checkpoint of this strategy's replay data takes."""
+        return self.store_.nbytes()
+
     def state_dict(self) -> dict:
         return {"agent": self.agent.state_dict(), "store": self.store_.state_dict()}
 
@@ -140,6 +144,9 @@ class ExperienceReplay(Strategy):
             rows = self.old_store.sample_rows(n_old, self.generator)
             parts.append(self.old_store.gather(rows, self.history_length, self.include_task))
         return Batch.cat(parts)
+
+    def checkpoint_bytes(self) -> int:
+        return self.store_.nbytes() + self.old_store.nbytes()
 
     def state_dict(self) -> dict:
         state = super().state_dict()

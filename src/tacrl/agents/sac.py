@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
+from tacrl.errors import DivergenceError
 from tacrl.models.networks import ModelSpec, build_actor_critic
 
 
@@ -115,6 +116,21 @@ class SAC:
         loss.backward()
         critic_grad_norm = self._clip(self._critic_params)
         actor_grad_norm = self._clip(self._actor_params)
+        # Divergence guard: refuse the step (parameters stay finite) and name the culprit.
+        watched = [loss] if critic_grad_norm is None else [loss, critic_grad_norm, actor_grad_norm]
+        if not bool(torch.isfinite(torch.stack(watched)).all()):
+            raise DivergenceError(
+                _first_nonfinite(
+                    q_values=q,
+                    target_q=target_q,
+                    critic_loss=critic_loss,
+                    log_prob=log_prob,
+                    actor_loss=actor_loss,
+                    critic_gradient=critic_grad_norm,
+                    actor_gradient=actor_grad_norm,
+                    loss=loss,
+                )
+            )
         self.optimizer.step()
 
         # Target critic: Polyak averaging, target <- target + tau * (critic - target).
@@ -136,6 +152,15 @@ class SAC:
             diagnostics["critic_grad_norm"] = critic_grad_norm
             diagnostics["actor_grad_norm"] = actor_grad_norm
         return diagnostics
+
+    def check_parameters(self) -> None:
+        """Raise :class:`DivergenceError` if any network parameter is non-finite."""
+        for name, module in (("actor", self.actor), ("critic", self.critic)):
+            norms = torch._foreach_norm(list(module.parameters()))
+            if not bool(torch.isfinite(torch.stack(norms)).all()):
+                raise DivergenceError(f"{name} parameters")
+        if not bool(torch.isfinite(self.log_alpha)):
+            raise DivergenceError("entropy coefficient")
 
     def _clip(self, params: Any) -> Tensor | None:
         """Clip the gradient norm to ``max_grad_norm`` (0 disables); returns the norm before."""
@@ -165,3 +190,11 @@ class SAC:
 
 def _detach(z: Tensor | None) -> Tensor | None:
     return None if z is None else z.detach()
+
+
+def _first_nonfinite(**quantities: Tensor | None) -> str:
+    """Name of the first quantity (in computation order) holding a non-finite value."""
+    for name, value in quantities.items():
+        if value is not None and not bool(torch.isfinite(value).all()):
+            return name
+    return "loss"
