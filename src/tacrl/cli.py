@@ -156,7 +156,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-_RESUME_FLAGS = ("device", "threads", "no_progress", "resume")
+_RESUME_FLAGS = ("device", "threads", "checkpoint_every", "no_progress", "resume")
 
 
 def _resume_config(args: argparse.Namespace) -> RunConfig:
@@ -167,7 +167,7 @@ def _resume_config(args: argparse.Namespace) -> RunConfig:
             flag = "--" + name.replace("_", "-")
             raise ConfigError(
                 f"resume: {flag} cannot be combined with --resume (the run keeps its config; "
-                "only --device and --threads may change)"
+                "only --device, --threads and --checkpoint-every may change)"
             )
     config_file = Path(args.resume) / "config.yaml"
     if not config_file.is_file():
@@ -179,6 +179,8 @@ def _resume_config(args: argparse.Namespace) -> RunConfig:
         config.device = args.device
     if args.threads is not None:
         config.torch_threads = args.threads
+    if args.checkpoint_every is not None:
+        config.checkpoint_every = args.checkpoint_every
     return config
 
 

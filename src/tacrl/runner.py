@@ -48,7 +48,7 @@ from tacrl.strategies import STRATEGIES
 
 # Config fields that may differ between a checkpoint and the run resuming it: they do not change
 # what is computed on CPU.
-RESUMABLE_CHANGES = ("device", "torch_threads")
+RESUMABLE_CHANGES = ("device", "torch_threads", "checkpoint_every")
 
 
 @dataclass
