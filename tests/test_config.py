@@ -130,7 +130,7 @@ def test_unknown_key_without_close_match_lists_valid_keys() -> None:
         ({"strategy": "er"}, "strategy"),
         ({"model": {"hidden_sizes": 64}}, "model.hidden_sizes"),
         ({"model": {"hidden_sizes": [64, "wide"]}}, "model.hidden_sizes"),
-        ({"total_steps": None}, "total_steps"),
+        ({"seed": None}, "seed"),
     ],
 )
 def test_wrong_types_name_the_field(data: dict, field: str) -> None:

@@ -38,6 +38,7 @@ def _strategy(
     return STRATEGIES[name](
         StrategyConfig(name=name, replay_cap=replay_cap, buffer_size=buffer_size),
         _make_agent_factory(encoder, history_length=3),
+        TASKS,
         OBS,
         ACT,
         CPU,
@@ -80,12 +81,12 @@ def _continual(strategy: Strategy, tasks: int, episodes_per_task: int = 5) -> No
     collector = Collector()
     for task in range(tasks):
         if task > 0:
-            strategy.on_task_start(task)
+            strategy.on_task_start(task, step=0)
         collector.episodes(strategy, task, episodes_per_task)
 
 
 def test_registry_names() -> None:
-    assert set(STRATEGIES) == {"finetuning", "er", "mtl"}
+    assert set(STRATEGIES) == {"finetuning", "er", "mtl", "independent"}
     for name, cls in STRATEGIES.items():
         assert cls.name == name
 
@@ -95,7 +96,7 @@ def test_finetuning_empties_its_buffer_at_each_task_start() -> None:
     collector = Collector()
     collector.episodes(strategy, 0, 3)
     assert strategy.num_stored() == 30
-    strategy.on_task_start(1)
+    strategy.on_task_start(1, step=0)
     assert strategy.num_stored() == 0
     collector.episodes(strategy, 1, 2)
     assert strategy.num_stored() == 20
@@ -166,7 +167,7 @@ def test_er_right_after_a_switch_samples_old_data() -> None:
     strategy = _strategy("er", replay_cap=0.8)
     collector = Collector()
     collector.episodes(strategy, 0, 2)
-    strategy.on_task_start(1)
+    strategy.on_task_start(1, step=0)
     assert len(strategy.store_) == 0 and len(strategy.old_store) == 20
     batch = strategy.sample_batch(16)
     assert len(batch) == 16 and torch.all(batch.task == 0)
@@ -178,7 +179,7 @@ def test_er_keeps_old_data_within_buffer_size_and_balanced() -> None:
     collector = Collector()
     for task in range(5):
         if task > 0:
-            strategy.on_task_start(task)
+            strategy.on_task_start(task, step=0)
         collector.episodes(strategy, task, 4)  # 40 rows per task
         assert len(strategy.store_) <= 60 and len(strategy.old_store) <= 60
     old_tasks = strategy.old_store.task[: len(strategy.old_store)]

@@ -23,6 +23,7 @@ _FLAG_PATHS = {
     "method": "method",
     "seed": "seed",
     "steps": "total_steps",
+    "steps_per_task": "steps_per_task",
     "device": "device",
     "threads": "torch_threads",
     "benchmark": "benchmark.name",
@@ -35,6 +36,13 @@ _FLAG_PATHS = {
     "hidden": "model.hidden_sizes",
     "history_length": "model.history_length",
     "context_size": "model.context_size",
+    "num_heads": "model.num_heads",
+    "tx_hidden_size": "model.tx_hidden_size",
+    "tx_heads": "model.tx_heads",
+    "tx_positional": "model.tx_positional",
+    "tx_token_embedding": "model.tx_token_embedding",
+    "tx_dropout": "model.tx_dropout",
+    "task_info": "task_info",
     "lr": "sac.lr",
     "batch_size": "sac.batch_size",
     "gamma": "sac.gamma",
@@ -53,24 +61,40 @@ _FLAG_PATHS = {
 
 def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--config", type=Path, help="YAML file of RunConfig fields (flags override it)")
+    p.add_argument(
+        "--preset", help="hyperparameter preset under --config and flags: paper-metaworld"
+    )
     if not multi_method:
         p.add_argument("--method", help="a method name from `tacrl list` (default: 3rl)")
         p.add_argument("--seed", type=int, help="run seed (default: 0)")
-    p.add_argument("--benchmark", help="quadratic | gym")
+    p.add_argument("--benchmark", help="quadratic | gym | cw10 | cw20 | mw20 | mt10 | metaworld")
     p.add_argument(
-        "--tasks", help="quadratic: number of tasks; gym: comma-separated env ids, in order"
+        "--tasks",
+        help="quadratic: number of tasks; gym/metaworld: comma-separated env ids / task names",
     )
     p.add_argument("--dims", type=int, help="quadratic: observation/action dimension")
     p.add_argument("--task-seed", type=int, help="seed of the task parameters (default: 0)")
     p.add_argument("--episode-length", type=int, help="episode horizon (quadratic default: 100)")
     p.add_argument("--steps", type=int, help="total environment steps over all tasks")
-    p.add_argument("--strategy", help="override the method's strategy: finetuning | er | mtl")
+    p.add_argument("--steps-per-task", type=int, help="environment steps per task (or --steps)")
+    p.add_argument(
+        "--strategy", help="override the method's strategy: finetuning | er | mtl | independent"
+    )
     p.add_argument("--model", choices=sorted(MODELS), help="override the method's model")
     p.add_argument("--replay-cap", type=float, help="ER replay cap beta in [0, 1]")
     p.add_argument("--buffer-size", type=int, help="capacity of each replay store (transitions)")
     p.add_argument("--hidden", help="hidden layer sizes, e.g. 64,64")
     p.add_argument("--history-length", type=int, help="RNN window length h")
-    p.add_argument("--context-size", type=int, help="RNN context size")
+    p.add_argument("--context-size", type=int, help="RNN/TX context size")
+    p.add_argument("--num-heads", type=int, help="heads of multi/tamh models (default: #tasks)")
+    p.add_argument("--tx-hidden-size", type=int, help="transformer width")
+    p.add_argument("--tx-heads", type=int, help="transformer attention heads")
+    p.add_argument("--tx-positional", help="transformer positions: learned | sinusoidal")
+    p.add_argument("--tx-token-embedding", help="transformer token embedding: learned | none")
+    p.add_argument("--tx-dropout", type=float, help="transformer dropout (off at evaluation)")
+    p.add_argument(
+        "--task-info", help="aware | agnostic: refuse models that need the task ID if agnostic"
+    )
     p.add_argument("--lr", type=float, help="learning rate")
     p.add_argument("--batch-size", type=int, help="SAC batch size")
     p.add_argument("--gamma", type=float, help="discount")
@@ -104,7 +128,7 @@ def build_config(args: argparse.Namespace) -> RunConfig:
             set_by_path(data, path, value)
     if args.tasks is not None:
         bench = data.get("benchmark", {}).get("name", "quadratic")
-        if bench == "gym":
+        if bench in ("gym", "metaworld"):
             set_by_path(data, "benchmark.env_ids", [t for t in args.tasks.split(",") if t])
         else:
             set_by_path(data, "benchmark.num_tasks", args.tasks)
@@ -117,6 +141,11 @@ def build_config(args: argparse.Namespace) -> RunConfig:
             raise ConfigError(f"--set: expected KEY=VALUE, got {item!r}")
         key, value = item.split("=", 1)
         set_by_path(data, key.strip(), value.strip())
+    if args.preset:
+        from tacrl.presets import apply_preset
+
+        num_tasks = resolve(RunConfig.from_dict(data)).benchmark.num_tasks
+        data = apply_preset(args.preset, data, num_tasks)
     return RunConfig.from_dict(data)
 
 
@@ -210,6 +239,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from tacrl.metrics import format_metrics, run_metrics
+
+    result = run_metrics(args.run_dir, args.reference, quantity=args.quantity, window=args.window)
+    print(format_metrics(result))
+    print(f"wrote {args.run_dir / 'cw_metrics.json'}")
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     print(f"{'method':<16} {'setting':<8} {'task info':<13} {'strategy':<11} {'model':<16} about")
     for m in METHODS.values():
@@ -245,6 +283,19 @@ def make_parser() -> argparse.ArgumentParser:
     comp.add_argument("--workers", type=int, default=0, help="parallel runs (default: CPU count)")
     comp.add_argument("--overwrite", action="store_true", help="replace existing run directories")
     comp.set_defaults(func=cmd_compare)
+
+    met = sub.add_parser(
+        "metrics", help="Continual World metrics (performance, forgetting, forward transfer)"
+    )
+    met.add_argument("run_dir", type=Path, help="a completed run directory")
+    met.add_argument(
+        "--reference", type=Path, help="an Independent run directory (for forward transfer)"
+    )
+    met.add_argument(
+        "--quantity", choices=["success", "return"], help="default: success if the env reports it"
+    )
+    met.add_argument("--window", type=int, default=5, help="evaluations averaged for end points")
+    met.set_defaults(func=cmd_metrics)
 
     lst = sub.add_parser("list", help="list the available methods")
     lst.set_defaults(func=cmd_list)

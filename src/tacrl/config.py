@@ -21,10 +21,11 @@ import yaml
 
 from tacrl.errors import ConfigError
 
-BENCHMARKS = ("quadratic", "gym")
-ENCODERS = ("none", "taskid", "rnn")
-HEADS = ("single",)
-STRATEGIES = ("finetuning", "er", "mtl")
+BENCHMARKS = ("quadratic", "gym", "cw10", "cw20", "mw20", "mt10", "metaworld")
+ENCODERS = ("none", "taskid", "rnn", "tx")
+HEADS = ("single", "multi", "tamh")
+STRATEGIES = ("finetuning", "er", "mtl", "independent")
+TASK_INFO = ("aware", "agnostic")
 DEVICES = ("cpu", "cuda", "auto")
 
 
@@ -38,7 +39,13 @@ def _choices(*values: str) -> dict[str, Any]:
 
 @dataclass
 class BenchmarkConfig:
-    """Which tasks, in which order. ``tasks`` is a count for ``quadratic``, env ids for ``gym``."""
+    """Which tasks, in which order.
+
+    ``num_tasks`` and ``dims`` define a ``quadratic`` sequence; ``env_ids`` lists the gymnasium
+    env ids of a ``gym`` sequence or the task names of a custom ``metaworld`` one (``cw10``,
+    ``cw20``, ``mw20`` and ``mt10`` have fixed lists). ``episode_length`` defaults to 100 for
+    quadratic, 200 for Continual World and 500 for other Meta-World benchmarks.
+    """
 
     name: str = field(default="quadratic", metadata=_choices(*BENCHMARKS))
     num_tasks: int = field(default=4, metadata=_range(1))
@@ -50,13 +57,23 @@ class BenchmarkConfig:
 
 @dataclass
 class ModelConfig:
-    """What the networks see: a context encoder, a trunk MLP and an output head."""
+    """What the networks see: a context encoder, a trunk MLP and an output head.
+
+    ``num_heads`` is the head count of ``multi``/``tamh`` heads (default: the number of tasks).
+    ``tx_*`` configure the transformer encoder.
+    """
 
     encoder: str | None = field(default=None, metadata=_choices(*ENCODERS))
     head: str | None = field(default=None, metadata=_choices(*HEADS))
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     context_size: int = field(default=30, metadata=_range(1))
     history_length: int = field(default=8, metadata=_range(1))
+    num_heads: int | None = field(default=None, metadata=_range(1))
+    tx_hidden_size: int = field(default=16, metadata=_range(1))
+    tx_heads: int = field(default=1, metadata=_range(1))
+    tx_positional: str = field(default="learned", metadata=_choices("learned", "sinusoidal"))
+    tx_token_embedding: str = field(default="learned", metadata=_choices("learned", "none"))
+    tx_dropout: float = field(default=0.1, metadata=_range(0.0, 0.99))
 
 
 @dataclass
@@ -93,11 +110,17 @@ class EvalConfig:
 
 @dataclass
 class RunConfig:
-    """Everything a run needs. ``method`` names a row of the registry (``tacrl list``)."""
+    """Everything a run needs. ``method`` names a row of the registry (``tacrl list``).
+
+    The step budget is ``total_steps`` or ``steps_per_task`` times the number of tasks (give
+    either; the default is 20,000 in all, or the benchmark's own steps per task for Meta-World).
+    """
 
     method: str = "3rl"
+    task_info: str | None = field(default=None, metadata=_choices(*TASK_INFO))
     seed: int = field(default=0, metadata=_range(0))
-    total_steps: int = field(default=20_000, metadata=_range(1))
+    total_steps: int | None = field(default=None, metadata=_range(1))
+    steps_per_task: int | None = field(default=None, metadata=_range(1))
     device: str = field(default="cpu", metadata=_choices(*DEVICES))
     log_every: int = field(default=100, metadata=_range(1))
     checkpoint_every: int = field(default=10_000, metadata=_range(0))

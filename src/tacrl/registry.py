@@ -16,6 +16,9 @@ import difflib
 from dataclasses import dataclass
 
 from tacrl.config import RunConfig, check_fields
+from tacrl.envs.metaworld import BENCHMARK_TASKS as METAWORLD_TASKS
+from tacrl.envs.metaworld import DEFAULT_EPISODE_LENGTH as METAWORLD_EPISODE_LENGTH
+from tacrl.envs.metaworld import DEFAULT_STEPS_PER_TASK as METAWORLD_STEPS_PER_TASK
 from tacrl.errors import ConfigError
 
 
@@ -31,12 +34,13 @@ class MethodSpec:
 
     @property
     def task_aware(self) -> bool:
-        """True when the method observes the task ID (TaskID input or task-selected heads)."""
-        return self.encoder == "taskid" or self.head == "multi"
+        """True when the method uses the task ID: as input, to pick a head, or (Independent)
+        to pick the network."""
+        return is_task_aware(self.strategy, self.encoder, self.head)
 
     @property
     def setting(self) -> str:
-        """``MTL`` for multi-task training, ``CL`` for a task sequence."""
+        """``MTL`` for multi-task training, ``CL`` for a task sequence (Independent included)."""
         return "MTL" if self.strategy == "mtl" else "CL"
 
 
@@ -46,23 +50,40 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec(
             "finetuning", "finetuning", "none", "single", "SAC fine-tuned on each task in turn"
         ),
+        MethodSpec(
+            "finetuning-mh", "finetuning", "none", "multi", "FineTuning with one head per task"
+        ),
         MethodSpec("er", "er", "none", "single", "experience replay with a replay cap"),
         MethodSpec("er-taskid", "er", "taskid", "single", "ER with the one-hot task ID as input"),
+        MethodSpec("er-mh", "er", "none", "multi", "ER with one output head per task"),
+        MethodSpec("er-tamh", "er", "none", "tamh", "ER, heads chosen without the task ID"),
+        MethodSpec("er-tx", "er", "tx", "single", "ER with a transformer history encoder"),
         MethodSpec(
             "3rl", "er", "rnn", "single", "replay-based recurrent RL: ER + GRU history encoder"
         ),
+        MethodSpec("3rl-mh", "er", "rnn", "multi", "3RL with one output head per task"),
         MethodSpec("mtl", "mtl", "none", "single", "multi-task SAC, tasks round-robin"),
         MethodSpec("mtl-taskid", "mtl", "taskid", "single", "multi-task SAC with the task ID"),
+        MethodSpec("mtl-mh", "mtl", "none", "multi", "multi-task SAC with one head per task"),
+        MethodSpec(
+            "mtl-tamh", "mtl", "none", "tamh", "multi-task SAC, heads chosen task-agnostically"
+        ),
         MethodSpec("mtl-rnn", "mtl", "rnn", "single", "multi-task SAC with a GRU history encoder"),
+        MethodSpec("mtl-tx", "mtl", "tx", "single", "multi-task SAC with a transformer encoder"),
+        MethodSpec("independent", "independent", "none", "single", "a fresh SAC agent per task"),
+        MethodSpec("independent-rnn", "independent", "rnn", "single", "Independent with a GRU"),
     ]
 }
-
 
 # ``--model`` shorthands: the (encoder, head) pair each names.
 MODELS: dict[str, tuple[str, str]] = {
     "mlp": ("none", "single"),
     "taskid": ("taskid", "single"),
+    "mh": ("none", "multi"),
+    "tamh": ("none", "tamh"),
     "rnn": ("rnn", "single"),
+    "rnn-mh": ("rnn", "multi"),
+    "tx": ("tx", "single"),
 }
 
 
@@ -75,9 +96,9 @@ def get_method(name: str) -> MethodSpec:
     return METHODS[name]
 
 
-def is_task_aware(encoder: str, head: str) -> bool:
-    """Whether a model with this encoder and head observes the task ID."""
-    return encoder == "taskid" or head == "multi"
+def is_task_aware(strategy: str, encoder: str, head: str) -> bool:
+    """Whether this (strategy, encoder, head) combination needs the task ID."""
+    return strategy == "independent" or encoder == "taskid" or head == "multi"
 
 
 def resolve(config: RunConfig) -> RunConfig:
@@ -91,21 +112,52 @@ def resolve(config: RunConfig) -> RunConfig:
     if cfg.sac.auto_entropy is None:
         cfg.sac.auto_entropy = cfg.strategy.name != "mtl"
     if cfg.sac.max_grad_norm is None:
-        cfg.sac.max_grad_norm = 10.0 if cfg.model.head == "multi" else 1.0
+        if cfg.strategy.name == "independent":
+            cfg.sac.max_grad_norm = 0.0
+        else:
+            cfg.sac.max_grad_norm = 10.0 if cfg.model.head == "multi" else 1.0
+    aware = is_task_aware(cfg.strategy.name, cfg.model.encoder, cfg.model.head)
+    if cfg.task_info is None:
+        cfg.task_info = "aware" if aware else "agnostic"
+    elif cfg.task_info == "agnostic" and aware:
+        raise ConfigError(
+            f"task_info: {cfg.strategy.name} with model {cfg.model.encoder}/{cfg.model.head} "
+            "uses the task ID, which a task-agnostic run does not provide (use a non-independent "
+            "strategy and a none/rnn/tx encoder with a single or tamh head, or task_info: aware)"
+        )
 
     bench = cfg.benchmark
-    if bench.name == "gym":
+    if bench.name in ("gym", "metaworld"):
         if not bench.env_ids:
             raise ConfigError(
-                "benchmark.env_ids: the gym benchmark needs env ids (--tasks ID1,ID2,...)"
+                f"benchmark.env_ids: the {bench.name} benchmark needs its tasks (--tasks A,B,...)"
             )
         bench.num_tasks = len(bench.env_ids)
     elif bench.env_ids:
         raise ConfigError(
-            f"benchmark.env_ids: only the gym benchmark takes env ids, not {bench.name!r}"
+            f"benchmark.env_ids: {bench.name!r} has a fixed task list; only gym and metaworld "
+            "take task names"
         )
-    if bench.name == "quadratic" and bench.episode_length is None:
-        bench.episode_length = 100
+    if bench.name in METAWORLD_TASKS:
+        bench.num_tasks = len(METAWORLD_TASKS[bench.name])
+    if bench.episode_length is None:
+        if bench.name == "quadratic":
+            bench.episode_length = 100
+        elif bench.name in METAWORLD_EPISODE_LENGTH:
+            bench.episode_length = METAWORLD_EPISODE_LENGTH[bench.name]
+    default_per_task = METAWORLD_STEPS_PER_TASK.get(bench.name)
+    if cfg.total_steps is None:
+        if cfg.steps_per_task is not None:
+            cfg.total_steps = cfg.steps_per_task * bench.num_tasks
+        elif default_per_task is not None:
+            cfg.total_steps = default_per_task * bench.num_tasks
+        else:
+            cfg.total_steps = 20_000
+    elif cfg.steps_per_task is not None and cfg.steps_per_task * bench.num_tasks != cfg.total_steps:
+        raise ConfigError(
+            f"steps_per_task: {cfg.steps_per_task} x {bench.num_tasks} tasks does not equal "
+            f"total_steps={cfg.total_steps}; give one of the two"
+        )
     if cfg.total_steps < bench.num_tasks:
         raise ConfigError(
             f"total_steps: {cfg.total_steps} steps cannot be split over {bench.num_tasks} tasks "
@@ -115,6 +167,27 @@ def resolve(config: RunConfig) -> RunConfig:
         raise ConfigError(
             "model.hidden_sizes: need one or more positive layer widths, "
             f"got {cfg.model.hidden_sizes}"
+        )
+    if cfg.model.head in ("multi", "tamh"):
+        if cfg.model.num_heads is None:
+            cfg.model.num_heads = bench.num_tasks
+        elif cfg.model.head == "multi" and cfg.model.num_heads < bench.num_tasks:
+            raise ConfigError(
+                f"model.num_heads: a multi-head model needs one head per task "
+                f"({bench.num_tasks} tasks), got {cfg.model.num_heads}"
+            )
+    elif cfg.model.num_heads is not None:
+        raise ConfigError(
+            f"model.num_heads: only multi and tamh heads have a head count, not {cfg.model.head!r}"
+        )
+    if (
+        cfg.model.encoder == "tx"
+        and cfg.model.tx_token_embedding == "learned"
+        and cfg.model.tx_hidden_size % cfg.model.tx_heads
+    ):
+        raise ConfigError(
+            f"model.tx_heads: {cfg.model.tx_heads} attention heads must divide "
+            f"model.tx_hidden_size={cfg.model.tx_hidden_size}"
         )
     check_fields(cfg)
     return cfg

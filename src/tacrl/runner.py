@@ -138,11 +138,18 @@ class Runner:
             hidden_sizes=tuple(cfg.model.hidden_sizes),
             context_size=cfg.model.context_size,
             history_length=cfg.model.history_length,
+            num_heads=cfg.model.num_heads,
+            tx_hidden_size=cfg.model.tx_hidden_size,
+            tx_heads=cfg.model.tx_heads,
+            tx_positional=cfg.model.tx_positional,
+            tx_token_embedding=cfg.model.tx_token_embedding,
+            tx_dropout=cfg.model.tx_dropout,
         )
         self.scenario = make_scenario(cfg.strategy.name, bench, cfg.total_steps)
         self.strategy = STRATEGIES[cfg.strategy.name](
             cfg.strategy,
             self._make_agent,
+            bench.num_tasks,
             bench.obs_dim,
             bench.act_dim,
             self.device,
@@ -236,13 +243,14 @@ class Runner:
         if episode is not None and live_task != episode.task:
             # A task switch truncates the running episode.
             self.episode_rows.append(_episode_row(episode, step, cut_by_task_switch=True))
-            self.strategy.on_task_start(live_task)
+            self.strategy.on_task_start(live_task, step)
             episode = None
         if episode is None:
             episode = self._start_episode(self.scenario.task_at(step, self.episodes_started, None))
         agent = self.strategy.agent
 
-        if step < cfg.sac.warmup_steps:
+        agent_step = step - self.strategy.agent_started_at
+        if agent_step < cfg.sac.warmup_steps:
             action = torch.as_tensor(
                 self.action_rng.uniform(-1.0, 1.0, act_dim), dtype=torch.float32, device=device
             )
@@ -282,7 +290,7 @@ class Runner:
             self.episode_rows.append(_episode_row(episode, step + 1, cut_by_task_switch=False))
             self.episode = None
 
-        if step >= cfg.sac.burnin_steps:
+        if agent_step >= cfg.sac.burnin_steps:
             diagnostics = agent.update(self.strategy.sample_batch(cfg.sac.batch_size))
             if (step + 1) % cfg.log_every == 0:
                 agent.check_parameters()

@@ -34,6 +34,7 @@ class Strategy:
         self,
         config: StrategyConfig,
         make_agent: Callable[[], SAC],
+        num_tasks: int,
         obs_dim: int,
         act_dim: int,
         device: torch.device,
@@ -41,14 +42,18 @@ class Strategy:
     ) -> None:
         self.config = config
         self.make_agent = make_agent
+        self.num_tasks = num_tasks
         self.agent = make_agent()
         self.generator = generator
         self.history_length = self.agent.model.history_length if self.agent.uses_history else None
         self.include_task = self.agent.uses_task_id
         self.store_ = ReplayStore(config.buffer_size, obs_dim, act_dim, device)
 
-    def on_task_start(self, task: int) -> None:
-        """Called when the scenario switches to ``task`` (not for the first task)."""
+    # The step at which the training agent started learning: warm-up and burn-in count from it.
+    agent_started_at = 0
+
+    def on_task_start(self, task: int, step: int) -> None:
+        """Called when the scenario switches to ``task`` at ``step`` (not for the first task)."""
 
     def agent_for_task(self, task: int) -> SAC:
         """The agent evaluated on ``task``."""
@@ -81,7 +86,7 @@ class FineTuning(Strategy):
 
     name = "finetuning"
 
-    def on_task_start(self, task: int) -> None:
+    def on_task_start(self, task: int, step: int) -> None:
         self.store_.clear()
 
 
@@ -114,7 +119,7 @@ class ExperienceReplay(Strategy):
         )
         self.tasks_seen = 1
 
-    def on_task_start(self, task: int) -> None:
+    def on_task_start(self, task: int, step: int) -> None:
         self.old_store.absorb(self.store_)
         self.store_.clear()
         self.tasks_seen += 1
@@ -159,6 +164,48 @@ class ExperienceReplay(Strategy):
         self.tasks_seen = int(state["tasks_seen"])
 
 
+class Independent(Strategy):
+    """A separate agent per task, each trained from scratch on its task only (no transfer).
+
+    All agents exist from the start, so every task is evaluated with its own network: before
+    its task begins, with its initial parameters; afterwards, with what it learned. Each agent
+    gets its own warm-up and burn-in from the start of its task, and its own (emptied) buffer.
+    The per-task curves of this strategy are the reference of forward transfer.
+    """
+
+    name = "independent"
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.agents = [self.agent] + [self.make_agent() for _ in range(self.num_tasks - 1)]
+        self.current_task = 0
+
+    def on_task_start(self, task: int, step: int) -> None:
+        self.store_.clear()
+        self.current_task = task
+        self.agent = self.agents[task]
+        self.agent_started_at = step
+
+    def agent_for_task(self, task: int) -> SAC:
+        return self.agents[task]
+
+    def state_dict(self) -> dict:
+        return {
+            "agents": [agent.state_dict() for agent in self.agents],
+            "store": self.store_.state_dict(),
+            "current_task": self.current_task,
+            "agent_started_at": self.agent_started_at,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for agent, agent_state in zip(self.agents, state["agents"], strict=True):
+            agent.load_state_dict(agent_state)
+        self.store_.load_state_dict(state["store"])
+        self.current_task = int(state["current_task"])
+        self.agent = self.agents[self.current_task]
+        self.agent_started_at = int(state["agent_started_at"])
+
+
 STRATEGIES: dict[str, type[Strategy]] = {
-    cls.name: cls for cls in (FineTuning, ExperienceReplay, MultiTask)
+    cls.name: cls for cls in (FineTuning, ExperienceReplay, MultiTask, Independent)
 }

@@ -7,9 +7,12 @@ encoders (the critic's is shared by its twin Q networks).
 - :class:`NoContext`: the plain MLP; nothing besides ``s``.
 - :class:`TaskIdEncoder`: the one-hot task ID (task-aware).
 - :class:`GRUEncoder`: a GRU over the history window (task-agnostic; 3RL's encoder).
+- :class:`TransformerEncoder`: a transformer encoder over the same window (the TX baseline).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -72,6 +75,149 @@ class GRUEncoder(ContextEncoder):
             raise ValueError("GRUEncoder needs the history window")
         _, last_hidden = self.gru(history)  # last_hidden: [num_layers, B, context]
         return last_hidden[-1]
+
+
+POSITIONAL = ("learned", "sinusoidal")
+TOKEN_EMBEDDINGS = ("learned", "none")
+
+
+def sinusoidal_positions(length: int, dim: int) -> Tensor:
+    """Fixed sinusoidal embeddings (Vaswani et al., 2017): ``[length, dim]``, any ``dim``.
+
+    Row ``p`` is ``sin(p * w_i)`` in even columns and ``cos(p * w_i)`` in odd columns, with
+    ``w_i = 10000^(-2i / dim)``; an odd ``dim`` simply has one more sine than cosine column.
+    """
+    position = torch.arange(length, dtype=torch.float32).unsqueeze(1)
+    frequency = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(1e4) / dim))
+    angles = position * frequency  # [length, ceil(dim / 2)]
+    table = torch.zeros(length, dim)
+    table[:, 0::2] = torch.sin(angles)
+    table[:, 1::2] = torch.cos(angles[:, : dim // 2])
+    return table
+
+
+class TransformerEncoder(ContextEncoder):
+    """A transformer encoder over the window ``[B, L, D]``; the last token gives the context.
+
+    Same input as :class:`GRUEncoder` (left zero-padded windows, newest tuple last, see
+    :mod:`tacrl.models.history`), same output width ``context_size``, so actor and critic
+    inputs have the same shape as with the RNN.
+
+    - Tokens: ``token_embedding="learned"`` maps each tuple with ``Linear(D, hidden_size)``,
+      scaled by ``sqrt(d_model)`` as in Vaswani et al. (and the reference code), so
+      ``d_model = hidden_size``. With ``"none"`` the raw tuple is the token (the reference code's
+      choice: ``d_model = D``), zero-padded to the next multiple of ``num_heads`` because
+      attention splits ``d_model`` evenly over heads; the extra columns carry only the positional
+      embedding. In both cases ``hidden_size`` is also the feed-forward width (as the reference).
+    - Positions are counted *backwards from the current step* (age 0 = newest tuple): a window's
+      valid suffix keeps its positional embeddings however much padding precedes it, and a
+      window shorter than ``history_length`` (``L < h``) is accepted. ``"learned"``: a
+      parameter ``[h, d_model]`` (initialised N(0, 1) like the reference's ``nn.Embedding``);
+      ``"sinusoidal"``: the fixed table of :func:`sinusoidal_positions`.
+    - Padding: the zero tuples before the episode start are masked out as attention keys (in
+      every layer), so the context depends on the episode's own steps only: the output for a
+      window equals the output for the same window with more (or less) leading padding. A
+      position counts as padding when it and every position before it are all-zero tuples
+      (padding is a prefix by construction; a real tuple is never all-zero in practice as it
+      holds the observation). The newest position is never masked, so every row attends to
+      at least one key.
+    - Dropout (``dropout``, on the embedded tokens and inside the layers, as the reference) is
+      applied only when the module is in training mode *and* gradients are enabled, i.e. only
+      in the loss computations of an update. Acting (``SAC.act`` runs under ``no_grad``),
+      evaluation and the SAC target computation are deterministic without any caller having
+      to switch modes; ``eval()`` also turns it off. The reference code forgot to turn it off
+      at evaluation.
+    - Layers: ``nn.TransformerEncoderLayer`` (post-norm, GELU, ``batch_first``), as the
+      reference. The context is ``Linear(d_model, context_size)`` of the newest token.
+    """
+
+    needs_history = True
+
+    def __init__(
+        self,
+        tuple_dim: int,
+        context_size: int = 30,
+        hidden_size: int = 16,
+        num_heads: int = 1,
+        num_layers: int = 1,
+        positional: str = "learned",
+        token_embedding: str = "learned",
+        history_length: int = 8,
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        if positional not in POSITIONAL:
+            raise ValueError(f"model.tx_positional: {positional!r} is not one of {POSITIONAL}")
+        if token_embedding not in TOKEN_EMBEDDINGS:
+            raise ValueError(
+                f"model.tx_token_embedding: {token_embedding!r} is not one of {TOKEN_EMBEDDINGS}"
+            )
+        if num_heads < 1 or hidden_size < 1 or num_layers < 1 or history_length < 1:
+            raise ValueError("model: tx heads, hidden size, layers and history length must be >= 1")
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"model.tx_dropout: {dropout} is not in [0, 1)")
+        if token_embedding == "learned" and hidden_size % num_heads:
+            raise ValueError(
+                f"model.tx_hidden_size: {hidden_size} is not divisible by tx_heads={num_heads}"
+            )
+        self.output_dim = context_size
+        self.tuple_dim = tuple_dim
+        self.history_length = history_length
+        self.dropout = dropout
+        if token_embedding == "learned":
+            self.d_model = hidden_size
+            self.token: nn.Linear | None = nn.Linear(tuple_dim, hidden_size)
+        else:
+            self.d_model = -(-tuple_dim // num_heads) * num_heads  # ceil to a multiple of heads
+            self.token = None
+        if positional == "learned":
+            self.position = nn.Parameter(torch.randn(history_length, self.d_model))
+        else:
+            self.register_buffer(
+                "position", sinusoidal_positions(history_length, self.d_model), persistent=False
+            )
+        layer = nn.TransformerEncoderLayer(
+            self.d_model,
+            num_heads,
+            dim_feedforward=hidden_size,
+            dropout=dropout,
+            activation="gelu",
+            batch_first=True,
+        )
+        # No nested tensors: they only apply in inference mode and change nothing we read.
+        self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
+        self.output = nn.Linear(self.d_model, context_size)
+
+    def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
+        """``history: [B, L, D]`` (``L <= history_length``) to ``z: [B, context_size]``."""
+        if history is None:
+            raise ValueError("TransformerEncoder needs the history window")
+        length = history.shape[1]
+        if length > self.history_length:
+            raise ValueError(
+                f"history window of {length} steps is longer than history_length="
+                f"{self.history_length}"
+            )
+        stochastic = self.training and torch.is_grad_enabled()
+        if self.layers.training != stochastic:
+            # The layers read their own ``training`` flag for dropout; keep it in step with the
+            # rule above (cheap: only flips when the grad mode or module mode changed).
+            self.layers.train(stochastic)
+
+        # Padding = the all-zero prefix of the window; the newest step always counts as valid.
+        nonzero = history.ne(0).any(dim=-1)  # [B, L]
+        valid = nonzero.cumsum(dim=1) > 0
+        valid[:, -1] = True
+
+        if self.token is not None:
+            tokens = self.token(history) * math.sqrt(self.d_model)
+        else:
+            tokens = F.pad(history, (0, self.d_model - self.tuple_dim))
+        # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
+        tokens = tokens + self.position[:length].flip(0)
+        tokens = F.dropout(tokens, self.dropout, training=stochastic)
+        encoded = self.layers(tokens, src_key_padding_mask=~valid)
+        return self.output(encoded[:, -1])
 
 
 def concat_context(x: Tensor, z: Tensor | None) -> Tensor:

@@ -45,3 +45,87 @@ def ensemble_mlp(ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int]) -
         layers += [EnsembleLinear(ensemble_size, in_dim, size), nn.ReLU()]
         in_dim = size
     return nn.Sequential(*layers)
+
+
+# Up to this many heads, evaluating every head in one matmul and picking the wanted output is
+# faster than gathering per-sample weights (measured on CPU, B = 128, hidden 64-256: one GEMM
+# against K small ones plus an index_add in the backward); above it the gather wins, and the
+# all-heads GEMM grows as K (at K = 256 it is 2-5x slower than the gather).
+COMPUTE_ALL_MAX_HEADS = 32
+
+
+class MultiLinear(nn.Module):
+    """``K`` linear layers (heads) on one input: ``weight: [K, in, out]``, ``bias: [K, out]``.
+
+    :meth:`forward_all` evaluates every head (``[B, K, out]``); :meth:`forward_select` evaluates,
+    for each sample, only the head ``index[b]`` (``[B, out]``). Both are exact: the selected
+    output is the same number either way, and the gradient of a head no sample selects is exactly
+    zero in both paths (zeros scattered back by ``gather`` / ``index_select``). Every head is
+    initialised like its own ``nn.Linear(in, out)``.
+    """
+
+    def __init__(self, num_heads: int, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.num_heads, self.in_dim, self.out_dim = num_heads, in_dim, out_dim
+        self.weight = nn.Parameter(torch.empty(num_heads, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.empty(num_heads, out_dim))
+        for k in range(num_heads):
+            self.reset_head(k)
+
+    @torch.no_grad()
+    def reset_head(self, k: int, generator: torch.Generator | None = None) -> None:
+        """Re-draw head ``k`` in place with the ``nn.Linear`` init (uniform in ``±1/sqrt(in)``)."""
+        bound = 1.0 / math.sqrt(self.in_dim)
+        self.weight[k].uniform_(-bound, bound, generator=generator)
+        self.bias[k].uniform_(-bound, bound, generator=generator)
+
+    def forward_all(self, x: Tensor) -> Tensor:
+        """``x: [B, in]`` to every head's output ``[B, K, out]`` (one GEMM)."""
+        flat_weight = self.weight.permute(1, 0, 2).reshape(self.in_dim, -1)  # [in, K * out]
+        out = torch.addmm(self.bias.reshape(-1), x, flat_weight)
+        return out.view(x.shape[0], self.num_heads, self.out_dim)
+
+    def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
+        """``x: [B, in]``, ``index: [B]`` (long) to ``[B, out]``: head ``index[b]`` on ``x[b]``."""
+        if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
+            gather_index = index.view(-1, 1, 1).expand(-1, 1, self.out_dim)
+            return self.forward_all(x).gather(1, gather_index).squeeze(1)
+        weight = self.weight.index_select(0, index)  # [B, in, out]
+        return (x.unsqueeze(-1) * weight).sum(1) + self.bias.index_select(0, index)
+
+
+class EnsembleMultiLinear(nn.Module):
+    """``E`` members with ``K`` scalar heads each: ``weight: [E, K, in]``, ``bias: [E, K]``.
+
+    The multi-head output layer of the twin critic (one Q-value per head). Inputs are the
+    ensemble's features ``x: [E, B, in]``. As :class:`MultiLinear`, exact in both paths, and a
+    head no sample selects gets an exactly zero gradient.
+    """
+
+    def __init__(self, ensemble_size: int, num_heads: int, in_dim: int) -> None:
+        super().__init__()
+        self.ensemble_size, self.num_heads, self.in_dim = ensemble_size, num_heads, in_dim
+        self.weight = nn.Parameter(torch.empty(ensemble_size, num_heads, in_dim))
+        self.bias = nn.Parameter(torch.empty(ensemble_size, num_heads))
+        for k in range(num_heads):
+            self.reset_head(k)
+
+    @torch.no_grad()
+    def reset_head(self, k: int, generator: torch.Generator | None = None) -> None:
+        """Re-draw head ``k`` of every member with the ``nn.Linear`` init."""
+        bound = 1.0 / math.sqrt(self.in_dim)
+        self.weight[:, k].uniform_(-bound, bound, generator=generator)
+        self.bias[:, k].uniform_(-bound, bound, generator=generator)
+
+    def forward_all(self, x: Tensor) -> Tensor:
+        """``x: [E, B, in]`` to every head's output ``[E, B, K]`` (one batched GEMM)."""
+        # weight.transpose is a strided view: bmm reads it without a copy.
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
+
+    def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
+        """``x: [E, B, in]``, ``index: [B]`` (long) to ``[E, B]``: head ``index[b]`` per sample."""
+        if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
+            gather_index = index.view(1, -1, 1).expand(self.ensemble_size, -1, 1)
+            return self.forward_all(x).gather(2, gather_index).squeeze(-1)
+        weight = self.weight.index_select(1, index)  # [E, B, in]
+        return (x * weight).sum(-1) + self.bias.index_select(1, index)

@@ -19,29 +19,69 @@ from tacrl.models.encoders import (
     GRUEncoder,
     NoContext,
     TaskIdEncoder,
+    TransformerEncoder,
     concat_context,
 )
-from tacrl.models.heads import ActorHead, CriticHead, SingleActorHead, SingleCriticHead
+from tacrl.models.heads import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    ActorHead,
+    CriticHead,
+    MultiActorHead,
+    MultiCriticHead,
+    SingleActorHead,
+    SingleCriticHead,
+    TAMHActorHead,
+    TAMHCriticHead,
+)
 from tacrl.models.history import tuple_dim
 from tacrl.models.layers import ensemble_mlp, mlp
 
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+__all__ = [
+    "ENCODERS",
+    "HEADS",
+    "LOG_STD_MAX",
+    "LOG_STD_MIN",
+    "Actor",
+    "ModelSpec",
+    "TwinCritic",
+    "activate_task_heads",
+    "build_actor_critic",
+]
+
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+ENCODERS = ("none", "taskid", "rnn", "tx")
+HEADS = ("single", "multi", "tamh")
 
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """The parts of a model, by name (see :mod:`tacrl.registry` for the named methods)."""
+    """The parts of a model, by name (see :mod:`tacrl.registry` for the named methods).
+
+    ``encoder``: one of :data:`ENCODERS`; ``head``: one of :data:`HEADS`. ``multi`` and ``tamh``
+    heads have ``num_heads`` heads, by default one per task (``num_tasks`` of
+    :func:`build_actor_critic`); ``multi`` needs at least one per task. The ``tx_*`` fields
+    configure the transformer encoder (:class:`~tacrl.models.encoders.TransformerEncoder`) and
+    are ignored by the other encoders.
+    """
 
     encoder: str
     head: str
     hidden_sizes: tuple[int, ...]
     context_size: int = 30
     history_length: int = 1
+    tx_hidden_size: int = 16
+    tx_heads: int = 1
+    tx_positional: str = "learned"
+    tx_token_embedding: str = "learned"
+    tx_dropout: float = 0.1
+    tx_layers: int = 1
+    num_heads: int | None = None
 
     @property
     def needs_history(self) -> bool:
-        return self.encoder == "rnn"
+        return self.encoder in ("rnn", "tx")
 
     @property
     def needs_task_id(self) -> bool:
@@ -136,27 +176,87 @@ def _make_encoder(spec: ModelSpec, obs_dim: int, act_dim: int, num_tasks: int) -
         return TaskIdEncoder(num_tasks)
     if spec.encoder == "rnn":
         return GRUEncoder(tuple_dim(obs_dim, act_dim), spec.context_size)
+    if spec.encoder == "tx":
+        return TransformerEncoder(
+            tuple_dim(obs_dim, act_dim),
+            context_size=spec.context_size,
+            hidden_size=spec.tx_hidden_size,
+            num_heads=spec.tx_heads,
+            num_layers=spec.tx_layers,
+            positional=spec.tx_positional,
+            token_embedding=spec.tx_token_embedding,
+            history_length=spec.history_length,
+            dropout=spec.tx_dropout,
+        )
     raise ValueError(f"model.encoder: unknown encoder {spec.encoder!r}")
+
+
+def _make_heads(
+    spec: ModelSpec, hidden: int, act_dim: int, num_tasks: int, ensemble_size: int
+) -> tuple[ActorHead, CriticHead]:
+    if spec.head == "single":
+        return SingleActorHead(hidden, act_dim), SingleCriticHead(ensemble_size, hidden)
+    num_heads = spec.num_heads or num_tasks
+    if spec.head == "multi":
+        if num_heads < num_tasks:
+            raise ValueError(
+                f"model.num_heads: a multi-head model needs one head per task "
+                f"({num_heads} < {num_tasks})"
+            )
+        return (
+            MultiActorHead(hidden, act_dim, num_heads),
+            MultiCriticHead(ensemble_size, hidden, num_heads),
+        )
+    if spec.head == "tamh":
+        return (
+            TAMHActorHead(hidden, act_dim, num_heads),
+            TAMHCriticHead(ensemble_size, hidden, num_heads),
+        )
+    raise ValueError(f"model.head: unknown head {spec.head!r} (valid: {', '.join(HEADS)})")
 
 
 def build_actor_critic(
     spec: ModelSpec, obs_dim: int, act_dim: int, num_tasks: int
 ) -> tuple[Actor, TwinCritic]:
-    """Fresh actor and twin critic, each with its own encoder."""
-    if spec.head != "single":
-        raise ValueError(f"model.head: unknown head {spec.head!r}")
-    hidden = spec.hidden_sizes[-1]
+    """Fresh actor and twin critic, each with its own encoder (and heads: ``spec.num_heads``, by
+    default ``num_tasks``, of them for the ``multi`` and ``tamh`` heads)."""
+    ensemble_size = 2
+    actor_head, critic_head = _make_heads(
+        spec, spec.hidden_sizes[-1], act_dim, num_tasks, ensemble_size
+    )
     actor = Actor(
         obs_dim,
         _make_encoder(spec, obs_dim, act_dim, num_tasks),
         spec.hidden_sizes,
-        SingleActorHead(hidden, act_dim),
+        actor_head,
     )
     critic = TwinCritic(
         obs_dim,
         act_dim,
         _make_encoder(spec, obs_dim, act_dim, num_tasks),
         spec.hidden_sizes,
-        SingleCriticHead(2, hidden),
+        critic_head,
+        ensemble_size,
     )
     return actor, critic
+
+
+def activate_task_heads(
+    actor: Actor,
+    critic: TwinCritic,
+    critic_target: TwinCritic,
+    task: int,
+    generator: torch.Generator | None = None,
+) -> bool:
+    """ "Spawn" the heads of ``task`` at its first appearance (MH); a no-op for other heads.
+
+    Re-initialises the actor's and the critic's head of ``task`` if they were never activated,
+    and gives the target critic the same fresh head (as the initial deep copy does for the whole
+    critic). Returns True if the heads were new. Draws from ``generator`` (default: the global
+    torch RNG). See :mod:`tacrl.models.heads` ("Spawning MH heads") for why this is exact.
+    """
+    fresh_actor = actor.head.activate(task, generator)
+    fresh_critic = critic.head.activate(task, generator)
+    if fresh_critic:
+        critic_target.head.copy_head_from(critic.head, task)
+    return fresh_actor or fresh_critic
