@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from tacrl.envs.base import Benchmark
+from tacrl.envs.base import Benchmark, env_rng_state, set_env_rng_state
 from tacrl.models.history import RollingHistory
 from tacrl.models.networks import ModelSpec
 
@@ -113,18 +113,14 @@ class Evaluator:
         seeded = self._reset_seeds[0] is None
         return {
             "seeded": seeded,
-            "env_rng": [e.unwrapped.np_random.bit_generator.state for e in self.envs]
-            if seeded
-            else [],
+            "env_rng": [env_rng_state(env) for env in self.envs] if seeded else [],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if not state["seeded"]:
             return
         for env, rng_state in zip(self.envs, state["env_rng"], strict=True):
-            rng = np.random.Generator(getattr(np.random, rng_state["bit_generator"])())
-            rng.bit_generator.state = rng_state
-            env.unwrapped.np_random = rng
+            set_env_rng_state(env, rng_state)
         self._reset_seeds = [None] * len(self.envs)
 
     def _run(self, agent: Policy, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:

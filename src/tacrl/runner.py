@@ -34,7 +34,7 @@ from tacrl.agents.sac import SAC
 from tacrl.buffers import Transition
 from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tacrl.config import RunConfig
-from tacrl.envs.base import Benchmark
+from tacrl.envs.base import Benchmark, env_rng_state, set_env_rng_state
 from tacrl.envs.factory import make_benchmark
 from tacrl.errors import CheckpointError, ConfigError, DivergenceError, RunDirectoryError
 from tacrl.evaluation import Evaluator, aggregate
@@ -82,16 +82,6 @@ def select_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device: 'cuda' was asked for but no CUDA device is available")
     return torch.device(name)
-
-
-def _env_rng(env: Any) -> dict[str, Any]:
-    return env.unwrapped.np_random.bit_generator.state
-
-
-def _set_env_rng(env: Any, state: dict[str, Any]) -> None:
-    rng = np.random.Generator(getattr(np.random, state["bit_generator"])())
-    rng.bit_generator.state = state
-    env.unwrapped.np_random = rng
 
 
 class Runner:
@@ -301,7 +291,7 @@ class Runner:
     def _start_episode(self, task: int) -> _Episode:
         if task in self.train_envs:
             env = self.train_envs[task]
-            start_rng: dict[str, Any] | None = _env_rng(env)
+            start_rng: dict[str, Any] | None = env_rng_state(env)
             obs, _ = env.reset()
         else:
             env = self.train_envs[task] = self.benchmark.tasks[task].make_env()
@@ -364,7 +354,7 @@ class Runner:
                 "actions": self.action_rng.bit_generator.state,
                 "python": random.getstate(),
             },
-            "train_envs": {task: _env_rng(env) for task, env in self.train_envs.items()},
+            "train_envs": {task: env_rng_state(env) for task, env in self.train_envs.items()},
             "evaluator": self.evaluator.state_dict(),
             "metrics_rows": self.metrics_rows,
             "train_rows": self.train_rows,
@@ -388,7 +378,7 @@ class Runner:
         self.strategy.load_state_dict(state["strategy"])
         for task, rng_state in state["train_envs"].items():
             env = self.train_envs[int(task)] = self.benchmark.tasks[int(task)].make_env()
-            _set_env_rng(env, rng_state)
+            set_env_rng_state(env, rng_state)
         if state["episode"] is not None:
             self.episode = self._replay_episode(state["episode"])
         if self.history is not None:
@@ -408,16 +398,16 @@ class Runner:
         state and replay the episode's actions; then check the observation matches."""
         task = int(saved["task"])
         env = self.train_envs[task]
-        current_rng = _env_rng(env)
+        current_rng = env_rng_state(env)
         if saved["start_rng"] is None:
             obs, _ = env.reset(seed=self.env_seed + task)
         else:
-            _set_env_rng(env, saved["start_rng"])
+            set_env_rng_state(env, saved["start_rng"])
             obs, _ = env.reset()
         actions = saved["actions"]
         for action in actions:
             obs, *_ = env.step(action.numpy())
-        _set_env_rng(env, current_rng)
+        set_env_rng_state(env, current_rng)
         if not np.array_equal(np.asarray(obs, dtype=np.float32), saved["obs"].numpy()):
             raise CheckpointError(
                 f"checkpoint: replaying the running episode of task {task} did not reproduce "

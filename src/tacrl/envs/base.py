@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -100,3 +101,15 @@ def to_standard_spaces(env: gym.Env) -> gym.Env:
         unit = np.ones(act_space.shape, dtype=act_space.dtype)
         env = RescaleAction(env, -unit, unit)
     return env
+
+
+def env_rng_state(env: gym.Env) -> dict[str, Any]:
+    """The state of the env's own generator (``env.unwrapped.np_random``), JSON-like."""
+    return env.unwrapped.np_random.bit_generator.state
+
+
+def set_env_rng_state(env: gym.Env, state: dict[str, Any]) -> None:
+    """Give the env a generator in ``state``: its next reset continues exactly from there."""
+    rng = np.random.Generator(getattr(np.random, state["bit_generator"])())
+    rng.bit_generator.state = state
+    env.unwrapped.np_random = rng

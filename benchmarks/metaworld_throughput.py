@@ -1,0 +1,119 @@
+"""Meta-World throughput of tacrl with the paper's hyperparameters, and the cost of evaluation.
+
+Measures, on the device given (``--device cpu`` or ``cuda``):
+
+1. training steps/s (one env step + one SAC update per step) of ``er``, ``er-mh`` and ``3rl`` with
+   the ``paper-metaworld`` preset (hidden [400, 400], batch 1028, history 15) on the first CW10
+   tasks, timed after the warm-up/burn-in;
+2. the wall time of one full evaluation of all tasks (``eval.episodes`` per task) with the
+   lockstep evaluator (one policy forward pass per step for every episode of every task) against
+   the same episodes run one at a time (one forward pass per env step), in the same process;
+
+and prints the expected wall time of a full CW10 / CW20 / MW20 / MT10 run from those figures.
+
+    .venv/bin/python benchmarks/metaworld_throughput.py --device cpu --steps 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from tacrl.config import RunConfig
+from tacrl.evaluation import Evaluator
+from tacrl.presets import apply_preset
+from tacrl.registry import resolve
+from tacrl.runner import Runner
+
+FULL_RUNS = {  # benchmark: (tasks, steps per task, episode length)
+    "cw10": (10, 1_000_000, 200),
+    "cw20": (20, 1_000_000, 200),
+    "mw20": (20, 500_000, 500),
+    "mt10": (10, 2_000_000, 500),
+}
+
+
+def _config(method: str, steps: int, device: str, threads: int) -> RunConfig:
+    base = {
+        "method": method,
+        "device": device,
+        "torch_threads": threads,
+        "total_steps": 2 * steps,
+        "benchmark": {"name": "metaworld", "env_ids": ["hammer", "push-wall"]},
+        "eval": {"every": 10**9},
+    }
+    data = apply_preset("paper-metaworld", base, num_tasks=10)
+    # Time the update phase: learning starts right away instead of after 10k random steps.
+    data["sac"].update(warmup_steps=50, burnin_steps=50)
+    data["eval"]["episodes"] = 1
+    return RunConfig.from_dict(data)
+
+
+def training_steps_per_s(method: str, steps: int, device: str, threads: int) -> float:
+    runner = Runner(_config(method, steps, device, threads), progress=False)
+    for _ in range(100):  # past warm-up and burn-in, caches warm
+        runner._train_step()
+        runner.step += 1
+    start = time.perf_counter()
+    for _ in range(steps):
+        runner._train_step()
+        runner.step += 1
+    if runner.device.type == "cuda":
+        torch.cuda.synchronize()
+    return steps / (time.perf_counter() - start)
+
+
+def evaluation_seconds(device: str, threads: int, episodes: int) -> tuple[float, float, int]:
+    """(lockstep seconds, one-env-at-a-time seconds, env steps) for one evaluation of CW10."""
+    cfg = resolve(RunConfig.from_dict(_config("3rl", 10, device, threads).to_dict()))
+    cfg.benchmark.name, cfg.benchmark.env_ids, cfg.benchmark.num_tasks = "cw10", [], 10
+    runner = Runner(cfg, progress=False)
+    agent = runner.strategy.agent
+    lockstep = Evaluator(runner.benchmark, episodes, seed=0, device=runner.device)
+    start = time.perf_counter()
+    lockstep.evaluate(lambda task: agent)
+    t_lockstep = time.perf_counter() - start
+    single = Evaluator(runner.benchmark, episodes, seed=0, device=runner.device)
+    start = time.perf_counter()
+    for i in range(len(single.envs)):
+        single._run(agent, [i])
+    t_single = time.perf_counter() - start
+    env_steps = len(single.envs) * runner.benchmark.tasks[0].max_episode_steps
+    return t_lockstep, t_single, env_steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=300, help="timed training steps per method")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    rates = {}
+    for method in ("er", "er-mh", "3rl"):
+        rates[method] = training_steps_per_s(method, args.steps, args.device, args.threads)
+        print(f"{method:<6} training: {rates[method]:7.1f} steps/s  ({args.device})", flush=True)
+    t_lock, t_single, env_steps = evaluation_seconds(args.device, args.threads, args.eval_episodes)
+    print(
+        f"CW10 evaluation ({env_steps} env steps): lockstep {t_lock:.1f} s, "
+        f"one env at a time {t_single:.1f} s, ratio {t_single / t_lock:.2f}x"
+    )
+    eval_per_step = t_lock / env_steps
+    print("\nexpected wall time of a full run (training + evaluation every 10k steps):")
+    for bench, (tasks, per_task, horizon) in FULL_RUNS.items():
+        total = tasks * per_task
+        eval_s = (total / 10_000) * tasks * args.eval_episodes * horizon * eval_per_step
+        for method, rate in rates.items():
+            days = (total / rate + eval_s) / 86_400
+            print(f"  {bench:<5} {method:<6} {days:8.1f} days")
+    versions = f"numpy {np.__version__}, torch {torch.__version__}"
+    print(f"\n(numbers from {args.steps} timed steps; {versions})")
+
+
+if __name__ == "__main__":
+    main()
