@@ -66,11 +66,14 @@ def training_steps_per_s(method: str, steps: int, device: str, threads: int) -> 
     return steps / (time.perf_counter() - start)
 
 
-def evaluation_seconds(device: str, threads: int, episodes: int) -> tuple[float, float, int]:
+def evaluation_seconds(
+    device: str, threads: int, episodes: int, episode_length: int
+) -> tuple[float, float, int]:
     """(lockstep seconds, one-env-at-a-time seconds, env steps) for one evaluation of CW10."""
-    cfg = resolve(RunConfig.from_dict(_config("3rl", 10, device, threads).to_dict()))
-    cfg.benchmark.name, cfg.benchmark.env_ids, cfg.benchmark.num_tasks = "cw10", [], 10
-    runner = Runner(cfg, progress=False)
+    data = _config("3rl", 10, device, threads).to_dict()
+    data["benchmark"] = {"name": "cw10", "episode_length": episode_length}
+    data["total_steps"] = 10
+    runner = Runner(resolve(RunConfig.from_dict(data)), progress=False)
     agent = runner.strategy.agent
     lockstep = Evaluator(runner.benchmark, episodes, seed=0, device=runner.device)
     start = time.perf_counter()
@@ -91,6 +94,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=300, help="timed training steps per method")
     parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--eval-episode-length", type=int, default=200)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -98,7 +102,9 @@ def main() -> None:
     for method in ("er", "er-mh", "3rl"):
         rates[method] = training_steps_per_s(method, args.steps, args.device, args.threads)
         print(f"{method:<6} training: {rates[method]:7.1f} steps/s  ({args.device})", flush=True)
-    t_lock, t_single, env_steps = evaluation_seconds(args.device, args.threads, args.eval_episodes)
+    t_lock, t_single, env_steps = evaluation_seconds(
+        args.device, args.threads, args.eval_episodes, args.eval_episode_length
+    )
     print(
         f"CW10 evaluation ({env_steps} env steps): lockstep {t_lock:.1f} s, "
         f"one env at a time {t_single:.1f} s, ratio {t_single / t_lock:.2f}x"

@@ -74,12 +74,12 @@ def test_unknown_metaworld_task_is_a_clear_error(capsys: pytest.CaptureFixture[s
 @pytest.mark.slow
 def test_sac_learns_reach() -> None:
     """SAC reaches a clear success rate on reach-v3 within a CI-sized budget."""
-    cfg = RunConfig(method="finetuning", total_steps=30_000, seed=0)
+    cfg = RunConfig(method="finetuning", total_steps=16_000, seed=0)
     cfg.benchmark.name, cfg.benchmark.env_ids = "metaworld", ["reach"]
     cfg.benchmark.episode_length = 200
-    cfg.model.hidden_sizes = [256, 256]
-    cfg.sac.batch_size, cfg.sac.warmup_steps, cfg.sac.burnin_steps = 256, 2000, 1000
-    cfg.eval.every, cfg.eval.episodes = 5000, 10
+    cfg.model.hidden_sizes = [128, 128]
+    cfg.sac.batch_size, cfg.sac.warmup_steps, cfg.sac.burnin_steps = 128, 2000, 1000
+    cfg.eval.every, cfg.eval.episodes = 4000, 10
     runner = Runner(cfg, progress=False)
     result = runner.run()
     evaluator = Evaluator(runner.benchmark, 10, seed=1, device=runner.device)
