@@ -1,32 +1,38 @@
 """Training throughput of tacrl SAC (MLP) and 3RL against stable-baselines3 SAC.
 
 Every configuration trains on ``Pendulum-v1`` for the same number of environment steps, with one
-gradient update per step after the same warm-up, the same batch size, the same hidden sizes and
-the same torch thread count, on the CPU. The figure reported is env steps/s *with updates*:
+gradient update per step after the same warm-up ``W``, the same batch size, the same hidden sizes
+and the same torch thread count, on the CPU:
 
 - stable-baselines3: ``SAC("MlpPolicy", net_arch=[h, h], batch_size, learning_starts=W,
-  train_freq=1, gradient_steps=1, ent_coef="auto")``; the clock covers ``model.learn(steps)``
-  only (the model and its replay buffer are built before it starts).
+  train_freq=1, gradient_steps=1, ent_coef="auto", buffer_size=100_000)``, ``model.learn(N)``;
 - tacrl: ``RunConfig(method="finetuning")`` (plain SAC with an MLP) and ``method="3rl"`` (SAC with
-  a GRU history encoder; on one task ER is plain replay), with gradient clipping off and automatic
-  entropy tuning on, as in stable-baselines3. The clock covers ``Runner.run()`` only, which
-  includes tacrl's single final evaluation (one deterministic 200-step Pendulum episode) and the
-  building of its result tables: that cost is counted against tacrl, stable-baselines3 pays
-  nothing similar.
+  a GRU history encoder over the last 8 steps; on one task its experience replay is plain
+  replay), ``warmup_steps = burnin_steps = W``, gradient clipping off and automatic entropy
+  tuning on as in stable-baselines3, one final evaluation episode, ``Runner(...).run()``.
 
-Both sides also time the ``W`` random warm-up steps, without updates; keep ``W`` small relative
-to ``--steps``. Each run is a fresh Python process that first does a short untimed run of the
-same configuration (imports, first kernel calls, allocator growth), so no configuration inherits
-another's state. Repeats are interleaved (the order of the configurations rotates at every
-repeat) and the median over repeats is reported; the ratio is tacrl / stable-baselines3 at the
-same hidden size, measured in the same invocation.
+What is measured: **env steps/s with updates, in steady state**. The training env of both is
+wrapped in the same tiny wrapper that timestamps every ``env.step``; the rate is taken over the
+steps after the warm-up (so the ``W`` random, update-free steps and all construction are left
+out) and then, conservatively, everything the run does after its last step is charged to it:
+for tacrl that is its final evaluation (one deterministic 200-step episode) and the building of
+its result tables, for stable-baselines3 next to nothing. The reported figure is thus
+``(N - W) / ((N - W) / steady_rate + tail_seconds)``.
 
-Shared machines: the CPU time that *other* processes use during a run is measured (Linux
-``/proc``). A run during which they used more than ``--max-other-cpu`` cores on average is
-thrown away and repeated (a run is stopped early when they use more than half a core for a few
-seconds): with torch's spinning worker threads, one competing process can slow a 2-thread run by
-an order of magnitude. Before every run the benchmark waits (up to ``--quiet-timeout`` seconds)
-for the machine to fall quiet.
+Fairness and noise: every run is a fresh Python process that first does a short untimed run of
+the same configuration (imports, first kernel calls, allocator growth), so no configuration
+inherits another's state, and all runs of one invocation import the same snapshot of the tacrl
+source (others may edit it meanwhile). Repeats are interleaved (the order of the configurations
+rotates at every repeat); the median over repeats is reported, and the ratio is tacrl /
+stable-baselines3 at the same hidden size, measured in the same invocation.
+
+Shared machines: while a run goes, the CPU time used by *other* processes is sampled every half
+second (Linux ``/proc``). Half-second intervals in which they used more than ``--max-other-cpu``
+cores are left out of the steady-state rate (with torch's spinning worker threads, one competing
+process can slow a 2-thread run by an order of magnitude); a run with less than
+``--min-clean`` of its update phase left is repeated, and one that is heavily disturbed for
+10 s is stopped and repeated. Before every run the benchmark waits up to ``--quiet-timeout``
+seconds for the machine to fall quiet.
 
 Usage::
 
@@ -39,23 +45,27 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import bisect
 import cProfile
 import dataclasses
+import hashlib
 import io
 import json
 import os
 import platform
 import pstats
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import torch
 
 ENV_ID = "Pendulum-v1"
@@ -64,10 +74,10 @@ BUFFER_SIZE = 100_000  # tacrl's default buffer; stable-baselines3 gets the same
 SB3 = "sb3-sac"
 TACRL_SAC = "tacrl-sac"
 TACRL_3RL = "tacrl-3rl"
-IMPLS = (SB3, TACRL_SAC, TACRL_3RL)
 
-ABORT_OTHER_CORES = 0.5  # stop a run early when others use this much ...
-ABORT_WINDOW_S = 3.0  # ... on average over this many seconds
+SAMPLE_EVERY_S = 0.5  # CPU accounting interval
+ABORT_OTHER_CORES = 0.5  # stop a run when other processes use this many cores ...
+ABORT_WINDOW_S = 10.0  # ... on average over this many seconds
 
 
 @dataclass(frozen=True)
@@ -94,23 +104,45 @@ class Settings:
     history_length: int
 
     def short(self) -> Settings:
-        """The untimed warm-up run: a few dozen updates."""
+        """The untimed warm-up run: a hundred updates."""
         warmup = min(self.warmup, 50)
         return dataclasses.replace(self, steps=min(self.steps, warmup + 100), warmup=warmup)
 
 
-# --- one run of one configuration ----------------------------------------------------------
+# --- one run of one configuration (in the child process) -------------------------------------
 
 
-def time_sb3(hidden: int, s: Settings) -> float:
-    """Wall seconds of ``SAC.learn(steps)`` of stable-baselines3 (construction excluded)."""
-    import gymnasium as gym
+class StepClock(gym.Wrapper):
+    """Records ``time.perf_counter()`` after every ``step`` (same wrapper for both libraries)."""
+
+    def __init__(self, env: gym.Env, times: list[float]) -> None:
+        super().__init__(env)
+        self.times = times
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.times.append(time.perf_counter())
+        return out
+
+
+@dataclass
+class RunTiming:
+    """Clock readings of one run: around ``learn``/``run`` and after every training step."""
+
+    start: float
+    end: float
+    step_times: list[float]
+
+
+def time_sb3(hidden: int, s: Settings) -> RunTiming:
+    """Time ``SAC.learn(steps)`` of stable-baselines3 (construction excluded)."""
     from stable_baselines3 import SAC
 
     torch.set_num_threads(s.threads)
+    times: list[float] = []
     model = SAC(
         "MlpPolicy",
-        gym.make(ENV_ID),
+        StepClock(gym.make(ENV_ID), times),
         policy_kwargs={"net_arch": [hidden, hidden]},
         buffer_size=BUFFER_SIZE,
         batch_size=s.batch_size,
@@ -122,9 +154,9 @@ def time_sb3(hidden: int, s: Settings) -> float:
         seed=s.seed,
         verbose=0,
     )
-    started = time.perf_counter()
+    start = time.perf_counter()
     model.learn(total_timesteps=s.steps, progress_bar=False)
-    return time.perf_counter() - started
+    return RunTiming(start, time.perf_counter(), times)
 
 
 def tacrl_config(method: str, hidden: int, s: Settings) -> Any:
@@ -148,18 +180,47 @@ def tacrl_config(method: str, hidden: int, s: Settings) -> Any:
     return cfg
 
 
-def time_tacrl(method: str, hidden: int, s: Settings) -> float:
-    """Wall seconds of ``Runner.run()`` (construction excluded, final evaluation included)."""
+class _ClockedFactory:
+    """``make_env`` that wraps the envs it makes in a :class:`StepClock` once armed."""
+
+    def __init__(self, make_env: Callable[[], gym.Env], times: list[float]) -> None:
+        self.make_env, self.times, self.armed = make_env, times, False
+
+    def __call__(self) -> gym.Env:
+        env = self.make_env()
+        return StepClock(env, self.times) if self.armed else env
+
+
+def time_tacrl(method: str, hidden: int, s: Settings) -> RunTiming:
+    """Time ``Runner.run()`` (construction excluded, final evaluation included).
+
+    The evaluator's envs are made when the runner is built, the training env at the first step
+    of ``run``: arming the factory in between clocks the training env only.
+    """
+    from tacrl.envs.factory import make_benchmark
+    from tacrl.registry import resolve
     from tacrl.runner import Runner
 
     torch.set_num_threads(s.threads)
-    runner = Runner(tacrl_config(method, hidden, s), out_dir=None, progress=False)
-    started = time.perf_counter()
+    cfg = tacrl_config(method, hidden, s)
+    bench = make_benchmark(resolve(cfg).benchmark)
+    times: list[float] = []
+    factories = [_ClockedFactory(task.make_env, times) for task in bench.tasks]
+    tasks = tuple(
+        dataclasses.replace(task, make_env=f)
+        for task, f in zip(bench.tasks, factories, strict=True)
+    )
+    runner = Runner(
+        cfg, out_dir=None, progress=False, benchmark=dataclasses.replace(bench, tasks=tasks)
+    )
+    for f in factories:
+        f.armed = True
+    start = time.perf_counter()
     runner.run()
-    return time.perf_counter() - started
+    return RunTiming(start, time.perf_counter(), times)
 
 
-def time_case(case: Case, s: Settings) -> float:
+def time_case(case: Case, s: Settings) -> RunTiming:
     if case.impl == SB3:
         return time_sb3(case.hidden, s)
     return time_tacrl("finetuning" if case.impl == TACRL_SAC else "3rl", case.hidden, s)
@@ -170,7 +231,41 @@ def child_main(spec: str) -> None:
     data = json.loads(spec)
     case, s = Case(**data["case"]), Settings(**data["settings"])
     time_case(case, s.short())
-    print(json.dumps({"wall_s": time_case(case, s)}), flush=True)
+    timing = time_case(case, s)
+    if len(timing.step_times) != s.steps:
+        raise RuntimeError(f"clocked {len(timing.step_times)} env steps, expected {s.steps}")
+    import tacrl
+
+    print(json.dumps({**dataclasses.asdict(timing), "tacrl_file": tacrl.__file__}), flush=True)
+
+
+def snapshot_tacrl() -> tuple[Path, str]:
+    """Copy the tacrl package to a temporary folder that every run imports it from.
+
+    The source may change while the benchmark runs (others edit the repository); every run of
+    one invocation must time the same code. Returns the folder and a description of the code.
+    """
+    import tacrl
+
+    package = Path(tacrl.__file__).resolve().parent
+    root = Path(tempfile.mkdtemp(prefix="tacrl-throughput-"))
+    shutil.copytree(package, root / "tacrl", ignore=shutil.ignore_patterns("__pycache__"))
+    digest = hashlib.sha256()
+    for path in sorted((root / "tacrl").rglob("*.py")):
+        digest.update(path.read_bytes())
+    described = f"tacrl {tacrl.__version__} (source sha256 {digest.hexdigest()[:12]}"
+    try:
+        git = ["git", "-C", str(package)]
+        commit = subprocess.run(
+            [*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            [*git, "status", "--porcelain", "--", "."], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        described += f", git {commit}{' + uncommitted changes' if dirty else ''}"
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return root, described + ")"
 
 
 # --- CPU accounting: how much of the machine other processes take ---------------------------
@@ -188,20 +283,13 @@ def _busy_cpu_seconds() -> float | None:
 
 
 def _pid_cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of a live process, all threads (0 when it is gone)."""
+    """User + system CPU seconds of a live (or unreaped) process, all threads; 0 when gone."""
     try:
         with open(f"/proc/{pid}/stat") as f:
             after_name = f.read().rsplit(")", 1)[1].split()
     except (OSError, IndexError):
         return 0.0
     return (int(after_name[11]) + int(after_name[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _own_cpu_seconds(child: int | None) -> float:
-    """This process, its reaped children, and the live child ``child``."""
-    t = os.times()
-    live = 0.0 if child is None else _pid_cpu_seconds(child)
-    return t.user + t.system + t.children_user + t.children_system + live
 
 
 @dataclass
@@ -211,80 +299,157 @@ class _Sample:
     own: float
 
 
-class OtherLoad:
-    """Cores' worth of CPU used by processes other than this one and ``child``."""
+class CpuMonitor:
+    """Samples of the CPU time of everything and of this process (plus ``child`` while live)."""
 
     def __init__(self, child: int | None = None) -> None:
         self.child = child
-        self.samples: deque[_Sample] = deque()
-        self.first = self.sample()
+        self.samples: list[_Sample] = []
+        self.sample()
 
-    def sample(self) -> _Sample | None:
+    def sample(self) -> None:
         busy = _busy_cpu_seconds()
         if busy is None:
-            return None
-        s = _Sample(time.perf_counter(), busy, _own_cpu_seconds(self.child))
-        self.samples.append(s)
-        return s
+            return
+        t = os.times()
+        own = t.user + t.system + t.children_user + t.children_system
+        if self.child is not None:
+            own += _pid_cpu_seconds(self.child)
+        self.samples.append(_Sample(time.perf_counter(), busy, own))
+
+    def child_reaped(self) -> None:
+        """The child's CPU time now shows in ``os.times().children_*``: stop reading /proc."""
+        self.child = None
+        self.sample()
 
     @staticmethod
-    def _cores(a: _Sample, b: _Sample) -> float:
+    def cores(a: _Sample, b: _Sample) -> float:
+        """Cores' worth of CPU that *other* processes used between two samples."""
         others = (b.busy - a.busy) - (b.own - a.own)
         return max(others, 0.0) / max(b.wall - a.wall, 1e-9)
 
-    def overall(self, child_done: bool = False) -> float | None:
-        """Average since the start (``child_done``: the child has been reaped since)."""
-        if child_done:
-            self.child = None
-        last = self.sample()
-        return None if last is None or self.first is None else self._cores(self.first, last)
+    def overall(self) -> float | None:
+        if len(self.samples) < 2:
+            return None
+        return self.cores(self.samples[0], self.samples[-1])
 
     def recent(self, window_s: float) -> float | None:
-        """Average over the last ``window_s`` seconds; None until that much has elapsed."""
-        last = self.sample()
-        if last is None:
+        """Average over at least the last ``window_s`` seconds (None before that much)."""
+        if not self.samples:
             return None
-        while len(self.samples) > 2 and last.wall - self.samples[1].wall >= window_s:
-            self.samples.popleft()
-        first = self.samples[0]
-        return self._cores(first, last) if last.wall - first.wall >= window_s else None
+        last = self.samples[-1]
+        for first in reversed(self.samples[:-1]):
+            if last.wall - first.wall >= window_s:
+                return self.cores(first, last)
+        return None
+
+    def intervals(self) -> list[tuple[float, float, float]]:
+        """``(start, end, other cores)`` for every sampling interval."""
+        return [
+            (a.wall, b.wall, self.cores(a, b))
+            for a, b in zip(self.samples, self.samples[1:], strict=False)
+        ]
 
 
 def wait_until_quiet(max_other: float, timeout_s: float) -> float | None:
     """Sample one-second windows until others use at most ``max_other`` cores (or timeout)."""
     deadline = time.perf_counter() + timeout_s
     while True:
-        probe = OtherLoad()
+        monitor = CpuMonitor()
         time.sleep(1.0)
-        other = probe.overall()
+        monitor.sample()
+        other = monitor.overall()
         if other is None or other <= max_other or time.perf_counter() > deadline:
             return other
 
 
-def run_isolated(case: Case, s: Settings) -> tuple[float | None, float | None]:
-    """One run in a fresh process: ``(wall seconds or None if stopped, others' cores)``."""
+@dataclass
+class RunResult:
+    """One completed run, analysed."""
+
+    steps_per_s: float  # steady-state rate with the tail charged: the reported figure
+    steady_steps_per_s: float  # update phase, quiet intervals only
+    tail_s: float  # after the last env step (tacrl: final evaluation, result tables)
+    clean_fraction: float  # share of the update phase that was quiet
+    wall_s: float  # the whole learn()/run() call
+    full_steps_per_s: float  # steps / wall_s, whatever the machine did meanwhile
+    other_cores: float | None  # average use by other processes over the whole child process
+
+
+def analyse(
+    timing: RunTiming, intervals: list[tuple[float, float, float]], warmup: int, max_other: float
+) -> RunResult:
+    """Steady-state rate over the quiet sampling intervals of the update phase."""
+    times = timing.step_times
+    lo_all = times[warmup - 1] if warmup > 0 else timing.start
+    hi_all = times[-1]
+    phase = max(hi_all - lo_all, 1e-9)
+    steps = len(times) - warmup
+    if not intervals:  # no CPU accounting on this system: take the whole update phase
+        intervals = [(lo_all, hi_all, 0.0)]
+    clean_time = 0.0
+    clean_steps = 0
+    for a, b, other in intervals:
+        lo, hi = max(a, lo_all), min(b, hi_all)
+        if hi <= lo or other > max_other:
+            continue
+        clean_time += hi - lo
+        clean_steps += bisect.bisect_right(times, hi) - bisect.bisect_right(times, lo)
+    steady = clean_steps / clean_time if clean_time > 0 else float("nan")
+    tail = timing.end - hi_all
+    wall = timing.end - timing.start
+    return RunResult(
+        steps_per_s=steps / (steps / steady + tail) if clean_steps else float("nan"),
+        steady_steps_per_s=steady,
+        tail_s=tail,
+        clean_fraction=clean_time / phase,
+        wall_s=wall,
+        full_steps_per_s=len(times) / wall,
+        other_cores=None,
+    )
+
+
+def run_isolated(
+    case: Case, s: Settings, max_other: float, code: Path | None = None
+) -> tuple[RunResult | None, float | None]:
+    """One run in a fresh process: ``(result, or None when stopped; others' average cores)``.
+
+    ``code``: a folder holding the ``tacrl`` package to import (see :func:`snapshot_tacrl`).
+    """
     spec = json.dumps({"case": dataclasses.asdict(case), "settings": dataclasses.asdict(s)})
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(code), env.get("PYTHONPATH")) if p)
     proc = subprocess.Popen(
         [sys.executable, os.path.abspath(__file__), "--child", spec],
         stdout=subprocess.PIPE,
         text=True,
+        env=env,
     )
-    load = OtherLoad(proc.pid)
+    monitor = CpuMonitor(proc.pid)
     while True:
         try:
-            proc.wait(timeout=0.5)
+            proc.wait(timeout=SAMPLE_EVERY_S)
             break
         except subprocess.TimeoutExpired:
-            recent = load.recent(ABORT_WINDOW_S)
+            monitor.sample()
+            recent = monitor.recent(ABORT_WINDOW_S)
             if recent is not None and recent > ABORT_OTHER_CORES:
                 proc.kill()
                 proc.communicate()
-                return None, load.overall(child_done=True)
+                monitor.child_reaped()
+                return None, monitor.overall()
     out, _ = proc.communicate()
-    other = load.overall(child_done=True)
+    monitor.child_reaped()
     if proc.returncode != 0:
         raise RuntimeError(f"{case.label}: the benchmark process failed (exit {proc.returncode})")
-    return float(json.loads(out.strip().splitlines()[-1])["wall_s"]), other
+    data = json.loads(out.strip().splitlines()[-1])
+    if code is not None and not Path(data.pop("tacrl_file")).resolve().is_relative_to(code):
+        raise RuntimeError(f"{case.label}: tacrl was not imported from the snapshot")
+    data.pop("tacrl_file", None)
+    result = analyse(RunTiming(**data), monitor.intervals(), s.warmup, max_other)
+    result.other_cores = monitor.overall()
+    return result, result.other_cores
 
 
 # --- the benchmark --------------------------------------------------------------------------
@@ -300,51 +465,58 @@ def make_cases(sizes: Sequence[int], rl3_sizes: Sequence[int]) -> list[Case]:
     return cases
 
 
+@dataclass(frozen=True)
+class NoisePolicy:
+    """How the benchmark copes with other processes (see the module docstring)."""
+
+    max_other: float = 0.15
+    min_clean: float = 0.5
+    retries: int = 4
+    quiet_timeout_s: float = 600.0
+
+
 def measure(
     cases: list[Case],
     s: Settings,
     repeats: int,
-    max_other: float = 0.15,
-    retries: int = 3,
-    quiet_timeout_s: float = 120.0,
+    noise: NoisePolicy,
+    code: Path | None = None,
 ) -> list[dict]:
     """Interleaved repeats; one row per attempt (``kept`` marks the attempt that counts).
 
-    Before every run the machine gets up to ``quiet_timeout_s`` to fall quiet; a run during which
-    other processes used more than ``max_other`` cores on average is repeated, at most
-    ``retries`` times; a run is also stopped early when they take more than
-    ``ABORT_OTHER_CORES`` for ``ABORT_WINDOW_S``. A completed last attempt is kept whatever it
-    saw (and flagged as contended); when every attempt was stopped, that repeat of that
-    configuration is missing from the summary.
+    An attempt with less than ``min_clean`` of its update phase quiet is repeated, at most
+    ``retries`` times; then the attempt with the most quiet time is kept (flagged). When every
+    attempt was stopped, that repeat of that configuration is missing from the summary.
     """
     rows: list[dict] = []
     for r in range(repeats):
         shift = r % len(cases)
         for case in cases[shift:] + cases[:shift]:
-            for attempt in range(retries + 1):
-                last = attempt == retries
-                wait_until_quiet(max_other, quiet_timeout_s)
-                wall, other = run_isolated(case, s)
-                clean = wall is not None and (other is None or other <= max_other)
-                kept = wall is not None and (clean or last)
+            attempts: list[dict] = []
+            for attempt in range(noise.retries + 1):
+                wait_until_quiet(noise.max_other, noise.quiet_timeout_s)
+                result, other = run_isolated(case, s, noise.max_other, code)
+                row = _row(r, attempt, case, s, result, other)
+                attempts.append(row)
                 seen = "?" if other is None else f"{other:.2f}"
-                if wall is None:
-                    print(
-                        f"  repeat {r + 1}/{repeats}  {case.label:<22}   stopped: other "
-                        f"processes took {seen} cores",
-                        flush=True,
-                    )
-                    rows.append(_row(r, attempt, case, s, None, other, kept=False))
+                prefix = f"  repeat {r + 1}/{repeats}  {case.label:<22}"
+                if result is None:
+                    print(f"{prefix}   stopped: other processes took {seen} cores", flush=True)
                     continue
-                note = "" if clean else ("  contended, kept" if kept else "  contended, rerun")
+                good = result.clean_fraction >= noise.min_clean
                 print(
-                    f"  repeat {r + 1}/{repeats}  {case.label:<22} {s.steps / wall:8.1f} steps/s"
-                    f"  (other processes: {seen} cores){note}",
+                    f"{prefix} {result.steps_per_s:8.1f} steps/s  (steady "
+                    f"{result.steady_steps_per_s:.1f}, tail {result.tail_s:.2f} s, "
+                    f"{100 * result.clean_fraction:.0f}% quiet, others {seen} cores)"
+                    f"{'' if good else '  too noisy, rerun'}",
                     flush=True,
                 )
-                rows.append(_row(r, attempt, case, s, wall, other, kept=kept))
-                if kept:
+                if good:
                     break
+            completed = [a for a in attempts if a["steps_per_s"] is not None]
+            if completed:
+                max(completed, key=lambda a: a["clean_fraction"])["kept"] = True
+            rows += attempts
     return rows
 
 
@@ -353,14 +525,13 @@ def _row(
     attempt: int,
     case: Case,
     s: Settings,
-    wall: float | None,
+    result: RunResult | None,
     other: float | None,
-    kept: bool,
 ) -> dict[str, Any]:
-    return {
+    row: dict[str, Any] = {
         "repeat": repeat,
         "attempt": attempt,
-        "kept": kept,
+        "kept": False,
         "config": case.label,
         "impl": case.impl,
         "hidden": case.hidden,
@@ -368,66 +539,67 @@ def _row(
         "warmup": s.warmup,
         "batch_size": s.batch_size,
         "threads": s.threads,
-        "wall_s": wall,
-        "steps_per_s": None if wall is None else s.steps / wall,
-        "other_cores": other,
     }
+    fields = [f.name for f in dataclasses.fields(RunResult)]
+    row.update(dataclasses.asdict(result) if result else dict.fromkeys(fields))
+    row["other_cores"] = other
+    return row
 
 
-def summarize(rows: list[dict], cases: list[Case], max_other: float) -> list[dict]:
+def summarize(rows: list[dict], cases: list[Case], min_clean: float) -> list[dict]:
     """Median and range per case; ratios against stable-baselines3 at the same width.
 
     ``ratio`` divides the medians; ``paired_ratio`` is the median over repeats of the ratio
     within one repeat (the two runs of a pair ran close in time, so it is less noise-prone).
     """
     by_case: dict[Case, dict[int, float]] = {c: {} for c in cases}
-    contended = dict.fromkeys(cases, 0)
+    tails: dict[Case, list[float]] = {c: [] for c in cases}
+    noisy = dict.fromkeys(cases, 0)
     for row in rows:
         if row["kept"]:
             case = Case(row["impl"], row["hidden"])
             by_case[case][row["repeat"]] = row["steps_per_s"]
-            other = row["other_cores"]
-            contended[case] += other is not None and other > max_other
+            tails[case].append(row["tail_s"])
+            noisy[case] += row["clean_fraction"] < min_clean
     table = []
     for case in cases:
         values = by_case[case]
-        if not values:
-            table.append({"config": case.label, "median": None, "contended": 0})
-            continue
-        entry: dict[str, Any] = {
-            "config": case.label,
-            "median": statistics.median(values.values()),
-            "min": min(values.values()),
-            "max": max(values.values()),
-            "ratio": None,
-            "paired_ratio": None,
-            "contended": contended[case],
-        }
+        entry: dict[str, Any] = {"config": case.label, "median": None, "noisy": noisy[case]}
+        if values:
+            entry.update(
+                median=statistics.median(values.values()),
+                min=min(values.values()),
+                max=max(values.values()),
+                tail_s=statistics.median(tails[case]),
+                n=len(values),
+                ratio=None,
+                paired_ratio=None,
+            )
         base = by_case.get(Case(SB3, case.hidden))
-        if case.impl != SB3 and base and set(base) & set(values):
+        if values and case.impl != SB3 and base:
             entry["ratio"] = entry["median"] / statistics.median(base.values())
             pairs = [v / base[r] for r, v in values.items() if r in base]
-            entry["paired_ratio"] = statistics.median(pairs)
+            entry["paired_ratio"] = statistics.median(pairs) if pairs else None
         table.append(entry)
     return table
 
 
 def format_table(table: list[dict]) -> str:
     header = (
-        f"{'config':<22} {'steps/s (median)':>16} {'min-max':>15} {'vs SB3':>7} {'paired':>7}"
-        f" {'contended':>9}"
+        f"{'config':<22} {'steps/s (median)':>16} {'min-max':>13} {'vs SB3':>7} {'paired':>7}"
+        f" {'tail s':>6} {'runs':>4} {'noisy':>5}"
     )
     lines = [header, "-" * len(header)]
     for e in table:
         if e["median"] is None:
-            lines.append(f"{e['config']:<22} {'n/a (every run was disturbed)':>40}")
+            lines.append(f"{e['config']:<22} {'n/a (every run was stopped)':>37}")
             continue
         ratio = "" if e["ratio"] is None else f"{e['ratio']:.2f}x"
         paired = "" if e["paired_ratio"] is None else f"{e['paired_ratio']:.2f}x"
         span = f"{e['min']:.1f}-{e['max']:.1f}"
         lines.append(
-            f"{e['config']:<22} {e['median']:>16.1f} {span:>15} {ratio:>7} {paired:>7}"
-            f" {e['contended']:>9}"
+            f"{e['config']:<22} {e['median']:>16.1f} {span:>13} {ratio:>7} {paired:>7}"
+            f" {e['tail_s']:>6.2f} {e['n']:>4} {e['noisy']:>5}"
         )
     return "\n".join(lines)
 
@@ -455,6 +627,17 @@ def profile_tacrl(method: str, hidden: int, s: Settings, top: int = 30) -> str:
 # --- command line ---------------------------------------------------------------------------
 
 
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _int_list(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
@@ -480,14 +663,20 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--max-other-cpu",
         type=float,
         default=0.15,
-        help="rerun a run during which other processes used more cores than this (0.15)",
+        help="half-second intervals in which other processes use more cores are left out (0.15)",
     )
-    p.add_argument("--retries", type=int, default=6, help="reruns of a contended run (6)")
+    p.add_argument(
+        "--min-clean",
+        type=float,
+        default=0.5,
+        help="rerun a run with less than this share of its update phase quiet (0.5)",
+    )
+    p.add_argument("--retries", type=int, default=4, help="reruns of a noisy run (4)")
     p.add_argument(
         "--quiet-timeout",
         type=float,
-        default=120.0,
-        help="seconds to wait for the machine to fall quiet before each run (120)",
+        default=600.0,
+        help="seconds to wait for the machine to fall quiet before each run (600)",
     )
     p.add_argument("--quick", action="store_true", help="tiny run for smoke testing")
     p.add_argument("--out", type=Path, default=None, help="write per-run rows to this CSV")
@@ -497,7 +686,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
-        args.steps, args.warmup, args.repeats = 300, 50, 1
+        args.steps, args.warmup, args.repeats = 400, 50, 1
     if args.steps <= args.warmup:
         p.error("--steps must exceed --warmup")
     if args.repeats < 1 or args.retries < 0 or args.threads < 1:
@@ -527,25 +716,30 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     import stable_baselines3
 
-    from tacrl import __version__ as tacrl_version
-
     cases = make_cases(args.sizes, args.rl3_sizes)
-    other = wait_until_quiet(args.max_other_cpu, 0.0)
+    noise = NoisePolicy(args.max_other_cpu, args.min_clean, args.retries, args.quiet_timeout)
+    code, described = snapshot_tacrl()
+    other = wait_until_quiet(noise.max_other, 0.0)
     print(
         f"{ENV_ID}: {s.steps} steps ({s.warmup} warm-up), batch {s.batch_size}, "
         f"torch threads {s.threads}, {args.repeats} interleaved repeats, seed {s.seed}\n"
+        f"{described}\n"
         f"torch {torch.__version__}, stable-baselines3 {stable_baselines3.__version__}, "
-        f"tacrl {tacrl_version}, python {platform.python_version()}, "
-        f"{platform.machine()} with {os.cpu_count()} cores; other processes now use "
-        f"{'?' if other is None else f'{other:.2f}'} cores",
+        f"python {platform.python_version()}, {_cpu_name()} ({os.cpu_count()} cores); "
+        f"other processes now use {'?' if other is None else f'{other:.2f}'} cores",
         flush=True,
     )
-    rows = measure(cases, s, args.repeats, args.max_other_cpu, args.retries, args.quiet_timeout)
+    try:
+        rows = measure(cases, s, args.repeats, noise, code)
+    finally:
+        shutil.rmtree(code, ignore_errors=True)
     print()
-    print(format_table(summarize(rows, cases, args.max_other_cpu)))
+    print(format_table(summarize(rows, cases, noise.min_clean)))
     print(
-        "\nvs SB3: ratio of the medians; paired: median of the per-repeat ratios; contended: "
-        f"kept runs during which other processes used more than {args.max_other_cpu} cores"
+        "\nsteps/s: env steps/s with one update per step, after the warm-up, over quiet "
+        "intervals, with the time after the last step (tail: tacrl's final evaluation) "
+        "charged to the run; vs SB3: ratio of the medians; paired: median of the per-repeat "
+        f"ratios; noisy: kept runs less than {noise.min_clean:.0%} quiet"
     )
     if args.out is not None:
         import pandas as pd
