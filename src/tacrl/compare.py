@@ -21,6 +21,7 @@ import torch
 from tqdm.auto import tqdm
 
 from tacrl.config import RunConfig
+from tacrl.envs.base import Benchmark
 from tacrl.envs.factory import make_benchmark
 from tacrl.evaluation import Evaluator, UniformRandomPolicy
 from tacrl.io import atomic_write_text, prepare_run_dir
@@ -106,7 +107,7 @@ def compare(
     summary = grouped.mean().add_suffix("_mean").join(grouped.sem().add_suffix("_sem"))
     summary.insert(0, "runs", results.groupby("method", sort=False).size())
     summary = summary.reset_index()
-    random_return = random_policy_return(jobs[0][2])
+    random_return = random_policy_return(jobs[0][2], benchmark)
     summary["random_policy_return"] = random_return
 
     out.mkdir(parents=True, exist_ok=True)
@@ -125,9 +126,8 @@ def compare(
     return summary
 
 
-def random_policy_return(config: RunConfig) -> float:
+def random_policy_return(config: RunConfig, benchmark: Benchmark) -> float:
     """Global return of uniform random actions, with the run's evaluation settings."""
-    benchmark = make_benchmark(config.benchmark)
     evaluator = Evaluator(
         benchmark, config.eval.episodes, seed=config.seed, device=torch.device("cpu")
     )
