@@ -78,16 +78,67 @@ def _assert_compact_chronological(store: ReplayStore) -> None:
 # --- add / sample / clear / order -----------------------------------------------------------
 
 
-def test_add_fills_then_overwrites_oldest() -> None:
+def test_full_ring_evicts_the_oldest_episode_whole() -> None:
     store = ReplayStore(5, OBS, ACT, CPU)
     _fill(store, [(0, 0, 3)])
     assert len(store) == 3 and store.pos == 3
     assert _rows(store) == [(0, 0, 0), (0, 0, 1), (0, 0, 2)]
     _fill(store, [(1, 1, 4)], seed=1)
-    assert len(store) == 5 and store.pos == 2
-    # The two oldest rows (episode 0, steps 0-1) were overwritten; order is still oldest first.
-    assert _rows(store) == [(0, 0, 2), (1, 1, 0), (1, 1, 1), (1, 1, 2), (1, 1, 3)]
-    assert store.chronological_rows().tolist() == [2, 3, 4, 0, 1]
+    # Row 6 found the ring full: episode 0 went as a whole (not just its first two rows), so
+    # no kept row lost part of its history window. Order is still oldest first.
+    assert len(store) == 4 and store.pos == 2 and store.tail == 3
+    assert _rows(store) == [(1, 1, 0), (1, 1, 1), (1, 1, 2), (1, 1, 3)]
+    assert store.chronological_rows().tolist() == [3, 4, 0, 1]
+    assert torch.all(store.episode[2] == -1)  # the freed row no longer claims episode 0
+    rows = store.sample_rows(4000, torch.Generator().manual_seed(0))
+    assert set(rows.tolist()) == {3, 4, 0, 1}  # only stored rows are sampled
+
+
+def test_an_episode_longer_than_the_ring_keeps_its_newest_rows() -> None:
+    store = ReplayStore(4, OBS, ACT, CPU)
+    _fill(store, [(0, 0, 6)])
+    assert len(store) == 4
+    assert _rows(store) == [(0, 0, 2), (0, 0, 3), (0, 0, 4), (0, 0, 5)]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_every_kept_row_has_the_window_acting_saw(seed: int) -> None:
+    """Whole-episode eviction (ring and absorb): each stored row's training window equals the
+    window built at acting time from the full episode, whatever was evicted."""
+    from tacrl.models.history import make_tuples
+
+    rng = random.Random(seed)
+    h = 4
+    ring = ReplayStore(rng.randint(12, 30), OBS, ACT, CPU)
+    old = ReplayStore(rng.randint(12, 30), OBS, ACT, CPU)
+    log: dict[tuple[int, int], Transition] = {}
+
+    def check(store: ReplayStore) -> None:
+        rows = store.chronological_rows()
+        history = store.gather(rows, h, with_task=False).history
+        assert history is not None
+        for j, row in enumerate(rows.tolist()):
+            e, k = int(store.episode[row]), int(store.step[row])
+            expected = torch.zeros(h, OBS + ACT + 1)
+            for pos in range(h):
+                if k - (h - 1 - pos) >= 0:
+                    tr = log[(e, k - (h - 1 - pos))]
+                    reward = torch.tensor([tr.prev_reward])
+                    expected[pos] = make_tuples(tr.obs[None], tr.prev_action[None], reward)[0]
+            torch.testing.assert_close(history[j], expected, rtol=0, atol=0)
+
+    gen = torch.Generator().manual_seed(seed)
+    ep = 0
+    for task in range(3):
+        for _ in range(rng.randint(2, 6)):
+            for t in range(rng.randint(1, 9)):
+                log[(ep, t)] = _transition(task, ep, t, gen)
+                ring.add(log[(ep, t)])
+            ep += 1
+        check(ring)
+        old.absorb(ring)
+        ring.clear()
+        check(old)
 
 
 def test_add_stores_every_field() -> None:
@@ -142,17 +193,17 @@ def test_clear_empties_and_forgets_episodes() -> None:
 
 def test_state_dict_round_trip_preserves_rows_and_order() -> None:
     store = ReplayStore(7, OBS, ACT, CPU)
-    _fill(store, [(0, 0, 5), (1, 1, 6)])  # wraps: 11 rows into 7
+    _fill(store, [(0, 0, 5), (1, 1, 6)])  # wraps: 11 rows into 7, episode 0 evicted
     state = store.state_dict()
-    assert state["size"] == 7
+    assert state["size"] == 6 and state["tail"] == 5
     assert all(
         isinstance(v, torch.Tensor) and v.device.type == "cpu"
         for k, v in state.items()
-        if k not in ("size", "pos")
+        if k not in ("size", "pos", "tail")
     )
     restored = ReplayStore(7, OBS, ACT, CPU)
     restored.load_state_dict(state)
-    assert len(restored) == 7
+    assert len(restored) == 6
     assert _rows(restored) == _rows(store)
     for name in ("obs", "action", "reward", "next_obs", "prev_action", "prev_reward"):
         a = getattr(store, name)[store.chronological_rows()]
@@ -166,10 +217,12 @@ def test_state_dict_round_trip_preserves_rows_and_order() -> None:
     h_a = store.gather(store.chronological_rows(), 4, False).history
     h_b = restored.gather(restored.chronological_rows(), 4, False).history
     torch.testing.assert_close(h_a, h_b, rtol=0, atol=0)
-    # Writing continues after the restored rows, overwriting the oldest one.
+    # Writing continues after the restored rows; once full, the oldest episode goes.
     _fill(restored, [(1, 2, 1)], seed=9)
     assert _rows(restored)[-1] == (1, 2, 0)
-    assert _rows(restored)[0] == _rows(store)[1]
+    assert _rows(restored)[:6] == _rows(store)
+    _fill(restored, [(1, 3, 1)], seed=10)
+    assert _rows(restored) == [(1, 2, 0), (1, 3, 0)]
 
 
 def test_state_dict_of_partly_filled_store() -> None:
@@ -223,24 +276,21 @@ def test_absorb_evicts_from_the_incoming_task_when_it_is_largest() -> None:
     assert _count_by_task(old) == {0: 3, 1: 3, 2: 6}
 
 
-def test_absorb_trims_partially_when_a_whole_episode_would_overshoot() -> None:
-    old, new = ReplayStore(8, OBS, ACT, CPU), ReplayStore(8, OBS, ACT, CPU)
-    _fill(old, [(0, 0, 3), (0, 1, 7)])  # task 0: 10 rows into a ring of 8
-    # The ring already dropped episode 0's first two rows.
-    assert _episodes(old) == {0: [2], 1: list(range(7))}
-    _fill(new, [(1, 2, 3)], seed=1)
-    old.absorb(new)  # 11 rows, 3 too many, all from task 0 (8 rows vs 3)
+def test_absorb_drops_whole_episodes_even_when_that_leaves_room() -> None:
+    old, new = ReplayStore(10, OBS, ACT, CPU), ReplayStore(10, OBS, ACT, CPU)
+    _fill(old, [(0, 0, 4), (0, 1, 4)])
+    _fill(new, [(1, 2, 4)], seed=1)
+    old.absorb(new)  # 12 rows, 2 too many, from task 0 (8 rows vs 4): episode 0 goes whole
     _assert_compact_chronological(old)
-    # Episode 0 (1 row left) goes whole, then only the 2 oldest rows of episode 1.
-    assert _episodes(old) == {1: [2, 3, 4, 5, 6], 2: [0, 1, 2]}
-    # The trimmed episode's windows never reach into another episode's rows (here through
-    # the ring: row 0 minus one is row 7, episode 2).
+    assert len(old) == 8
+    assert _episodes(old) == {1: [0, 1, 2, 3], 2: [0, 1, 2, 3]}
+    # Every kept row still has its full window; no row of another episode leaks in (through
+    # the ring: row 0 minus one is row 9).
     batch = old.gather(torch.arange(len(old)), 4, with_task=False)
     assert batch.history is not None
-    assert torch.all(batch.history[0, :3] == 0)  # step 2, whose steps 0-1 are gone
-    assert torch.all(batch.history[1, :2] == 0)
-    assert torch.all(batch.history[5, :3] == 0)  # episode 2, step 0
-    torch.testing.assert_close(batch.history[4, 0, :OBS], old.obs[1])  # same episode: kept
+    assert torch.all(batch.history[0, :3] == 0)  # episode 1, step 0
+    torch.testing.assert_close(batch.history[3, 0, :OBS], old.obs[0])  # step 3 sees step 0
+    assert torch.all(batch.history[4, :3] == 0)  # episode 2, step 0
 
 
 def test_absorb_of_an_episode_longer_than_capacity_keeps_its_newest_rows() -> None:
@@ -264,7 +314,8 @@ def _naive_balanced_fifo(
     segments: list[tuple[int, int, int]], capacity: int
 ) -> list[tuple[int, int, int]]:
     """Reference eviction over ``(task, episode, length)`` segments; returns kept
-    ``(task, episode, first_kept_step)``. Largest task first, ties to the lowest task id."""
+    ``(task, episode, first_kept_step)``. Largest task first, ties to the lowest task id;
+    whole episodes, except the last one left, which is trimmed."""
     first = {ep: 0 for _, ep, _ in segments}
     excess = sum(n for *_, n in segments) - capacity
     while excess > 0:
@@ -273,7 +324,8 @@ def _naive_balanced_fifo(
             counts[task] = counts.get(task, 0) + max(n - first[ep], 0)
         task = min(counts, key=lambda t: (-counts[t], t))
         ep, n = next((e, n) for t, e, n in segments if t == task and first[e] < n)
-        drop = min(n - first[ep], excess)
+        left = sum(1 for _, e, m in segments if first[e] < m)
+        drop = n - first[ep] if left > 1 else excess
         first[ep] += drop
         excess -= drop
     return [(t, e, first[e]) for t, e, n in segments if first[e] < n]
@@ -288,7 +340,8 @@ def test_balanced_fifo_matches_reference_on_random_layouts(seed: int) -> None:
     episode = torch.tensor([ep for _, ep, n in segments for _ in range(n)])
     task = torch.tensor([t for t, _, n in segments for _ in range(n)])
     keep = _balanced_fifo_keep(episode, task, capacity)
-    assert keep.numel() == capacity
+    longest = max(n for *_, n in segments)
+    assert capacity - longest < keep.numel() <= capacity  # short by less than one episode
     assert torch.all(keep[1:] > keep[:-1])  # ascending: chronological order kept
     starts = {}
     pos = 0
@@ -303,8 +356,9 @@ def test_balanced_fifo_matches_reference_on_random_layouts(seed: int) -> None:
         # A kept episode is a suffix of it: contiguous up to its last row.
         assert rows == list(range(rows[0], starts[ep] + length[ep]))
     assert got == _naive_balanced_fifo(segments, capacity)
-    # Whole episodes go first: at most one episode is kept only in part.
-    assert sum(1 for _, _, first in got if first > 0) <= 1
+    # Whole episodes only: an episode is kept in part only when it is the last one left.
+    partial = [first for _, _, first in got if first > 0]
+    assert not partial or (len(got) == 1 and keep.numel() == capacity)
 
 
 def test_repeated_absorbs_stay_balanced_and_within_capacity() -> None:

@@ -35,24 +35,32 @@ def test_continual_splits_steps_equally(total: int, tasks: int) -> None:
     assert scenario.boundaries is not scenario.boundaries  # callers get a copy
 
 
-@pytest.mark.parametrize(("total", "tasks"), [(50, 4), (23, 6), (9, 9)])
-def test_continual_task_at_is_non_decreasing_and_never_revisits(total: int, tasks: int) -> None:
+@pytest.mark.parametrize(("total", "tasks"), [(50, 4), (23, 6), (9, 9), (40, 4)])
+@pytest.mark.parametrize("episode_length", [5, 10])
+def test_continual_switches_exactly_at_boundaries(
+    total: int, tasks: int, episode_length: int
+) -> None:
+    """Replay the runner's use: a switch (whether or not an episode ends there) cuts the
+    running episode; new episodes take the scenario's task. (40, 4) with episodes of 5 and 10
+    puts every boundary on an episode end."""
     scenario = ContinualScenario(_bench(tasks), total)
     assert scenario.continual
-    # Replay the runner's calls: episodes of 5 steps, the running episode's task as `current`.
-    seq, current, episode = [], None, 0
+    assert scenario.switch_at(0) is None
+    switches = [(step, scenario.switch_at(step)) for step in range(total)]
+    switches = [(step, task) for step, task in switches if task is not None]
+    assert switches == [(b, i) for i, b in enumerate(scenario.boundaries) if i > 0]
+    seq, current, episode, length = [], None, 0, 0
     for step in range(total):
-        task = scenario.task_at(step, episode, current)
-        if current is not None and task != current:
-            current = None  # a switch cuts the episode
-        if current is None:
-            task = scenario.task_at(step, episode, None)
-            episode += 1
-        current = task
-        seq.append(task)
-        if (step + 1) % 5 == 0:
+        if scenario.switch_at(step) is not None:
             current = None
-    assert seq == sorted(seq)
+        if current is None:
+            current, length = scenario.task_for_new_episode(step, episode), 0
+            episode += 1
+        seq.append(current)
+        length += 1
+        if length == episode_length:
+            current = None
+    assert seq == [scenario.task_of_step(step) for step in range(total)]
     assert all(b - a in (0, 1) for a, b in itertools.pairwise(seq))
     runs = [t for i, t in enumerate(seq) if i == 0 or seq[i - 1] != t]
     assert runs == list(range(tasks))  # every task once, in order, never revisited
@@ -63,27 +71,17 @@ def test_continual_needs_at_least_one_step_per_task() -> None:
         ContinualScenario(_bench(5), 4)
 
 
-def test_multitask_round_robin_by_episode_never_switching_within_one() -> None:
-    tasks, ep_len = 3, 5
+def test_multitask_round_robin_by_episode_never_switching() -> None:
+    tasks = 3
     scenario = MultiTaskScenario(_bench(tasks), 200)
     assert not scenario.continual
     assert scenario.boundaries == []
-    episode_tasks: list[int] = []
-    current = None
-    episodes_started = 0
-    for step in range(ep_len * 11):
-        task = scenario.task_at(step, episodes_started, current)
-        if current is not None:
-            assert task == current  # never switches within an episode
-        else:
-            episode_tasks.append(task)
-            episodes_started += 1
-        current = task
-        if (step + 1) % ep_len == 0:
-            current = None
-    assert episode_tasks == [k % tasks for k in range(11)]
+    assert all(scenario.switch_at(step) is None for step in range(200))
+    assert [scenario.task_for_new_episode(5 * k, k) for k in range(11)] == [
+        k % tasks for k in range(11)
+    ]
     # The task of an episode depends only on its index, not on the step.
-    assert scenario.task_at(7, 4, None) == scenario.task_at(190, 4, None) == 1
+    assert scenario.task_for_new_episode(7, 4) == scenario.task_for_new_episode(190, 4) == 1
 
 
 def test_make_scenario_picks_by_strategy() -> None:

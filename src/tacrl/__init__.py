@@ -1,3 +1,11 @@
-"""tacrl: task-agnostic continual reinforcement learning."""
+"""tacrl: task-agnostic continual reinforcement learning.
 
-__version__ = "0.1.0"
+Importing ``tacrl`` registers the gymnasium env ``tacrl/QuadraticOptimization-v0``, as env
+packages do: ``import tacrl; gymnasium.make("tacrl/QuadraticOptimization-v0")``.
+"""
+
+__version__ = "0.2.0"
+
+from tacrl import envs as _envs  # registers the env (after __version__ on purpose)
+
+del _envs

@@ -8,6 +8,12 @@ its task, so that
   (:meth:`ReplayStore.gather`, the training side of :mod:`tacrl.models.history`), and
 - whole episodes can be moved and evicted task by task (:meth:`ReplayStore.absorb`, the
   "balanced FIFO" used by experience replay when its old-task store is full).
+
+Eviction always removes whole episodes, both when the ring is full and in ``absorb``: a row is
+kept only with every earlier step of its episode that its window could reach, so a training
+window is exactly the window the agent saw when it acted. The one exception is an episode
+longer than the store itself, which can only be kept in part (its newest rows); the first
+``h - 1`` kept rows of such an episode then have windows zero-padded where acting saw data.
 """
 
 from __future__ import annotations
@@ -53,7 +59,13 @@ class Transition:
 
 
 class ReplayStore:
-    """A ring buffer of at most ``capacity`` transitions; the oldest row is overwritten first."""
+    """A ring buffer of at most ``capacity`` transitions that evicts whole episodes, oldest first.
+
+    The stored rows are the ring positions ``tail, tail + 1, ..., pos - 1`` (mod ``capacity``),
+    ``size`` of them. When a row arrives at a full store, the oldest *episode* is dropped as a
+    whole (its rows become free), so between ``capacity - L + 1`` and ``capacity`` rows are
+    kept with episodes of length ``L``.
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.capacity = capacity
@@ -71,12 +83,15 @@ class ReplayStore:
         self.prev_reward = torch.zeros(capacity, device=device)
         self.size = 0
         self.pos = 0  # next row to write
+        self.tail = 0  # oldest stored row
 
     def __len__(self) -> int:
         return self.size
 
     def add(self, t: Transition) -> None:
-        """Write one transition, overwriting the oldest row when full."""
+        """Write one transition; a full store first drops its oldest episode."""
+        if self.size == self.capacity:
+            self._evict_oldest_episode()
         i = self.pos
         self.obs[i] = t.obs
         self.action[i] = t.action
@@ -89,20 +104,45 @@ class ReplayStore:
         self.prev_action[i] = t.prev_action
         self.prev_reward[i] = t.prev_reward
         self.pos = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.size += 1
+
+    def _evict_oldest_episode(self) -> None:
+        """Free the rows of the oldest stored episode (all of it, see the module docstring);
+        if it is the only episode stored (longer than the store), only its oldest row."""
+        length = self._oldest_episode_length()
+        if length == self.size:
+            length = 1
+        freed = (self.tail + torch.arange(length, device=self.device)) % self.capacity
+        self.episode[freed] = -1
+        self.tail = (self.tail + length) % self.capacity
+        self.size -= length
+
+    def _oldest_episode_length(self) -> int:
+        """Stored rows of the oldest episode (episodes are contiguous in ring order)."""
+        oldest = self.episode[self.tail]
+        counted, chunk = 0, 1024
+        while counted < self.size:
+            n = min(chunk, self.size - counted)
+            rows = (self.tail + counted + torch.arange(n, device=self.device)) % self.capacity
+            other = torch.nonzero(self.episode[rows] != oldest)
+            if other.numel():
+                return counted + int(other[0])
+            counted, chunk = counted + n, chunk * 2
+        return self.size
 
     def clear(self) -> None:
         self.episode.fill_(-1)
         self.size = 0
         self.pos = 0
+        self.tail = 0
 
     def sample_rows(self, n: int, generator: torch.Generator) -> Tensor:
-        """``n`` row indices drawn uniformly (with replacement) from the stored rows."""
+        """``n`` (physical) row indices drawn uniformly, with replacement, from the stored rows."""
         if self.size == 0:
             raise RuntimeError("cannot sample from an empty replay store")
-        return torch.randint(0, self.size, (n,), generator=generator, device=generator.device).to(
-            self.device
-        )
+        draw = torch.randint(0, self.size, (n,), generator=generator, device=generator.device)
+        draw = draw.to(self.device)
+        return draw if self.tail == 0 else (draw + self.tail) % self.capacity
 
     def gather(self, rows: Tensor, history_length: int | None, with_task: bool) -> Batch:
         """The batch of ``rows``, with history windows of ``history_length`` when asked.
@@ -140,16 +180,15 @@ class ReplayStore:
 
     def chronological_rows(self) -> Tensor:
         """Physical indices of the stored rows, oldest first."""
-        if self.size < self.capacity:
-            return torch.arange(self.size, device=self.device)
-        return (torch.arange(self.capacity, device=self.device) + self.pos) % self.capacity
+        return (torch.arange(self.size, device=self.device) + self.tail) % self.capacity
 
     def absorb(self, other: ReplayStore) -> None:
         """Append all rows of ``other`` (oldest first), then evict down to capacity.
 
         Eviction is balanced FIFO: while over capacity, drop the oldest episode of the task that
-        holds the most rows. When dropping a whole episode would overshoot, only its oldest rows
-        are dropped. The result is compact and chronological.
+        holds the most rows, always whole (so the store may end up to one episode short of
+        full), except an episode longer than the capacity, which keeps its newest rows. The
+        result is compact and chronological.
         """
         parts = {
             name: torch.cat(
@@ -168,25 +207,32 @@ class ReplayStore:
         self.size = n
         self.pos = n % self.capacity
 
+    def _written_rows(self) -> int:
+        """Physical rows ``[0, n)`` that may hold stored data (all once the ring wrapped)."""
+        return self.size if self.tail == 0 and self.pos == self.size else self.capacity
+
     def state_dict(self) -> dict[str, Tensor | int]:
         """The stored rows in their physical layout (sampling indexes rows physically, so an
-        exact resume needs the same layout) and the write position."""
+        exact resume needs the same layout), the write position and the oldest row."""
+        written = self._written_rows()
         state: dict[str, Tensor | int] = {
             # clone: a slice would drag the whole preallocated storage into the file
-            name: getattr(self, name)[: self.size].detach().cpu().clone()
+            name: getattr(self, name)[:written].detach().cpu().clone()
             for name in _FIELDS
         }
         state["size"] = self.size
         state["pos"] = self.pos
+        state["tail"] = self.tail
         return state
 
     def load_state_dict(self, state: dict[str, Tensor | int]) -> None:
         self.clear()
-        n = int(state["size"])
         for name in _FIELDS:
-            getattr(self, name)[:n] = state[name].to(self.device)  # type: ignore[union-attr]
-        self.size = n
+            rows = state[name]
+            getattr(self, name)[: len(rows)] = rows.to(self.device)  # type: ignore[union-attr,arg-type]
+        self.size = int(state["size"])
         self.pos = int(state["pos"])
+        self.tail = int(state["tail"])
 
     def nbytes(self) -> int:
         """Bytes held by the full-capacity tensors (the upper bound of a checkpoint's share)."""
@@ -212,14 +258,17 @@ def _balanced_fifo_keep(episode: Tensor, task: Tensor, capacity: int) -> Tensor:
     heapq.heapify(heap)
     start_cut = list(starts)  # first kept row of each segment
     excess = total - capacity
+    segments_left = len(starts)
     while excess > 0:
         neg_count, t = heapq.heappop(heap)
         s = queues[t][0]
         seg_len = ends[s] - start_cut[s]
-        dropped = min(seg_len, excess)
+        # Whole episodes only, but the last one left (longer than the capacity) is trimmed.
+        dropped = seg_len if segments_left > 1 else excess
         start_cut[s] += dropped
         if dropped == seg_len:
             queues[t].popleft()
+            segments_left -= 1
         excess -= dropped
         heapq.heappush(heap, (neg_count + dropped, t))
     kept = [

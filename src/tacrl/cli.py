@@ -10,13 +10,14 @@ import argparse
 import datetime as dt
 import json
 import sys
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from tacrl.config import RunConfig, set_by_path
 from tacrl.errors import ConfigError, DivergenceError, RunDirectoryError, TacrlError
-from tacrl.registry import METHODS, MODELS, resolve
+from tacrl.registry import METHODS, MODELS, benchmark_table, resolve
 
 # flag -> dotted config path; each flag's value is applied on top of --config.
 _FLAG_PATHS = {
@@ -50,8 +51,10 @@ _FLAG_PATHS = {
     "warmup_steps": "sac.warmup_steps",
     "burnin_steps": "sac.burnin_steps",
     "max_grad_norm": "sac.max_grad_norm",
+    "update_order": "sac.update_order",
     "auto_entropy": "sac.auto_entropy",
     "alpha": "sac.alpha",
+    "target_entropy": "sac.target_entropy",
     "eval_every": "eval.every",
     "eval_episodes": "eval.episodes",
     "log_every": "log_every",
@@ -102,8 +105,15 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--warmup-steps", type=int, help="steps of uniformly random actions at start")
     p.add_argument("--burnin-steps", type=int, help="steps before the first update")
     p.add_argument("--max-grad-norm", type=float, help="gradient-norm clip (0: off)")
+    p.add_argument(
+        "--update-order",
+        help="joint (all losses from the pre-update networks, one step) | sequential (critic 1st)",
+    )
     p.add_argument("--auto-entropy", choices=["on", "off"], help="automatic entropy tuning")
     p.add_argument("--alpha", type=float, help="(initial) entropy coefficient")
+    p.add_argument(
+        "--target-entropy", type=float, help="entropy target of auto tuning (default: -|A|)"
+    )
     p.add_argument("--eval-every", type=int, help="steps between evaluations")
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
     p.add_argument("--log-every", type=int, help="steps between training-diagnostic rows")
@@ -182,6 +192,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"final current return {s['final_current_return']:.2f}, "
         f"{s['steps_per_s']:.0f} steps/s"
     )
+    for warning in s["health"]["warnings"]:
+        print(f"tacrl: warning: {warning} (health in summary.json)", file=sys.stderr)
     return 0
 
 
@@ -249,13 +261,44 @@ def cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    print(f"{'method':<16} {'setting':<8} {'task info':<13} {'strategy':<11} {'model':<16} about")
-    for m in METHODS.values():
-        aware = "task-aware" if m.task_aware else "task-agnostic"
-        model = f"{m.encoder}/{m.head}"
+    if args.what in ("all", "methods"):
         print(
-            f"{m.name:<16} {m.setting:<8} {aware:<13} {m.strategy:<11} {model:<16} {m.description}"
+            f"{'method':<16} {'setting':<8} {'task info':<13} {'strategy':<11} {'model':<16} about"
         )
+        for m in METHODS.values():
+            aware = "task-aware" if m.task_aware else "task-agnostic"
+            model = f"{m.encoder}/{m.head}"
+            print(
+                f"{m.name:<16} {m.setting:<8} {aware:<13} {m.strategy:<11} {model:<16} "
+                f"{m.description}"
+            )
+    if args.what == "all":
+        print()
+    if args.what in ("all", "benchmarks"):
+        print(f"{'benchmark':<10} {'episode':>8} {'default steps':>16}  about; tasks in order")
+        for b in benchmark_table():
+            length = "env's" if b.episode_length is None else str(b.episode_length)
+            steps = (
+                f"{b.total_steps:,} total"
+                if b.steps_per_task is None
+                else f"{b.steps_per_task:,}/task"
+            )
+            print(f"{b.name:<10} {length:>8} {steps:>16}  {b.description}")
+            if b.tasks is None:
+                continue
+            unique = list(dict.fromkeys(b.tasks))
+            repeat = f" (these {len(unique)}, {len(b.tasks) // len(unique)} times)"
+            head = f"{len(b.tasks)} tasks{repeat if len(unique) < len(b.tasks) else ''}:"
+            print(
+                textwrap.fill(
+                    f"{head} {', '.join(unique)}",
+                    width=100,
+                    initial_indent=" " * 4,
+                    subsequent_indent=" " * 6,
+                    break_on_hyphens=False,
+                )
+            )
+        print("(quadratic: 4 tasks unless --tasks; --steps / --steps-per-task override the budget)")
     return 0
 
 
@@ -297,7 +340,14 @@ def make_parser() -> argparse.ArgumentParser:
     met.add_argument("--window", type=int, default=5, help="evaluations averaged for end points")
     met.set_defaults(func=cmd_metrics)
 
-    lst = sub.add_parser("list", help="list the available methods")
+    lst = sub.add_parser("list", help="list the methods and the benchmarks")
+    lst.add_argument(
+        "what",
+        nargs="?",
+        default="all",
+        choices=["all", "methods", "benchmarks"],
+        help="what to list (default: both)",
+    )
     lst.set_defaults(func=cmd_list)
     return parser
 

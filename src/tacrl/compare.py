@@ -97,6 +97,7 @@ def compare(
                 "final_current_return": summaries[(method, seed)]["final_current_return"],
                 "mean_global_return": summaries[(method, seed)]["mean_global_return"],
                 "steps_per_s": summaries[(method, seed)]["steps_per_s"],
+                "health_warnings": len(summaries[(method, seed)]["health"]["warnings"]),
                 "run_dir": str(run_dir),
             }
             for method, seed, _, run_dir in jobs
@@ -106,9 +107,19 @@ def compare(
     grouped = results.groupby("method", sort=False)[numeric]
     summary = grouped.mean().add_suffix("_mean").join(grouped.sem().add_suffix("_sem"))
     summary.insert(0, "runs", results.groupby("method", sort=False).size())
+    summary["final_global_return_median"] = results.groupby("method", sort=False)[
+        "final_global_return"
+    ].median()
+    summary["runs_with_health_warnings"] = (
+        results.assign(warned=results["health_warnings"] > 0)
+        .groupby("method", sort=False)["warned"]
+        .sum()
+    )
     summary = summary.reset_index()
-    random_return = random_policy_return(jobs[0][2], benchmark)
+    random_returns = random_policy_returns(jobs[0][2], benchmark)
+    random_return = sum(random_returns) / len(random_returns)
     summary["random_policy_return"] = random_return
+    summary["random_policy_current_return"] = random_returns[-1]
 
     out.mkdir(parents=True, exist_ok=True)
     for name, frame in [("results", results), ("summary", summary), ("curves", curves_df)]:
@@ -118,29 +129,35 @@ def compare(
     total = jobs[0][2].total_steps
     boundaries = [i * total // benchmark.num_tasks for i in range(benchmark.num_tasks)]
     title = f"{benchmark.name}: {benchmark.num_tasks} tasks, {total} steps, {len(seeds)} seeds"
-    plot_comparison(curves_df, boundaries, out / "comparison.png", title)
+    plot_comparison(curves_df, boundaries, out / "comparison.png", title, random_returns)
 
     print(format_summary(summary, len(seeds)))
-    print(f"uniformly random policy: global return {random_return:.2f} (same evaluation)")
+    warned = int(summary["runs_with_health_warnings"].sum())
+    if warned:
+        print(
+            f"{warned} of {len(jobs)} runs reported training-health warnings (state drift or "
+            "Q-value runaway): see 'health' in their summary.json"
+        )
     print(f"\nwrote {out}/summary.csv, results.csv, curves.csv and comparison.png")
     return summary
 
 
-def random_policy_return(config: RunConfig, benchmark: Benchmark) -> float:
-    """Global return of uniform random actions, with the run's evaluation settings."""
+def random_policy_returns(config: RunConfig, benchmark: Benchmark) -> list[float]:
+    """Return of uniform random actions on each task, with the run's evaluation settings
+    (their mean is the random policy's global return)."""
     evaluator = Evaluator(
         benchmark, config.eval.episodes, seed=config.seed, device=torch.device("cpu")
     )
     policy = UniformRandomPolicy(benchmark.act_dim, seed=config.seed)
-    results = evaluator.evaluate(lambda task: policy)
-    return float(sum(r.return_mean for r in results) / len(results))
+    return [float(r.return_mean) for r in evaluator.evaluate(lambda task: policy)]
 
 
 def format_summary(summary: pd.DataFrame, n_seeds: int) -> str:
-    """The per-method table as text: mean ± standard error over seeds."""
+    """The per-method table as text: mean ± standard error over seeds and the median of the
+    final global return, with the uniformly random policy (same evaluation) as the last row."""
     header = (
-        f"{'method':<14} {'final global return':>22} {'final current return':>22} "
-        f"{'mean global return':>21} {'steps/s':>8}"
+        f"{'method':<16} {'final global return':>22} {'median':>9} "
+        f"{'final current return':>22} {'mean global return':>21} {'steps/s':>8}"
     )
     lines = [f"Results over {n_seeds} seeds (mean ± standard error)", header, "-" * len(header)]
     for _, row in summary.iterrows():
@@ -150,8 +167,15 @@ def format_summary(summary: pd.DataFrame, n_seeds: int) -> str:
             return f"{row[f'{name}_mean']:.2f} ± {sem:.2f}"
 
         lines.append(
-            f"{row['method']:<14} {cell('final_global_return'):>22} "
+            f"{row['method']:<16} {cell('final_global_return'):>22} "
+            f"{row['final_global_return_median']:>9.2f} "
             f"{cell('final_current_return'):>22} {cell('mean_global_return'):>21} "
             f"{row['steps_per_s_mean']:>8.0f}"
         )
+    first = summary.iloc[0]
+    lines.append(
+        f"{'random policy':<16} {first['random_policy_return']:>22.2f} "
+        f"{first['random_policy_return']:>9.2f} {first['random_policy_current_return']:>22.2f} "
+        f"{first['random_policy_return']:>21.2f} {'-':>8}"
+    )
     return "\n".join(lines)

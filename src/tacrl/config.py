@@ -27,6 +27,7 @@ HEADS = ("single", "multi", "tamh")
 STRATEGIES = ("finetuning", "er", "mtl", "independent")
 TASK_INFO = ("aware", "agnostic")
 DEVICES = ("cpu", "cuda", "auto")
+UPDATE_ORDERS = ("joint", "sequential")
 
 
 def _range(lo: float, hi: float = math.inf) -> dict[str, Any]:
@@ -95,7 +96,9 @@ class SACConfig:
     batch_size: int = field(default=128, metadata=_range(1))
     auto_entropy: bool | None = None
     alpha: float = field(default=0.2, metadata=_range(0.0))
+    target_entropy: float | None = None  # None: -|A|, the usual heuristic
     max_grad_norm: float | None = field(default=None, metadata=_range(0.0))
+    update_order: str = field(default="joint", metadata=_choices(*UPDATE_ORDERS))
     warmup_steps: int = field(default=100, metadata=_range(0))
     burnin_steps: int = field(default=100, metadata=_range(0))
 

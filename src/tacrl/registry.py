@@ -15,7 +15,7 @@ import copy
 import difflib
 from dataclasses import dataclass
 
-from tacrl.config import RunConfig, check_fields
+from tacrl.config import BENCHMARKS, RunConfig, check_fields
 from tacrl.envs.metaworld import BENCHMARK_TASKS as METAWORLD_TASKS
 from tacrl.envs.metaworld import DEFAULT_EPISODE_LENGTH as METAWORLD_EPISODE_LENGTH
 from tacrl.envs.metaworld import DEFAULT_STEPS_PER_TASK as METAWORLD_STEPS_PER_TASK
@@ -87,6 +87,48 @@ MODELS: dict[str, tuple[str, str]] = {
 }
 
 
+@dataclass(frozen=True)
+class BenchmarkInfo:
+    """What ``tacrl list benchmarks`` shows of one benchmark: its tasks in order and the
+    defaults a run of it takes (episode length, steps per task), as :func:`resolve` fills them."""
+
+    name: str
+    tasks: tuple[str, ...] | None  # None: the user names the tasks (gym, metaworld)
+    episode_length: int | None  # None: each env's registered limit (gym)
+    steps_per_task: int | None  # None: the default is a total over however many tasks are named
+    total_steps: int
+    description: str
+
+
+def benchmark_table() -> list[BenchmarkInfo]:
+    """Every benchmark with the defaults a run of it gets (read back from :func:`resolve`)."""
+    rows = []
+    about = {
+        "quadratic": "Quadratic Optimization (--tasks K --dims D --task-seed S)",
+        "gym": "any gymnasium envs with matching spaces (--tasks Pendulum-v1,...)",
+        "cw10": "Continual World, Meta-World v3",
+        "cw20": "Continual World: CW10 twice",
+        "mw20": "the paper's MW20: first 20 MT50 tasks",
+        "mt10": "Meta-World MT10 (multi-task)",
+        "metaworld": "any Meta-World v3 task sequence (--tasks hammer,push,...)",
+    }
+    for name in BENCHMARKS:
+        cfg = RunConfig(method="er")
+        cfg.benchmark.name = name
+        if name == "gym":
+            cfg.benchmark.env_ids = ["Pendulum-v1"]
+        elif name == "metaworld":
+            cfg.benchmark.env_ids = ["reach"]
+        resolved = resolve(cfg)
+        bench, total = resolved.benchmark, int(resolved.total_steps or 0)
+        tasks: tuple[str, ...] | None = METAWORLD_TASKS.get(name)
+        if name == "quadratic":
+            tasks = tuple(f"quadratic-{i}" for i in range(bench.num_tasks))
+        per_task = None if tasks is None else total // len(tasks)
+        rows.append(BenchmarkInfo(name, tasks, bench.episode_length, per_task, total, about[name]))
+    return rows
+
+
 def get_method(name: str) -> MethodSpec:
     """The registry row for ``name``, or a ConfigError listing the valid names."""
     if name not in METHODS:
@@ -111,6 +153,12 @@ def resolve(config: RunConfig) -> RunConfig:
     cfg.model.head = cfg.model.head or method.head
     if cfg.sac.auto_entropy is None:
         cfg.sac.auto_entropy = cfg.strategy.name != "mtl"
+    if cfg.sac.auto_entropy and cfg.sac.alpha <= 0:
+        raise ConfigError(
+            f"sac.alpha: the initial entropy coefficient must be > 0 with automatic entropy "
+            f"tuning (it is learned as log(alpha)), got {cfg.sac.alpha!r}; "
+            "alpha 0 is allowed only with auto_entropy off"
+        )
     if cfg.sac.max_grad_norm is None:
         if cfg.strategy.name == "independent":
             cfg.sac.max_grad_norm = 0.0

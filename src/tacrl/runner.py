@@ -1,8 +1,9 @@
 """The training loop: one loop for continual and multi-task runs.
 
-Per environment step: the scenario says which task is live (a switch cuts the episode), the agent
-acts (uniformly random during warm-up), the strategy stores the transition and, after the
-burn-in, draws a batch for one SAC update. Every ``eval.every`` steps the evaluator runs
+Per environment step: if the scenario starts a new task at this step, the running episode (if
+any) is cut and the strategy is told, exactly once per switch (:meth:`Runner._switch_task`);
+then the agent acts (uniformly random during warm-up), the strategy stores the transition and,
+after the burn-in, draws a batch for one SAC update. Every ``eval.every`` steps the evaluator runs
 deterministic episodes on every task; results go to the run directory (see :mod:`tacrl.io`).
 
 Reliability: every ``checkpoint_every`` steps, and when SIGTERM/SIGINT arrives, the whole run
@@ -38,6 +39,7 @@ from tacrl.envs.base import Benchmark, env_rng_state, set_env_rng_state
 from tacrl.envs.factory import make_benchmark
 from tacrl.errors import CheckpointError, ConfigError, DivergenceError, RunDirectoryError
 from tacrl.evaluation import Evaluator, aggregate
+from tacrl.health import training_health
 from tacrl.io import atomic_write_text, prepare_run_dir, write_csv, write_json
 from tacrl.models.history import RollingHistory
 from tacrl.models.networks import ModelSpec
@@ -64,6 +66,7 @@ class _Episode:
     step: int = 0
     ret: float = 0.0
     prev_reward: float = 0.0
+    max_state_norm: float = 0.0  # largest L2 norm of an observation so far (health signal)
     actions: list[torch.Tensor] = field(default_factory=list)
 
 
@@ -157,6 +160,8 @@ class Runner:
         self.step = 0
         self.episodes_started = 0
         self.episode: _Episode | None = None
+        self.live_task = 0  # the task of the latest training step ("current" in evaluations)
+        self.task_switches: list[int] = []  # steps at which the strategy was told of a switch
         self.metrics_rows: list[dict[str, Any]] = []
         self.train_rows: list[dict[str, Any]] = []
         self.episode_rows: list[dict[str, Any]] = []
@@ -226,17 +231,15 @@ class Runner:
     def _train_step(self) -> None:
         cfg, device, act_dim = self.config, self.device, self.benchmark.act_dim
         step = self.step
+        new_task = self.scenario.switch_at(step)
+        if new_task is not None:
+            self._switch_task(new_task, step)
         episode = self.episode
-        live_task = self.scenario.task_at(
-            step, self.episodes_started, None if episode is None else episode.task
-        )
-        if episode is not None and live_task != episode.task:
-            # A task switch truncates the running episode.
-            self.episode_rows.append(_episode_row(episode, step, cut_by_task_switch=True))
-            self.strategy.on_task_start(live_task, step)
-            episode = None
         if episode is None:
-            episode = self._start_episode(self.scenario.task_at(step, self.episodes_started, None))
+            episode = self._start_episode(
+                self.scenario.task_for_new_episode(step, self.episodes_started)
+            )
+        self.live_task = episode.task
         agent = self.strategy.agent
 
         agent_step = step - self.strategy.agent_started_at
@@ -252,6 +255,7 @@ class Runner:
             action.cpu().numpy()
         )
         next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+        episode.max_state_norm = max(episode.max_state_norm, float(np.linalg.norm(next_obs)))
         reward = float(reward)
         self.strategy.store(
             Transition(
@@ -288,6 +292,17 @@ class Runner:
                     {"step": step + 1, **{k: float(v) for k, v in diagnostics.items()}}
                 )
 
+    def _switch_task(self, task: int, step: int) -> None:
+        """Task ``task`` starts at ``step``: cut the running episode, if one runs across the
+        boundary (it ends truncated, so it is bootstrapped), and tell the strategy. Called for
+        every switch, whether or not an episode ended right before it; the next episode (and
+        with it the history window) starts fresh on the new task."""
+        if self.episode is not None:
+            self.episode_rows.append(_episode_row(self.episode, step, cut_by_task_switch=True))
+            self.episode = None
+        self.strategy.on_task_start(task, step)
+        self.task_switches.append(step)
+
     def _start_episode(self, task: int) -> _Episode:
         if task in self.train_envs:
             env = self.train_envs[task]
@@ -306,17 +321,14 @@ class Runner:
             obs=obs_t,
             prev_action=torch.zeros(self.benchmark.act_dim, device=self.device),
             start_rng=start_rng,
+            max_state_norm=float(np.linalg.norm(obs)),
         )
         self.episodes_started += 1
         self.episode = episode
         return episode
 
     def _evaluate(self) -> dict[str, Any]:
-        current = self.scenario.task_at(
-            self.step - 1,
-            self.episodes_started,
-            None if self.episode is None else self.episode.task,
-        )
+        current = self.live_task
         results = self.evaluator.evaluate(self.strategy.agent_for_task)
         row = {"step": self.step, "current_task": current, **aggregate(results, current)}
         self.metrics_rows.append(row)
@@ -338,6 +350,7 @@ class Runner:
                 "step": ep.step,
                 "ret": ep.ret,
                 "prev_reward": ep.prev_reward,
+                "max_state_norm": ep.max_state_norm,
                 "actions": torch.stack(ep.actions).cpu(),
             }
         return {
@@ -345,6 +358,8 @@ class Runner:
             "config": self.config.to_dict(),
             "step": self.step,
             "episodes_started": self.episodes_started,
+            "live_task": self.live_task,
+            "task_switches": self.task_switches,
             "episode": episode_state,
             "history": None if self.history is None else self.history.window.cpu(),
             "strategy": self.strategy.state_dict(),
@@ -375,6 +390,8 @@ class Runner:
         _check_same_config(state["config"], self.config.to_dict())
         self.step = int(state["step"])
         self.episodes_started = int(state["episodes_started"])
+        self.live_task = int(state["live_task"])
+        self.task_switches = [int(s) for s in state["task_switches"]]
         self.strategy.load_state_dict(state["strategy"])
         for task, rng_state in state["train_envs"].items():
             env = self.train_envs[int(task)] = self.benchmark.tasks[int(task)].make_env()
@@ -422,6 +439,7 @@ class Runner:
             step=int(saved["step"]),
             ret=float(saved["ret"]),
             prev_reward=float(saved["prev_reward"]),
+            max_state_norm=float(saved["max_state_norm"]),
             actions=[a.to(self.device) for a in actions],
         )
 
@@ -478,6 +496,9 @@ class Runner:
             "benchmark": self.benchmark.name,
             "tasks": [t.name for t in self.benchmark.tasks],
             "task_boundaries": self.scenario.boundaries,
+            # Steps at which the strategy was actually told of a switch: equal to
+            # task_boundaries[1:] in a continual run that got that far, empty for multi-task.
+            "task_switches": list(self.task_switches),
             "total_steps": cfg.total_steps,
             "steps_done": self.step,
             "seed": cfg.seed,
@@ -518,6 +539,9 @@ class Runner:
         )
         if "global_success" in metrics:
             summary["final_global_success"] = float(last["global_success"])
+        summary["health"] = training_health(
+            self.episode_rows, self.train_rows, self.config.sac.warmup_steps
+        )
         if self.out_dir is not None:
             self._write_tables()
             title = f"{self.config.method} on {self.benchmark.name} (seed {self.config.seed})"
@@ -563,5 +587,6 @@ def _episode_row(episode: _Episode, end_step: int, cut_by_task_switch: bool) -> 
         "episode": episode.index,
         "return": episode.ret,
         "length": episode.step,
+        "max_state_norm": episode.max_state_norm,
         "cut_by_task_switch": cut_by_task_switch,
     }

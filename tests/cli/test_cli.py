@@ -82,6 +82,8 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--buffer-size", "-5"], "strategy.buffer_size"),
         (["--set", "sac.gama=0.9"], "did you mean 'sac.gamma'"),
         (["--benchmark", "gym", "--tasks", "NoSuchEnv-v0"], "tasks"),
+        (["--alpha", "0"], "sac.alpha: the initial entropy coefficient must be > 0"),
+        (["--alpha", "0", "--method", "mtl", "--auto-entropy", "on"], "sac.alpha"),
     ],
 )
 def test_bad_input_is_one_line_error_before_work(
@@ -93,6 +95,46 @@ def test_bad_input_is_one_line_error_before_work(
     assert message in err
     assert len(err.splitlines()) == 1
     assert not out.exists()
+
+
+def test_fixed_alpha_zero_is_plain_actor_critic(tmp_path: Path) -> None:
+    out = tmp_path / "alpha0"
+    args = ["run", *TINY, "--alpha", "0", "--auto-entropy", "off", "--out", str(out)]
+    assert main(args) == 0
+    train = pd.read_csv(out / "train.csv")
+    assert (train["alpha"] == 0.0).all() and train["critic_loss"].notna().all()
+
+
+def test_list_benchmarks_shows_tasks_episode_length_and_steps(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from tacrl.envs.metaworld import CW10
+
+    assert main(["list", "benchmarks"]) == 0
+    out = capsys.readouterr().out
+    assert "method" not in out.splitlines()[0]
+    cw10 = next(line for line in out.splitlines() if line.startswith("cw10 "))
+    assert " 200 " in cw10 and "1,000,000/task" in cw10
+    text = " ".join(out.split())
+    assert ", ".join(CW10) in text  # in Continual World's order
+    quadratic = next(line for line in out.splitlines() if line.startswith("quadratic "))
+    assert " 100 " in quadratic and "5,000/task" in quadratic
+    for name in ("gym", "cw20", "mw20", "mt10", "metaworld"):
+        assert any(line.startswith(name + " ") for line in out.splitlines()), name
+
+
+def test_import_tacrl_registers_the_quadratic_env() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, tacrl; "
+        "env = gym.make('tacrl/QuadraticOptimization-v0'); "
+        "print(env.reset(seed=0)[0].shape)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "(2,)"
 
 
 def test_existing_run_directory_is_not_overwritten(

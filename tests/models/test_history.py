@@ -158,15 +158,26 @@ def test_gather_without_history_leaves_windows_unset() -> None:
 def test_ring_overwrite_never_mixes_episodes(lengths: list[int], capacity: int, h: int) -> None:
     """After the ring wraps, a window holds the true tuple of its own episode or zeros, never
     a tuple from another episode (nor a newer tuple of the same, longer-than-capacity, one:
-    the 10-step episode is longer than some capacities)."""
+    the 10-step episode is longer than some capacities). Whole-episode eviction makes every
+    window equal to the acting window, except in an episode longer than the ring."""
     store, records, refs = _simulate(lengths, h, capacity=capacity, seed=capacity)
     total = len(records)
-    assert total > capacity and len(store) == capacity
-    # Which (episode, step) still lives in the store: the last `capacity` written rows.
-    alive = {(r.episode, r.step) for r in records[total - capacity :]}
+    # Reference eviction: a full ring drops its oldest episode whole, or only the oldest row
+    # when that episode is the only one stored.
+    kept: list[tuple[int, int]] = []
+    for rec in records:
+        if len(kept) == capacity:
+            oldest = kept[0][0]
+            n = sum(1 for e, _ in kept if e == oldest)
+            del kept[: 1 if n == len(kept) else n]
+        kept.append((rec.episode, rec.step))
+    alive = set(kept)
+    assert total > capacity and len(store) == len(kept)
+    assert {(r.episode, r.step) for r in records} - alive  # the ring did evict
     write_row = {(r.episode, r.step): n % capacity for n, r in enumerate(records)}
-    for n in range(total - capacity, total):
-        rec = records[n]
+    for n, rec in enumerate(records):
+        if (rec.episode, rec.step) not in alive:
+            continue
         row = torch.tensor([write_row[(rec.episode, rec.step)]])
         batch = store.gather(row, h, with_task=False)
         assert batch.history is not None and batch.next_history is not None
@@ -175,15 +186,16 @@ def test_ring_overwrite_never_mixes_episodes(lengths: list[int], capacity: int, 
         for k in range(h):
             i = rec.step - (h - 1 - k)
             if i >= 0 and (rec.episode, i) not in alive:
-                expected[k] = 0.0  # that tuple was overwritten: padding, not someone else's data
+                expected[k] = 0.0  # that tuple was evicted: padding, not someone else's data
             j = i + 1  # the next window is shifted by one step
             if 0 <= j <= rec.step and (rec.episode, j) not in alive:
                 expected_next[k] = 0.0
         torch.testing.assert_close(batch.history[0], expected, rtol=0, atol=0)
         torch.testing.assert_close(batch.next_history[0], expected_next, rtol=0, atol=0)
-        if all((rec.episode, rec.step - o) in alive for o in range(min(rec.step + 1, h))):
-            # Nothing it needs was overwritten: identical to the acting window.
+        if lengths[rec.episode] <= capacity:
+            # Its episode fits in the ring, so it was kept whole: the acting window exactly.
             torch.testing.assert_close(batch.history[0], rec.window, rtol=0, atol=0)
+            torch.testing.assert_close(batch.next_history[0], rec.next_window, rtol=0, atol=0)
 
 
 def test_rolling_history_parallel_envs_restart_independently() -> None:

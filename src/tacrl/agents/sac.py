@@ -42,7 +42,9 @@ class SAC:
         # The entropy coefficient is learned in log-space; a fixed alpha is the same tensor, frozen.
         self.log_alpha = torch.tensor(float(config.alpha), device=self.device).log()
         self.log_alpha.requires_grad_(bool(config.auto_entropy))
-        self.target_entropy = -float(act_dim)
+        self.target_entropy = (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
         self._actor_params = list(self.actor.parameters())
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
@@ -76,11 +78,17 @@ class SAC:
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step on critic, actor and entropy coefficient. Returns diagnostics.
 
-        All three losses are computed from the same pre-update parameters and applied in one
-        optimiser step (as in the original softlearning implementation). Their parameter sets are
-        disjoint, so one backward pass over their sum gives each exactly its own gradient.
+        ``update_order`` (see :class:`~tacrl.config.SACConfig`) decides when the critic moves:
+
+        - ``joint``: all three losses are computed from the same pre-update parameters and
+          applied in one optimiser step (the original softlearning implementation, and the
+          paper's code). Their parameter sets are disjoint, so one backward pass over their sum
+          gives each exactly its own gradient.
+        - ``sequential``: the critic takes its step first and the actor loss is computed on the
+          updated critic (Stable-Baselines3, CleanRL, SpinningUp).
         """
         cfg = self.config
+        sequential = cfg.update_order == "sequential"
         alpha = self.log_alpha.detach().exp()
 
         # Critic: regress both Q-networks on the soft Bellman target of the target critic.
@@ -97,6 +105,11 @@ class SAC:
         critic_context = self.critic.encoder(batch.task, batch.history)
         q = self.critic.q_values(batch.obs, batch.action, critic_context, batch.task)  # [2, B]
         critic_loss = 0.5 * (q - target_q).pow(2).mean(1).sum()
+        culprits = {"q_values": q, "target_q": target_q, "critic_loss": critic_loss}
+        if sequential:
+            critic_grad_norm, _ = self._step(critic_loss, culprits, critic=True, actor=False)
+            with torch.no_grad():  # the updated critic's context, for the actor loss below
+                critic_context = self.critic.encoder(batch.task, batch.history)
 
         # Actor: maximise the critic's soft value. The critic is frozen here, so the actor loss
         # sends gradients only through the action (none wasted on, or leaked into, critic weights).
@@ -105,33 +118,18 @@ class SAC:
         q_pi = self.critic.q_values(batch.obs, action, _detach(critic_context), batch.task).amin(0)
         self.critic.requires_grad_(True)
         actor_loss = (alpha * log_prob - q_pi).mean()
-        loss = critic_loss + actor_loss
+        loss = actor_loss if sequential else critic_loss + actor_loss
 
-        # Entropy coefficient: move the policy entropy towards the target -|A|.
+        # Entropy coefficient: move the policy entropy towards the target (default -|A|).
         if cfg.auto_entropy:
             alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
             loss = loss + alpha_loss
 
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        critic_grad_norm = self._clip(self._critic_params)
-        actor_grad_norm = self._clip(self._actor_params)
-        # Divergence guard: refuse the step (parameters stay finite) and name the culprit.
-        watched = [loss] if critic_grad_norm is None else [loss, critic_grad_norm, actor_grad_norm]
-        if not bool(torch.isfinite(torch.stack(watched)).all()):
-            raise DivergenceError(
-                _first_nonfinite(
-                    q_values=q,
-                    target_q=target_q,
-                    critic_loss=critic_loss,
-                    log_prob=log_prob,
-                    actor_loss=actor_loss,
-                    critic_gradient=critic_grad_norm,
-                    actor_gradient=actor_grad_norm,
-                    loss=loss,
-                )
-            )
-        self.optimizer.step()
+        culprits.update(log_prob=log_prob, actor_loss=actor_loss)
+        if sequential:
+            _, actor_grad_norm = self._step(loss, culprits, critic=False, actor=True)
+        else:
+            critic_grad_norm, actor_grad_norm = self._step(loss, culprits, critic=True, actor=True)
 
         # Target critic: Polyak averaging, target <- target + tau * (critic - target).
         with torch.no_grad():
@@ -153,13 +151,39 @@ class SAC:
             diagnostics["actor_grad_norm"] = actor_grad_norm
         return diagnostics
 
+    def _step(
+        self, loss: Tensor, culprits: dict[str, Tensor], *, critic: bool, actor: bool
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """Backpropagate ``loss``, clip the gradient norms of the networks it trains, check
+        for divergence and take the optimiser step (parameters without a gradient are left
+        alone by Adam). Returns the critic's and the actor's norms before clipping (None where
+        not clipped)."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        critic_grad_norm = self._clip(self._critic_params) if critic else None
+        actor_grad_norm = self._clip(self._actor_params) if actor else None
+        # Divergence guard: refuse the step (parameters stay finite) and name the culprit.
+        watched = [loss, *(n for n in (critic_grad_norm, actor_grad_norm) if n is not None)]
+        if not bool(torch.isfinite(torch.stack(watched)).all()):
+            raise DivergenceError(
+                _first_nonfinite(
+                    **culprits,
+                    critic_gradient=critic_grad_norm,
+                    actor_gradient=actor_grad_norm,
+                    loss=loss,
+                )
+            )
+        self.optimizer.step()
+        return critic_grad_norm, actor_grad_norm
+
     def check_parameters(self) -> None:
         """Raise :class:`DivergenceError` if any network parameter is non-finite."""
         for name, module in (("actor", self.actor), ("critic", self.critic)):
             norms = torch._foreach_norm(list(module.parameters()))
             if not bool(torch.isfinite(torch.stack(norms)).all()):
                 raise DivergenceError(f"{name} parameters")
-        if not bool(torch.isfinite(self.log_alpha)):
+        # A fixed alpha of 0 is log(alpha) = -inf by design; only a learned one can diverge.
+        if self.config.auto_entropy and not bool(torch.isfinite(self.log_alpha)):
             raise DivergenceError("entropy coefficient")
 
     def _clip(self, params: Any) -> Tensor | None:
