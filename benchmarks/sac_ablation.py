@@ -244,28 +244,102 @@ def _iqm(values: pd.Series) -> float:
     return float(v[n // 4 : n - n // 4].mean()) if n else float("nan")
 
 
+def _random_returns(settings: list[str]) -> dict[str, float]:
+    """The uniformly random policy's global return per setting (seed 0's evaluation)."""
+    from tacrl.compare import random_policy_returns
+    from tacrl.config import RunConfig
+    from tacrl.envs.factory import make_benchmark
+    from tacrl.registry import resolve
+
+    out = {}
+    for name in settings:
+        dims, tasks = (int(part[1:]) for part in name.split("-"))
+        cfg = RunConfig(method="finetuning", total_steps=1000 * tasks)
+        cfg.benchmark.num_tasks, cfg.benchmark.dims = tasks, dims
+        cfg = resolve(cfg)
+        returns = random_policy_returns(cfg, make_benchmark(cfg.benchmark))
+        out[name] = float(np.mean(returns))
+    return out
+
+
 def report(rows: pd.DataFrame, out: Path) -> str:
-    """The markdown tables: per setting x method, each variant's median / IQM / collapses."""
-    lines = []
+    """Markdown: per method, variants x settings (median final global return and collapses),
+    the per-seed table of the issue's setting, the mechanism and the health calibration."""
     rows = rows.copy()
     rows["collapsed"] = rows["final_global_return"] < COLLAPSE
-    for (setting, method), group in rows.groupby(["setting", "method"], sort=False):
+    settings = list(dict.fromkeys(rows["setting"]))
+    randoms = _random_returns(settings)
+    lines = [
+        "Cells: median final global return over seeds, and in brackets the number of seeds "
+        f"that collapsed (final global return below {COLLAPSE:.0f}) / seeds.",
+    ]
+    for method in dict.fromkeys(rows["method"]):
         if method == "sb3-sac":
             continue
-        lines.append(f"\n#### {setting}, {method}\n")
-        lines.append("| variant | median | IQM | min | collapses (< -500) |")
-        lines.append("| --- | --- | --- | --- | --- |")
-        blocks = [group]
-        sb3 = rows[(rows["setting"] == setting) & (rows["method"] == "sb3-sac")]
-        if method == "finetuning" and len(sb3):
-            blocks.append(sb3)
+        shown = [
+            x for x in settings if len(rows[(rows["method"] == method) & (rows["setting"] == x)])
+        ]
+        lines += [f"\n#### {method}\n", "| variant | " + " | ".join(shown) + " |"]
+        lines.append("| --- " * (len(shown) + 1) + "|")
+        blocks = [rows[rows["method"] == method]]
+        if method == "finetuning":
+            blocks.append(rows[rows["method"] == "sb3-sac"])
         for block in blocks:
-            for variant, g in block.groupby("variant", sort=False):
-                r = g["final_global_return"]
-                lines.append(
-                    f"| {variant} | {r.median():.1f} | {_iqm(r):.1f} | {r.min():.1f} | "
-                    f"{int(g['collapsed'].sum())}/{len(g)} |"
-                )
+            for variant in dict.fromkeys(block["variant"]):
+                cells = []
+                for setting in shown:
+                    g = block[(block["variant"] == variant) & (block["setting"] == setting)]
+                    r = g["final_global_return"]
+                    cells.append(
+                        f"{r.median():.1f} ({int(g['collapsed'].sum())}/{len(g)})" if len(g) else ""
+                    )
+                lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+        lines.append(
+            "| uniformly random | " + " | ".join(f"{randoms[x]:.1f}" for x in shown) + " |"
+        )
+
+    issue = rows[(rows["setting"] == "d4-t1") & (rows["method"].isin(["finetuning", "sb3-sac"]))]
+    if len(issue):
+        table = issue.pivot_table(
+            index="variant", columns="seed", values="final_global_return", sort=False
+        )
+        lines += ["\n#### The issue's setting (d4-t1, one task, 3,000 steps), every seed\n"]
+        lines.append("| variant | " + " | ".join(str(c) for c in table.columns) + " | median |")
+        lines.append("| --- " * (len(table.columns) + 2) + "|")
+        for variant, values in table.iterrows():
+            cells = " | ".join(f"{v:,.0f}" for v in values)
+            lines.append(f"| {variant} | {cells} | {values.median():,.1f} |")
+
+    tacrl_runs = rows[rows["method"] != "sb3-sac"]
+    if "alpha_last_third" in tacrl_runs:
+        lines += [
+            "\n#### Mechanism: entropy coefficient and clipped critic steps\n",
+            "| runs | n | median alpha (last third) | median entropy | median critic grad norm "
+            "before clipping (clip-1 runs) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        auto = tacrl_runs[tacrl_runs["variant"].isin(["old-default", "alpha1", "sequential"])]
+        for label, g in (("collapsed", auto[auto["collapsed"]]), ("not", auto[~auto["collapsed"]])):
+            clipped = g[g["variant"].isin(["old-default", "alpha1", "sequential"])]
+            lines.append(
+                f"| auto-entropy, clip 1, {label} | {len(g)} | "
+                f"{g['alpha_last_third'].median():.3f} | {g['entropy_last_third'].median():.2f} | "
+                f"{clipped['critic_grad_norm_last_third'].median():.1f} |"
+            )
+    if "health_warnings" in tacrl_runs:
+        warned = tacrl_runs["health_warnings"] > 0
+        beats_random = tacrl_runs["final_global_return"] > tacrl_runs["setting"].map(randoms)
+        lines += [
+            "\n#### Health warnings against outcomes (all tacrl runs)\n",
+            "| outcome | runs | with a warning |",
+            "| --- | --- | --- |",
+        ]
+        for label, mask in (
+            ("collapsed (< -500)", tacrl_runs["collapsed"]),
+            ("between", ~tacrl_runs["collapsed"] & ~beats_random),
+            ("above the random policy", beats_random),
+        ):
+            lines.append(f"| {label} | {int(mask.sum())} | {int((warned & mask).sum())} |")
     text = "\n".join(lines) + "\n"
     (out / "ablation.md").write_text(text)
     return text

@@ -190,17 +190,21 @@ def test_boundary_values_are_accepted() -> None:
 def test_resolve_fills_method_defaults() -> None:
     rl3 = resolve(RunConfig.from_dict({"method": "3rl"}))
     assert (rl3.strategy.name, rl3.model.encoder, rl3.model.head) == ("er", "rnn", "single")
-    assert rl3.sac.auto_entropy is True
-    assert rl3.sac.max_grad_norm == 1.0
+    # Quadratic family (docs/sac-ablation.md): fixed alpha 0.2, no clipping.
+    assert (rl3.sac.auto_entropy, rl3.sac.alpha, rl3.sac.max_grad_norm) == (False, 0.2, 0.0)
+    assert rl3.sac.update_order == "joint"
     assert rl3.benchmark.episode_length == 100
 
     mtl = resolve(RunConfig.from_dict({"method": "mtl"}))
     assert (mtl.strategy.name, mtl.model.encoder) == ("mtl", "none")
-    assert mtl.sac.auto_entropy is False
-    assert mtl.sac.max_grad_norm == 1.0
+    assert (mtl.sac.auto_entropy, mtl.sac.max_grad_norm) == (False, 0.0)
 
     ft = resolve(RunConfig.from_dict({"method": "finetuning"}))
-    assert (ft.strategy.name, ft.model.encoder, ft.sac.auto_entropy) == ("finetuning", "none", True)
+    assert (ft.strategy.name, ft.model.encoder, ft.sac.auto_entropy) == (
+        "finetuning",
+        "none",
+        False,
+    )
     er_taskid = resolve(RunConfig.from_dict({"method": "er-taskid"}))
     assert (er_taskid.strategy.name, er_taskid.model.encoder) == ("er", "taskid")
 
@@ -214,8 +218,8 @@ def test_every_method_resolves_to_concrete_values(name: str) -> None:
         spec.encoder,
         spec.head,
     )
-    assert cfg.sac.auto_entropy is (spec.strategy != "mtl")
-    assert cfg.sac.max_grad_norm is not None
+    assert cfg.sac.auto_entropy is False and cfg.sac.alpha == 0.2  # the quadratic family
+    assert cfg.sac.max_grad_norm == 0.0
 
 
 def test_user_values_win_over_method_defaults() -> None:
@@ -233,8 +237,11 @@ def test_user_values_win_over_method_defaults() -> None:
     assert out.sac.auto_entropy is True
     assert out.sac.max_grad_norm == 0.0  # explicit 0 (clipping off) is not "unset"
     assert out.benchmark.episode_length == 20
-    off = resolve(RunConfig.from_dict({"method": "3rl", "sac": {"auto_entropy": False}}))
-    assert off.sac.auto_entropy is False
+    assert out.sac.alpha == 1.0  # automatic tuning starts from 1 unless alpha is given
+    on = resolve(RunConfig.from_dict({"method": "3rl", "sac": {"auto_entropy": True}}))
+    assert (on.sac.auto_entropy, on.sac.alpha) == (True, 1.0)
+    given = resolve(RunConfig.from_dict({"method": "3rl", "sac": {"alpha": 0.05}}))
+    assert (given.sac.auto_entropy, given.sac.alpha) == (False, 0.05)
 
 
 def test_resolve_does_not_modify_its_input() -> None:

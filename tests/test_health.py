@@ -32,7 +32,7 @@ class LinearDriftEnv(gym.Env):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         self._x = self._x + np.clip(action, -1, 1).astype(np.float32)
-        return self._x.copy(), float(self._x.sum()) / 100.0, False, False, {}
+        return self._x.copy(), float(self._x.sum()) / 10.0, False, False, {}
 
 
 if DRIFT_ENV not in gym.envs.registry:
@@ -77,6 +77,7 @@ def _drift_args(out: Path) -> list[str]:
     return [
         "run", "--benchmark", "gym", "--tasks", DRIFT_ENV, "--method", "finetuning",
         "--steps", "1500", "--hidden", "32,32", "--eval-every", "1500", "--eval-episodes", "2",
+        "--auto-entropy", "off", "--alpha", "0.05",  # a committed policy, whatever the defaults
         "--no-progress", "--threads", "1", "--out", str(out),
     ]  # fmt: skip
 

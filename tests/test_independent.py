@@ -54,7 +54,9 @@ def test_each_task_has_its_own_agent_and_old_agents_stay_frozen() -> None:
 def test_independent_defaults_follow_the_paper() -> None:
     from tacrl.registry import resolve
 
-    cfg = resolve(_config())
-    assert cfg.sac.max_grad_norm == 0.0  # no clipping for Independent
-    assert cfg.sac.auto_entropy is True
-    assert cfg.task_info == "aware"
+    cfg = _config()
+    cfg.benchmark.name = "cw10"
+    resolved = resolve(cfg)
+    assert resolved.sac.max_grad_norm == 0.0  # no clipping for Independent
+    assert resolved.sac.auto_entropy is True
+    assert resolved.task_info == "aware"

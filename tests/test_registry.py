@@ -15,8 +15,12 @@ PAPER_METHODS = {
 }  # fmt: skip
 
 
+# Beyond the paper: its ER and 3RL without task boundaries (recency oversampling).
+BOUNDARY_FREE_METHODS = {"er-ta", "3rl-ta"}
+
+
 def test_every_paper_method_is_registered() -> None:
-    assert set(METHODS) == PAPER_METHODS
+    assert set(METHODS) == PAPER_METHODS | BOUNDARY_FREE_METHODS
 
 
 @pytest.mark.parametrize(
@@ -48,10 +52,27 @@ def test_task_awareness_and_setting(name: str, aware: bool, setting: str) -> Non
         ("independent-rnn", 0.0, True),
     ],
 )
-def test_per_method_defaults_follow_the_paper(method: str, clip: float, entropy: bool) -> None:
-    cfg = resolve(RunConfig(method=method))
-    assert cfg.sac.max_grad_norm == clip
-    assert cfg.sac.auto_entropy is entropy
+@pytest.mark.parametrize("benchmark", ["cw10", "cw20", "mw20", "mt10"])
+def test_metaworld_defaults_follow_the_paper_table(
+    method: str, clip: float, entropy: bool, benchmark: str
+) -> None:
+    cfg = RunConfig(method=method)
+    cfg.benchmark.name = benchmark
+    resolved = resolve(cfg)
+    assert resolved.sac.max_grad_norm == clip
+    assert resolved.sac.auto_entropy is entropy
+    # The paper's code starts automatic tuning at log_alpha = 0; its fixed alpha is 0.2.
+    assert resolved.sac.alpha == (1.0 if entropy else 0.2)
+
+
+@pytest.mark.parametrize("method", ["er", "er-mh", "mtl", "independent", "3rl", "er-ta"])
+def test_quadratic_and_gym_defaults_follow_the_ablation(method: str) -> None:
+    quadratic = resolve(RunConfig(method=method)).sac
+    assert (quadratic.auto_entropy, quadratic.alpha, quadratic.max_grad_norm) == (False, 0.2, 0.0)
+    cfg = RunConfig(method=method)
+    cfg.benchmark.name, cfg.benchmark.env_ids = "gym", ["Pendulum-v1"]
+    gym = resolve(cfg).sac  # Stable-Baselines3's recipe
+    assert (gym.auto_entropy, gym.alpha, gym.max_grad_norm) == (True, 1.0, 0.0)
 
 
 def test_user_values_override_method_defaults() -> None:

@@ -86,7 +86,7 @@ def _continual(strategy: Strategy, tasks: int, episodes_per_task: int = 5) -> No
 
 
 def test_registry_names() -> None:
-    assert set(STRATEGIES) == {"finetuning", "er", "mtl", "independent"}
+    assert set(STRATEGIES) == {"finetuning", "er", "mtl", "independent", "er-ta"}
     for name, cls in STRATEGIES.items():
         assert cls.name == name
 

@@ -28,6 +28,9 @@ from torch import Tensor
 from tacrl.batch import Batch
 from tacrl.models.history import make_tuples
 
+UNKNOWN_TASK = -1
+"""The ``task`` column of rows whose task was not given to the strategy."""
+
 _FIELDS = (
     "obs",
     "action",
@@ -51,7 +54,7 @@ class Transition:
     reward: float
     next_obs: Tensor  # [O]
     terminated: bool
-    task: int
+    task: int | None  # None: the strategy is not told the task (stored as UNKNOWN_TASK)
     episode: int
     step: int
     prev_action: Tensor  # [A]
@@ -98,7 +101,7 @@ class ReplayStore:
         self.reward[i] = t.reward
         self.next_obs[i] = t.next_obs
         self.terminated[i] = float(t.terminated)
-        self.task[i] = t.task
+        self.task[i] = UNKNOWN_TASK if t.task is None else t.task
         self.episode[i] = t.episode
         self.step[i] = t.step
         self.prev_action[i] = t.prev_action
@@ -143,6 +146,15 @@ class ReplayStore:
         draw = torch.randint(0, self.size, (n,), generator=generator, device=generator.device)
         draw = draw.to(self.device)
         return draw if self.tail == 0 else (draw + self.tail) % self.capacity
+
+    def sample_recent_rows(self, n: int, recent: int, generator: torch.Generator) -> Tensor:
+        """``n`` (physical) row indices drawn uniformly, with replacement, from the ``recent``
+        most recently written rows (all stored rows if fewer)."""
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty replay store")
+        count = min(recent, self.size)
+        draw = torch.randint(0, count, (n,), generator=generator, device=generator.device)
+        return (draw.to(self.device) + (self.pos - count)) % self.capacity
 
     def gather(self, rows: Tensor, history_length: int | None, with_task: bool) -> Batch:
         """The batch of ``rows``, with history windows of ``history_length`` when asked.

@@ -34,6 +34,7 @@ _FLAG_PATHS = {
     "strategy": "strategy.name",
     "replay_cap": "strategy.replay_cap",
     "buffer_size": "strategy.buffer_size",
+    "recent_steps": "strategy.recent_steps",
     "hidden": "model.hidden_sizes",
     "history_length": "model.history_length",
     "context_size": "model.context_size",
@@ -81,7 +82,8 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--steps", type=int, help="total environment steps over all tasks")
     p.add_argument("--steps-per-task", type=int, help="environment steps per task (or --steps)")
     p.add_argument(
-        "--strategy", help="override the method's strategy: finetuning | er | mtl | independent"
+        "--strategy",
+        help="override the method's strategy: finetuning | er | er-ta | mtl | independent",
     )
     p.add_argument("--model", choices=sorted(MODELS), help="override the method's model")
     p.add_argument("--replay-cap", type=float, help="ER replay cap beta in [0, 1]")
@@ -96,7 +98,12 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--tx-token-embedding", help="transformer token embedding: learned | none")
     p.add_argument("--tx-dropout", type=float, help="transformer dropout (off at evaluation)")
     p.add_argument(
-        "--task-info", help="aware | agnostic: refuse models that need the task ID if agnostic"
+        "--task-info",
+        help="aware (task ID allowed) | agnostic (boundaries only) | none (neither): refuse "
+        "methods that need more",
+    )
+    p.add_argument(
+        "--recent-steps", type=int, help="er-ta: the recency window (latest transitions)"
     )
     p.add_argument("--lr", type=float, help="learning rate")
     p.add_argument("--batch-size", type=int, help="SAC batch size")
@@ -263,15 +270,22 @@ def cmd_metrics(args: argparse.Namespace) -> int:
 def cmd_list(args: argparse.Namespace) -> int:
     if args.what in ("all", "methods"):
         print(
-            f"{'method':<16} {'setting':<8} {'task info':<13} {'strategy':<11} {'model':<16} about"
+            f"{'method':<16} {'setting':<8} {'task ID':<8} {'boundaries':<11} {'strategy':<12} "
+            f"{'model':<14} about"
         )
         for m in METHODS.values():
-            aware = "task-aware" if m.task_aware else "task-agnostic"
+            task_id = "uses" if m.task_aware else "-"
+            boundaries = "uses" if m.uses_boundaries else "-"
             model = f"{m.encoder}/{m.head}"
             print(
-                f"{m.name:<16} {m.setting:<8} {aware:<13} {m.strategy:<11} {model:<16} "
-                f"{m.description}"
+                f"{m.name:<16} {m.setting:<8} {task_id:<8} {boundaries:<11} {m.strategy:<12} "
+                f"{model:<14} {m.description}"
             )
+        print(
+            "task ID: the networks (or Independent's choice of network) use it; boundaries: the"
+            " strategy is told of task switches.\n--task-info aware | agnostic | none allows "
+            "both | boundaries only | neither."
+        )
     if args.what == "all":
         print()
     if args.what in ("all", "benchmarks"):

@@ -88,21 +88,7 @@ def compare(
         metrics.insert(0, "method", method)
         curves.append(metrics)
     curves_df = pd.concat(curves, ignore_index=True)
-    results = pd.DataFrame(
-        [
-            {
-                "method": method,
-                "seed": seed,
-                "final_global_return": summaries[(method, seed)]["final_global_return"],
-                "final_current_return": summaries[(method, seed)]["final_current_return"],
-                "mean_global_return": summaries[(method, seed)]["mean_global_return"],
-                "steps_per_s": summaries[(method, seed)]["steps_per_s"],
-                "health_warnings": len(summaries[(method, seed)]["health"]["warnings"]),
-                "run_dir": str(run_dir),
-            }
-            for method, seed, _, run_dir in jobs
-        ]
-    )
+    results = pd.DataFrame([_result_row(summaries[(m, k)], m, k, d) for m, k, _, d in jobs])
     numeric = ["final_global_return", "final_current_return", "mean_global_return", "steps_per_s"]
     grouped = results.groupby("method", sort=False)[numeric]
     summary = grouped.mean().add_suffix("_mean").join(grouped.sem().add_suffix("_sem"))
@@ -140,6 +126,25 @@ def compare(
         )
     print(f"\nwrote {out}/summary.csv, results.csv, curves.csv and comparison.png")
     return summary
+
+
+def _result_row(summary: dict[str, Any], method: str, seed: int, run_dir: Path) -> dict[str, Any]:
+    """One row of ``results.csv`` from a run's summary."""
+    row = {
+        "method": method,
+        "seed": seed,
+        "final_global_return": summary["final_global_return"],
+        "final_current_return": summary["final_current_return"],
+        "mean_global_return": summary["mean_global_return"],
+    }
+    if "final_global_success" in summary:
+        row["final_global_success"] = summary["final_global_success"]
+    row.update(
+        steps_per_s=summary["steps_per_s"],
+        health_warnings=len(summary["health"]["warnings"]),
+        run_dir=str(run_dir),
+    )
+    return row
 
 
 def random_policy_returns(config: RunConfig, benchmark: Benchmark) -> list[float]:

@@ -24,8 +24,8 @@ from tacrl.errors import ConfigError
 BENCHMARKS = ("quadratic", "gym", "cw10", "cw20", "mw20", "mt10", "metaworld")
 ENCODERS = ("none", "taskid", "rnn", "tx")
 HEADS = ("single", "multi", "tamh")
-STRATEGIES = ("finetuning", "er", "mtl", "independent")
-TASK_INFO = ("aware", "agnostic")
+STRATEGIES = ("finetuning", "er", "mtl", "independent", "er-ta")
+TASK_INFO = ("aware", "agnostic", "none")
 DEVICES = ("cpu", "cuda", "auto")
 UPDATE_ORDERS = ("joint", "sequential")
 
@@ -79,28 +79,43 @@ class ModelConfig:
 
 @dataclass
 class StrategyConfig:
-    """How data is kept and replayed across tasks."""
+    """How data is kept and replayed across tasks.
+
+    ``replay_cap`` (beta) bounds the share of each batch that ER draws from old tasks, and that
+    ER-TA draws from all kept data rather than the ``recent_steps`` latest transitions.
+    """
 
     name: str | None = field(default=None, metadata=_choices(*STRATEGIES))
     replay_cap: float = field(default=0.8, metadata=_range(0.0, 1.0))
     buffer_size: int = field(default=100_000, metadata=_range(1))
+    recent_steps: int = field(default=1_000, metadata=_range(1))
 
 
 @dataclass
 class SACConfig:
-    """Soft Actor-Critic. ``max_grad_norm``/``auto_entropy`` at None take the method default."""
+    """Soft Actor-Critic. ``auto_entropy``, ``alpha`` and ``max_grad_norm`` at None take the
+    defaults of the benchmark family and method (:func:`tacrl.registry.sac_defaults`); with
+    automatic tuning ``alpha`` is the initial coefficient (default 1), without it the fixed one
+    (default 0.2)."""
 
     gamma: float = field(default=0.99, metadata=_range(0.0, 1.0))
     tau: float = field(default=5e-3, metadata=_range(0.0, 1.0))
     lr: float = field(default=1e-3, metadata=_range(1e-8, 1.0))
     batch_size: int = field(default=128, metadata=_range(1))
     auto_entropy: bool | None = None
-    alpha: float = field(default=0.2, metadata=_range(0.0))
+    alpha: float | None = field(default=None, metadata=_range(0.0))
     target_entropy: float | None = None  # None: -|A|, the usual heuristic
     max_grad_norm: float | None = field(default=None, metadata=_range(0.0))
     update_order: str = field(default="joint", metadata=_choices(*UPDATE_ORDERS))
     warmup_steps: int = field(default=100, metadata=_range(0))
     burnin_steps: int = field(default=100, metadata=_range(0))
+
+    def initial_alpha(self) -> float:
+        """``alpha``, or its default: 1 with automatic tuning (the paper's code starts from
+        ``log_alpha = 0``, SB3's ``"auto"`` too), else 0.2 (the paper's code's fixed alpha)."""
+        if self.alpha is not None:
+            return self.alpha
+        return 1.0 if self.auto_entropy else 0.2
 
 
 @dataclass

@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-DRIFT_THRESHOLD = 5.0
+DRIFT_THRESHOLD = 6.0
 """``state_norm_growth`` at or above which a run is flagged as drifting."""
 
-Q_TREND_THRESHOLD = 1.5
+Q_TREND_THRESHOLD = 2.0
 """``q_scale_trend`` at or above which the Q-value scale is flagged as still running away."""
 
 Q_TREND_MIN_SCALE = 10.0

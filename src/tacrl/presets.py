@@ -4,9 +4,9 @@
 the reference runs' batch size. The paper's *burn-in period* (10,000 steps of exploration before
 learning) maps to ``sac.warmup_steps`` (uniformly random actions); its *minimum buffer size*
 (1,500 transitions with 10 tasks, 7,500 with 20) maps to ``sac.burnin_steps`` (no update before
-that many steps). Gradient clipping and automatic entropy tuning follow the per-method defaults
-of :mod:`tacrl.registry` (clip 1, 10 for multi-head, none for Independent; entropy tuning off in
-multi-task runs).
+that many steps). Gradient clipping and automatic entropy tuning follow the Meta-World family's
+defaults of :func:`tacrl.registry.sac_defaults` (clip 1, 10 for multi-head, none for Independent;
+entropy tuning from alpha = 1, off in multi-task runs).
 """
 
 from __future__ import annotations

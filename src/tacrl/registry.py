@@ -4,9 +4,12 @@
 ``None`` take the method's defaults, every value is range-checked and impossible combinations are
 refused, all before any work starts.
 
-Per-method defaults follow the paper's Meta-World table: gradient-norm clipping 1 in continual and
-multi-task runs (10 with multi-head models) and none for Independent; automatic entropy tuning on
-in continual runs and off in multi-task runs. Explicit user values always win.
+SAC defaults depend on the benchmark family (:func:`sac_defaults`), from the evidence in
+``docs/sac-ablation.md``: on the quadratic benchmark a fixed entropy coefficient of 0.2 without
+gradient clipping; on gymnasium envs Stable-Baselines3's recipe (automatic entropy tuning from
+alpha = 1, no clipping); on Meta-World the paper's table (clipping 1, 10 with multi-head models,
+none for Independent; automatic tuning on in continual runs, off in multi-task runs). Explicit
+user values always win.
 """
 
 from __future__ import annotations
@@ -37,6 +40,17 @@ class MethodSpec:
         """True when the method uses the task ID: as input, to pick a head, or (Independent)
         to pick the network."""
         return is_task_aware(self.strategy, self.encoder, self.head)
+
+    @property
+    def uses_boundaries(self) -> bool:
+        """True when the strategy is told of task switches (FineTuning, ER, Independent)."""
+        return uses_boundaries(self.strategy)
+
+    @property
+    def task_info(self) -> str:
+        """The least task information the method needs: ``aware`` (task ID), ``agnostic``
+        (task boundaries only) or ``none``."""
+        return task_info_needed(self.strategy, self.encoder, self.head)
 
     @property
     def setting(self) -> str:
@@ -72,6 +86,10 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec("mtl-tx", "mtl", "tx", "single", "multi-task SAC with a transformer encoder"),
         MethodSpec("independent", "independent", "none", "single", "a fresh SAC agent per task"),
         MethodSpec("independent-rnn", "independent", "rnn", "single", "Independent with a GRU"),
+        MethodSpec(
+            "er-ta", "er-ta", "none", "single", "ER without boundaries: recency oversampling"
+        ),
+        MethodSpec("3rl-ta", "er-ta", "rnn", "single", "3RL without boundaries (ER-TA + GRU)"),
     ]
 }
 
@@ -129,6 +147,39 @@ def benchmark_table() -> list[BenchmarkInfo]:
     return rows
 
 
+@dataclass(frozen=True)
+class SACDefaults:
+    """The SAC settings a benchmark family gives a method unless the user sets them."""
+
+    auto_entropy: bool
+    max_grad_norm: float  # 0: no clipping
+
+
+def sac_defaults(benchmark: str, strategy: str, head: str) -> SACDefaults:
+    """Automatic entropy tuning and gradient clipping for ``strategy`` on ``benchmark``.
+
+    - ``quadratic``: a fixed alpha = 0.2 and no clipping, for every method. In the ablation of
+      ``docs/sac-ablation.md`` (2, 4, 8 dims; one task and a 3-task sequence; 10 seeds;
+      FineTuning, ER and 3RL) it was the only setting without collapses where SB3 has none,
+      while automatic tuning (it drives alpha below 0.1) and clipping at 1 (it shrinks the
+      critic's steps by ~1000x once returns fall) made MLP SAC collapse on half the seeds. It
+      is also one of the paper's code's own quadratic settings (``use_auto_entropy False``,
+      ``alpha 0.2``, no ``grad_clip``).
+    - ``gym``: Stable-Baselines3's recipe (automatic tuning from alpha = 1, no clipping), the
+      SAC users of single gymnasium envs compare against; equivalent to SB3 over 20 seeds on
+      the quadratic and as good as any setting on Pendulum-v1 in the same document.
+    - Meta-World (``cw10``, ``cw20``, ``mw20``, ``mt10``, ``metaworld``): the paper's table,
+      not re-measured here (CPU-only machines): clipping 1, 10 with multi-head models, none for
+      Independent; automatic tuning on except in multi-task runs.
+    """
+    if benchmark == "quadratic":
+        return SACDefaults(auto_entropy=False, max_grad_norm=0.0)
+    if benchmark == "gym":
+        return SACDefaults(auto_entropy=True, max_grad_norm=0.0)
+    clip = 0.0 if strategy == "independent" else 10.0 if head == "multi" else 1.0
+    return SACDefaults(auto_entropy=strategy != "mtl", max_grad_norm=clip)
+
+
 def get_method(name: str) -> MethodSpec:
     """The registry row for ``name``, or a ConfigError listing the valid names."""
     if name not in METHODS:
@@ -143,6 +194,25 @@ def is_task_aware(strategy: str, encoder: str, head: str) -> bool:
     return strategy == "independent" or encoder == "taskid" or head == "multi"
 
 
+def uses_boundaries(strategy: str) -> bool:
+    """Whether the strategy must be told of task switches (see :mod:`tacrl.strategies`)."""
+    from tacrl.strategies import STRATEGIES
+
+    return STRATEGIES[strategy].uses_boundaries
+
+
+def task_info_needed(strategy: str, encoder: str, head: str) -> str:
+    """``aware`` if the method uses the task ID, else ``agnostic`` if it uses task
+    boundaries, else ``none``."""
+    if is_task_aware(strategy, encoder, head):
+        return "aware"
+    return "agnostic" if uses_boundaries(strategy) else "none"
+
+
+# What each --task-info level allows, in increasing strictness.
+_TASK_INFO_LEVELS = {"aware": 0, "agnostic": 1, "none": 2}
+
+
 def resolve(config: RunConfig) -> RunConfig:
     """Return a validated copy of ``config`` with every method default filled in."""
     check_fields(config)
@@ -151,27 +221,33 @@ def resolve(config: RunConfig) -> RunConfig:
     cfg.strategy.name = cfg.strategy.name or method.strategy
     cfg.model.encoder = cfg.model.encoder or method.encoder
     cfg.model.head = cfg.model.head or method.head
+    family = sac_defaults(cfg.benchmark.name, cfg.strategy.name, cfg.model.head)
     if cfg.sac.auto_entropy is None:
-        cfg.sac.auto_entropy = cfg.strategy.name != "mtl"
+        cfg.sac.auto_entropy = family.auto_entropy
+    cfg.sac.alpha = cfg.sac.initial_alpha()
+    if cfg.sac.max_grad_norm is None:
+        cfg.sac.max_grad_norm = family.max_grad_norm
     if cfg.sac.auto_entropy and cfg.sac.alpha <= 0:
         raise ConfigError(
             f"sac.alpha: the initial entropy coefficient must be > 0 with automatic entropy "
             f"tuning (it is learned as log(alpha)), got {cfg.sac.alpha!r}; "
             "alpha 0 is allowed only with auto_entropy off"
         )
-    if cfg.sac.max_grad_norm is None:
-        if cfg.strategy.name == "independent":
-            cfg.sac.max_grad_norm = 0.0
-        else:
-            cfg.sac.max_grad_norm = 10.0 if cfg.model.head == "multi" else 1.0
-    aware = is_task_aware(cfg.strategy.name, cfg.model.encoder, cfg.model.head)
+    needed = task_info_needed(cfg.strategy.name, cfg.model.encoder, cfg.model.head)
     if cfg.task_info is None:
-        cfg.task_info = "aware" if aware else "agnostic"
-    elif cfg.task_info == "agnostic" and aware:
+        cfg.task_info = needed
+    elif _TASK_INFO_LEVELS[needed] < _TASK_INFO_LEVELS[cfg.task_info]:
+        if needed == "aware":
+            raise ConfigError(
+                f"task_info: {cfg.strategy.name} with model {cfg.model.encoder}/{cfg.model.head}"
+                f" uses the task ID, which a task_info={cfg.task_info!r} run does not provide "
+                "(use a non-independent strategy and a none/rnn/tx encoder with a single or tamh "
+                "head, or task_info: aware)"
+            )
         raise ConfigError(
-            f"task_info: {cfg.strategy.name} with model {cfg.model.encoder}/{cfg.model.head} "
-            "uses the task ID, which a task-agnostic run does not provide (use a non-independent "
-            "strategy and a none/rnn/tx encoder with a single or tamh head, or task_info: aware)"
+            f"task_info: strategy {cfg.strategy.name!r} is told of task boundaries, which a "
+            "task_info='none' run does not provide (use strategy er-ta, e.g. method er-ta or "
+            "3rl-ta, or mtl; or task_info: agnostic)"
         )
 
     bench = cfg.benchmark

@@ -264,7 +264,7 @@ class Runner:
                 reward=reward,
                 next_obs=next_obs_t,
                 terminated=bool(terminated),
-                task=episode.task,
+                task=episode.task if self.strategy.receives_task else None,
                 episode=episode.index,
                 step=episode.step,
                 prev_action=episode.prev_action,
@@ -300,8 +300,9 @@ class Runner:
         if self.episode is not None:
             self.episode_rows.append(_episode_row(self.episode, step, cut_by_task_switch=True))
             self.episode = None
-        self.strategy.on_task_start(task, step)
-        self.task_switches.append(step)
+        if self.strategy.uses_boundaries:  # a boundary-free strategy is never told
+            self.strategy.on_task_start(task, step)
+            self.task_switches.append(step)
 
     def _start_episode(self, task: int) -> _Episode:
         if task in self.train_envs:
@@ -329,7 +330,11 @@ class Runner:
 
     def _evaluate(self) -> dict[str, Any]:
         current = self.live_task
-        results = self.evaluator.evaluate(self.strategy.agent_for_task)
+        strategy = self.strategy
+        # A strategy that is not told tasks is not asked which agent to use for one either.
+        results = self.evaluator.evaluate(
+            strategy.agent_for_task if strategy.uses_boundaries else lambda task: strategy.agent
+        )
         row = {"step": self.step, "current_task": current, **aggregate(results, current)}
         self.metrics_rows.append(row)
         self._write_tables()
@@ -497,7 +502,8 @@ class Runner:
             "tasks": [t.name for t in self.benchmark.tasks],
             "task_boundaries": self.scenario.boundaries,
             # Steps at which the strategy was actually told of a switch: equal to
-            # task_boundaries[1:] in a continual run that got that far, empty for multi-task.
+            # task_boundaries[1:] in a continual run that got that far, empty for multi-task
+            # runs and for strategies that use no boundaries (er-ta).
             "task_switches": list(self.task_switches),
             "total_steps": cfg.total_steps,
             "steps_done": self.step,

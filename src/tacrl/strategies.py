@@ -7,9 +7,12 @@ A strategy is a few hooks called by the runner:
 - ``sample_batch(batch_size)``: the training batch for the next SAC update;
 - ``agent`` / ``agent_for_task(task)``: the agent that trains now / that is evaluated on a task.
 
-Strategies know about tasks only through the task index the scenario passes them (buffers need it
-to balance old tasks); whether the *networks* see the task ID is the model's business, enforced
-by ``include_task`` below.
+Strategies know about tasks only through what the runner passes them. A strategy with
+``uses_boundaries`` is told of every task switch (``on_task_start``) and gets the task index with
+each transition (ER's buffers need it to balance old tasks). Any other strategy gets neither:
+its hooks are never called, its transitions carry ``task=None``, and it is evaluated through
+``agent`` alone; it still gets the task index when its model needs it (a task-aware MTL model).
+Whether the *networks* see the task ID is the model's business, enforced by ``include_task``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ class Strategy:
     """Base class: one agent, one replay store, uniform sampling."""
 
     name = "base"
+    uses_boundaries = False
+    """Whether the strategy must be told of task switches (and the task of each transition)."""
 
     def __init__(
         self,
@@ -52,8 +57,14 @@ class Strategy:
     # The step at which the training agent started learning: warm-up and burn-in count from it.
     agent_started_at = 0
 
+    @property
+    def receives_task(self) -> bool:
+        """Whether the runner gives this strategy the task index of its transitions."""
+        return self.uses_boundaries or self.include_task
+
     def on_task_start(self, task: int, step: int) -> None:
-        """Called when the scenario switches to ``task`` at ``step`` (not for the first task)."""
+        """Called when the scenario switches to ``task`` at ``step`` (not for the first task),
+        only if :attr:`uses_boundaries`."""
 
     def agent_for_task(self, task: int) -> SAC:
         """The agent evaluated on ``task``."""
@@ -85,6 +96,7 @@ class FineTuning(Strategy):
     """Trains on the current task only: the buffer is emptied at every task switch."""
 
     name = "finetuning"
+    uses_boundaries = True
 
     def on_task_start(self, task: int, step: int) -> None:
         self.store_.clear()
@@ -108,6 +120,7 @@ class ExperienceReplay(Strategy):
     """
 
     name = "er"
+    uses_boundaries = True
 
     def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         super().__init__(*args, **kwargs)
@@ -174,6 +187,7 @@ class Independent(Strategy):
     """
 
     name = "independent"
+    uses_boundaries = True
 
     def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         super().__init__(*args, **kwargs)
@@ -206,6 +220,39 @@ class Independent(Strategy):
         self.agent_started_at = int(state["agent_started_at"])
 
 
+class TaskAgnosticReplay(Strategy):
+    """Experience replay without task boundaries: recency oversampling over one store (ER-TA).
+
+    The paper's ER keeps a current-task and an old-task store, which needs the boundaries. Here
+    one store keeps everything (FIFO by whole episodes when full) and each batch draws a share
+    ``1 - beta`` from the ``recent_steps`` most recently collected transitions and the rest
+    uniformly from all kept data (which holds the recent ones too): so at least ``1 - beta`` of
+    every batch is recent, as ER spends at least ``1 - beta`` on the current task. The recent
+    count ``b * (1 - beta)`` is rounded stochastically, so the share is exact in expectation for
+    any batch size. The window is set in steps, never from the task length, which a
+    task-agnostic agent does not know. The runner never tells this strategy of a task switch and
+    never gives it the task of a transition (``uses_boundaries`` is False).
+    """
+
+    name = "er-ta"
+
+    def sample_batch(self, batch_size: int) -> Batch:
+        expected_recent = batch_size * (1.0 - self.config.replay_cap)
+        n_recent = math.floor(expected_recent)
+        if torch.rand((), generator=self.generator).item() < expected_recent - n_recent:
+            n_recent += 1
+        parts = []
+        store = self.store_
+        if n_recent > 0:
+            rows = store.sample_recent_rows(n_recent, self.config.recent_steps, self.generator)
+            parts.append(store.gather(rows, self.history_length, self.include_task))
+        if n_recent < batch_size:
+            rows = store.sample_rows(batch_size - n_recent, self.generator)
+            parts.append(store.gather(rows, self.history_length, self.include_task))
+        return Batch.cat(parts)
+
+
 STRATEGIES: dict[str, type[Strategy]] = {
-    cls.name: cls for cls in (FineTuning, ExperienceReplay, MultiTask, Independent)
+    cls.name: cls
+    for cls in (FineTuning, ExperienceReplay, MultiTask, Independent, TaskAgnosticReplay)
 }

@@ -65,10 +65,13 @@ def test_yaml_config_and_flags(tmp_path: Path) -> None:
 def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["list"]) == 0
     out = capsys.readouterr().out
+    header = out.splitlines()[0].split()
+    assert header[:5] == ["method", "setting", "task", "ID", "boundaries"]
     for name, spec in METHODS.items():
-        line = next(line for line in out.splitlines() if line.startswith(name + " "))
-        assert ("task-aware" if spec.task_aware else "task-agnostic") in line
-        assert spec.setting in line
+        line = next(line for line in out.splitlines() if line.startswith(name + " ")).split()
+        assert line[1] == spec.setting
+        assert line[2] == ("uses" if spec.task_aware else "-"), name
+        assert line[3] == ("uses" if spec.uses_boundaries else "-"), name
 
 
 @pytest.mark.parametrize(
@@ -82,8 +85,8 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--buffer-size", "-5"], "strategy.buffer_size"),
         (["--set", "sac.gama=0.9"], "did you mean 'sac.gamma'"),
         (["--benchmark", "gym", "--tasks", "NoSuchEnv-v0"], "tasks"),
-        (["--alpha", "0"], "sac.alpha: the initial entropy coefficient must be > 0"),
-        (["--alpha", "0", "--method", "mtl", "--auto-entropy", "on"], "sac.alpha"),
+        (["--alpha", "0", "--auto-entropy", "on"], "sac.alpha: the initial entropy coefficient"),
+        (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
     ],
 )
 def test_bad_input_is_one_line_error_before_work(

@@ -40,7 +40,7 @@ class SAC:
         self.critic.to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         # The entropy coefficient is learned in log-space; a fixed alpha is the same tensor, frozen.
-        self.log_alpha = torch.tensor(float(config.alpha), device=self.device).log()
+        self.log_alpha = torch.tensor(config.initial_alpha(), device=self.device).log()
         self.log_alpha.requires_grad_(bool(config.auto_entropy))
         self.target_entropy = (
             -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
@@ -81,11 +81,11 @@ class SAC:
         ``update_order`` (see :class:`~tacrl.config.SACConfig`) decides when the critic moves:
 
         - ``joint``: all three losses are computed from the same pre-update parameters and
-          applied in one optimiser step (the original softlearning implementation, and the
-          paper's code). Their parameter sets are disjoint, so one backward pass over their sum
-          gives each exactly its own gradient.
+          applied in one optimiser step (the original softlearning implementation). Their
+          parameter sets are disjoint, so one backward pass over their sum gives each exactly
+          its own gradient.
         - ``sequential``: the critic takes its step first and the actor loss is computed on the
-          updated critic (Stable-Baselines3, CleanRL, SpinningUp).
+          updated critic (the paper's code, Stable-Baselines3, CleanRL, SpinningUp).
         """
         cfg = self.config
         sequential = cfg.update_order == "sequential"
