@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/tacrl compare --benchmark quadratic --methods 3rl,er,finetuning --tasks 3 --dims 2 \
+	$(BIN)/tacrl compare --benchmark quadratic --methods 3rl,er,finetuning --tasks 3 --dims 8 \
 		--steps 6000 --eval-every 500 --seeds 0,1,2 --out runs/make-run --overwrite
 
 lint: $(STAMP)

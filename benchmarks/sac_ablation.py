@@ -32,20 +32,35 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
+from tacrl.health import training_health
+
 COLLAPSE = -500.0  # a final global return below this is a collapse (the issue's threshold)
 
 
 @dataclass(frozen=True)
 class Setting:
-    """One benchmark setting: dims, number of tasks, steps per task."""
+    """One benchmark setting: a quadratic one (dims, number of tasks, steps per task), or one
+    gymnasium env (``gym_env``) trained as a single task."""
 
     dims: int
     tasks: int
     steps_per_task: int
+    gym_env: str | None = None
 
     @property
     def name(self) -> str:
+        if self.gym_env is not None:
+            return self.gym_env.split("-")[0].lower()
         return f"d{self.dims}-t{self.tasks}"
+
+    def benchmark_args(self) -> list[str]:
+        """The ``tacrl run`` flags that select this setting's benchmark."""
+        if self.gym_env is not None:
+            return ["--benchmark", "gym", "--tasks", ",".join([self.gym_env] * self.tasks)]
+        return [
+            "--benchmark", "quadratic", "--task-seed", "0", "--dims", str(self.dims),
+            "--tasks", str(self.tasks),
+        ]  # fmt: skip
 
 
 # Factor levels, as ``tacrl run`` flags. "old-default" is what every continual method ran with
@@ -89,11 +104,27 @@ GRIDS: dict[str, dict[str, Any]] = {
             "er": _MLP_VARIANTS,
             "3rl": ["old-default", "sb3-like", "fixed0.2-noclip"],
         },
+        # The gym family's default (automatic entropy from 1, no clipping) against the old
+        # default and the quadratic one on a classic control task, on the first 5 seeds.
+        "gym": {
+            "settings": [Setting(1, 1, 8000, gym_env="Pendulum-v1")],
+            "variants": {
+                "finetuning": ["old-default", "alpha1-noclip", "sb3-like", "fixed0.2-noclip"]
+            },
+            "seeds": 5,
+        },
     },
 }
 
+GYM_SETTINGS = {
+    setting.name: setting
+    for grid in GRIDS.values()
+    if "gym" in grid
+    for setting in grid["gym"]["settings"]
+}
+
 COMMON = [
-    "--benchmark", "quadratic", "--task-seed", "0", "--lr", "1e-3", "--hidden", "64,64",
+    "--lr", "1e-3", "--hidden", "64,64",
     "--batch-size", "128", "--warmup-steps", "100", "--burnin-steps", "100",
     "--eval-every", "1000", "--eval-episodes", "5", "--threads", "1", "--no-progress",
     "--checkpoint-every", "0",
@@ -168,6 +199,8 @@ def _sb3_job(dims: int, steps: int, seed: int, out: str) -> str:
 
 def _jobs(grid: dict[str, Any], seeds: list[int], root: Path) -> list[dict[str, Any]]:
     jobs = []
+    if "gym" in grid:
+        jobs = _jobs(grid["gym"], seeds[: grid["gym"]["seeds"]], root)
     for setting in grid["settings"]:
         for method, variants in grid["variants"].items():
             if setting.tasks == 1 and method == "er":
@@ -176,9 +209,8 @@ def _jobs(grid: dict[str, Any], seeds: list[int], root: Path) -> list[dict[str, 
                 for seed in seeds:
                     out = root / setting.name / method / variant / f"seed_{seed}"
                     args = [
-                        *COMMON,
-                        "--method", method, "--seed", str(seed), "--dims", str(setting.dims),
-                        "--tasks", str(setting.tasks),
+                        *COMMON, *setting.benchmark_args(),
+                        "--method", method, "--seed", str(seed),
                         "--steps", str(setting.tasks * setting.steps_per_task),
                         *VARIANTS[variant],
                     ]  # fmt: skip
@@ -194,7 +226,7 @@ def _jobs(grid: dict[str, Any], seeds: list[int], root: Path) -> list[dict[str, 
                             "tacrl_args": args,
                         }
                     )
-        if setting.tasks == 1:
+        if setting.tasks == 1 and setting.gym_env is None:
             for seed in seeds:
                 out = root / setting.name / "sb3" / "sb3-default" / f"seed_{seed}"
                 jobs.append(
@@ -225,12 +257,22 @@ def _row(job: dict[str, Any]) -> dict[str, Any]:
     row["status"] = summary["status"]
     row["final_global_return"] = summary.get("final_global_return", float("nan"))
     row["mean_global_return"] = summary.get("mean_global_return", float("nan"))
-    health = summary.get("health")
-    if health is not None:
+    if "tacrl_args" in job:
+        # Recomputed with today's thresholds, so that runs made while they were calibrated count
+        # the same as the rest (summary.json keeps what the run printed when it ended).
+        train = pd.read_csv(job["out"] / "train.csv")
+        episodes = pd.read_csv(job["out"] / "episodes.csv")
+        evaluations = pd.read_csv(job["out"] / "metrics.csv")  # max_state_norm since 0.2.0
+        health = training_health(
+            episodes.to_dict("records"),
+            train.to_dict("records"),
+            warmup_steps=100,
+            eval_rows=evaluations.to_dict("records"),
+        )
         row["state_norm_growth"] = health["state_norm_growth"]
+        row["eval_state_norm_growth"] = health["eval_state_norm_growth"]
         row["q_scale_trend"] = health["q_scale_trend"]
         row["health_warnings"] = len(health["warnings"])
-        train = pd.read_csv(job["out"] / "train.csv")
         last_third = train[train["step"] > train["step"].max() * 2 / 3]
         for name in ("alpha", "entropy", "q_mean", "critic_grad_norm", "actor_grad_norm"):
             if name in last_third:
@@ -253,9 +295,14 @@ def _random_returns(settings: list[str]) -> dict[str, float]:
 
     out = {}
     for name in settings:
-        dims, tasks = (int(part[1:]) for part in name.split("-"))
-        cfg = RunConfig(method="finetuning", total_steps=1000 * tasks)
-        cfg.benchmark.num_tasks, cfg.benchmark.dims = tasks, dims
+        cfg = RunConfig(method="finetuning", total_steps=1000)
+        if name in GYM_SETTINGS:
+            cfg.benchmark.name = "gym"
+            cfg.benchmark.env_ids = [GYM_SETTINGS[name].gym_env]
+        else:
+            dims, tasks = (int(part[1:]) for part in name.split("-"))
+            cfg.benchmark.num_tasks, cfg.benchmark.dims = tasks, dims
+            cfg.total_steps = 1000 * tasks
         cfg = resolve(cfg)
         returns = random_policy_returns(cfg, make_benchmark(cfg.benchmark))
         out[name] = float(np.mean(returns))
@@ -265,10 +312,11 @@ def _random_returns(settings: list[str]) -> dict[str, float]:
 def report(rows: pd.DataFrame, out: Path) -> str:
     """Markdown: per method, variants x settings (median final global return and collapses),
     the per-seed table of the issue's setting, the mechanism and the health calibration."""
-    rows = rows.copy()
+    on_gym = rows["setting"].isin(list(GYM_SETTINGS))
+    gym_rows, rows = rows[on_gym], rows[~on_gym].copy()
     rows["collapsed"] = rows["final_global_return"] < COLLAPSE
     settings = list(dict.fromkeys(rows["setting"]))
-    randoms = _random_returns(settings)
+    randoms = _random_returns(settings + list(dict.fromkeys(gym_rows["setting"])))
     lines = [
         "Cells: median final global return over seeds, and in brackets the number of seeds "
         f"that collapsed (final global return below {COLLAPSE:.0f}) / seeds.",
@@ -311,14 +359,14 @@ def report(rows: pd.DataFrame, out: Path) -> str:
             lines.append(f"| {variant} | {cells} | {values.median():,.1f} |")
 
     tacrl_runs = rows[rows["method"] != "sb3-sac"]
-    if "alpha_last_third" in tacrl_runs:
+    auto = tacrl_runs[tacrl_runs["variant"].isin(["old-default", "alpha1", "sequential"])]
+    if len(auto) and "critic_grad_norm_last_third" in auto:
         lines += [
             "\n#### Mechanism: entropy coefficient and clipped critic steps\n",
             "| runs | n | median alpha (last third) | median entropy | median critic grad norm "
             "before clipping (clip-1 runs) |",
             "| --- | --- | --- | --- | --- |",
         ]
-        auto = tacrl_runs[tacrl_runs["variant"].isin(["old-default", "alpha1", "sequential"])]
         for label, g in (("collapsed", auto[auto["collapsed"]]), ("not", auto[~auto["collapsed"]])):
             clipped = g[g["variant"].isin(["old-default", "alpha1", "sequential"])]
             lines.append(
@@ -340,6 +388,19 @@ def report(rows: pd.DataFrame, out: Path) -> str:
             ("above the random policy", beats_random),
         ):
             lines.append(f"| {label} | {int(mask.sum())} | {int((warned & mask).sum())} |")
+    for setting in dict.fromkeys(gym_rows["setting"]):
+        g = gym_rows[gym_rows["setting"] == setting]
+        env = GYM_SETTINGS[setting]
+        lines += [
+            f"\n#### {env.gym_env}, one task, {env.steps_per_task:,} steps (final return)\n",
+            "| variant | seeds | median | worst | best |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for variant, v in g.groupby("variant", sort=False)["final_global_return"]:
+            lines.append(
+                f"| {variant} | {len(v)} | {v.median():.1f} | {v.min():.1f} | {v.max():.1f} |"
+            )
+        lines.append(f"| uniformly random | | {randoms[setting]:.1f} | | |")
     text = "\n".join(lines) + "\n"
     (out / "ablation.md").write_text(text)
     return text
@@ -360,16 +421,24 @@ def main(argv: list[str] | None = None) -> int:
         seeds = list(range(lo, hi + 1))
     else:
         seeds = [int(s) for s in args.seeds.split(",")]
-    grid = {**GRIDS[args.grid], "variants": dict(GRIDS[args.grid]["variants"])}
-    if args.methods:
-        keep = [m for m in args.methods.split(",") if m]
-        grid["variants"] = {m: v for m, v in grid["variants"].items() if m in keep}
     if args.variants:
-        chosen = [v for v in args.variants.split(",") if v]
-        unknown = set(chosen) - set(VARIANTS)
+        unknown = set(args.variants.split(",")) - set(VARIANTS) - {""}
         if unknown:
             parser.error(f"--variants: unknown {sorted(unknown)} (known: {', '.join(VARIANTS)})")
-        grid["variants"] = {m: chosen for m in grid["variants"]}
+
+    def subset(grid: dict[str, Any]) -> dict[str, Any]:
+        grid = {**grid, "variants": dict(grid["variants"])}
+        if args.methods:
+            keep = [m for m in args.methods.split(",") if m]
+            grid["variants"] = {m: v for m, v in grid["variants"].items() if m in keep}
+        if args.variants:
+            chosen = [v for v in args.variants.split(",") if v]
+            grid["variants"] = {m: chosen for m in grid["variants"]}
+        if "gym" in grid:
+            grid["gym"] = subset(grid["gym"])
+        return grid
+
+    grid = subset(GRIDS[args.grid])
     jobs = _jobs(grid, seeds, args.out)
     # Cheap runs first, so that most of the table exists early; 3RL (GRU) runs last.
     todo = sorted(

@@ -3,7 +3,7 @@
 Runs ``tacrl compare`` (the library's own command) for ``3rl, 3rl-ta, er, er-ta`` on
 
 - the quadratic benchmark, 8 dims, 4 tasks, with boundaries *aligned* with episode ends
-  (5,000 steps per task, episodes of 100) and *not aligned* (5,050 steps per task: every
+  (3,000 steps per task, episodes of 100) and *not aligned* (3,025 steps per task: every
   switch cuts an episode);
 - a 3-task Meta-World sequence (``--metaworld``; slow on a CPU: minutes per thousand steps),
 
@@ -31,10 +31,10 @@ PAIRS = (("3rl-ta", "3rl"), ("er-ta", "er"))
 
 SETTINGS: dict[str, list[str]] = {
     "quadratic-aligned": [
-        "--benchmark", "quadratic", "--tasks", "4", "--dims", "8", "--steps", "20000",
+        "--benchmark", "quadratic", "--tasks", "4", "--dims", "8", "--steps", "12000",
     ],
     "quadratic-not-aligned": [
-        "--benchmark", "quadratic", "--tasks", "4", "--dims", "8", "--steps", "20200",
+        "--benchmark", "quadratic", "--tasks", "4", "--dims", "8", "--steps", "12100",
     ],
 }  # fmt: skip
 METAWORLD: dict[str, list[str]] = {

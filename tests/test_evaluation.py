@@ -30,24 +30,25 @@ def _agent(obs_dim: int, act_dim: int, num_tasks: int, encoder: str = "none", se
 
 def test_aggregate_global_is_mean_over_tasks_and_current_is_that_task() -> None:
     results = [
-        TaskEvaluation(task=0, return_mean=10.0, return_std=1.0, success=None),
-        TaskEvaluation(task=1, return_mean=20.0, return_std=2.0, success=None),
-        TaskEvaluation(task=2, return_mean=60.0, return_std=0.0, success=None),
+        TaskEvaluation(task=0, return_mean=10.0, return_std=1.0, success=None, max_state_norm=1.0),
+        TaskEvaluation(task=1, return_mean=20.0, return_std=2.0, success=None, max_state_norm=2.0),
+        TaskEvaluation(task=2, return_mean=60.0, return_std=0.0, success=None, max_state_norm=3.0),
     ]
     row = aggregate(results, current_task=1)
     assert row["global_return"] == pytest.approx(30.0)
     assert row["current_return"] == 20.0
     assert [row[f"return_task_{t}"] for t in range(3)] == [10.0, 20.0, 60.0]
     assert not any("success" in key for key in row)
+    assert row["max_state_norm"] == 3.0  # the worst task's
     assert aggregate(results, current_task=2)["current_return"] == 60.0
 
 
 def test_aggregate_with_success() -> None:
     results = [
-        TaskEvaluation(task=0, return_mean=1.0, return_std=0.0, success=0.0),
-        TaskEvaluation(task=1, return_mean=2.0, return_std=0.0, success=0.5),
-        TaskEvaluation(task=2, return_mean=3.0, return_std=0.0, success=1.0),
-        TaskEvaluation(task=3, return_mean=4.0, return_std=0.0, success=0.1),
+        TaskEvaluation(task=0, return_mean=1.0, return_std=0.0, success=0.0, max_state_norm=1.0),
+        TaskEvaluation(task=1, return_mean=2.0, return_std=0.0, success=0.5, max_state_norm=2.0),
+        TaskEvaluation(task=2, return_mean=3.0, return_std=0.0, success=1.0, max_state_norm=3.0),
+        TaskEvaluation(task=3, return_mean=4.0, return_std=0.0, success=0.1, max_state_norm=4.0),
     ]
     row = aggregate(results, current_task=0)
     assert row["global_success"] == pytest.approx(0.4)

@@ -57,6 +57,18 @@ def test_drift_is_measured_against_the_random_warmup() -> None:
     assert steady["state_norm_growth"] < DRIFT_THRESHOLD and steady["warnings"] == []
 
 
+def test_evaluation_drift_sees_a_task_that_training_no_longer_visits() -> None:
+    steady_training = _episodes([2, 3, 2, 3, 4, 3, 2, 3, 2, 3])
+    evals = [{"step": 50, "max_state_norm": 3.0}, {"step": 100, "max_state_norm": 40.0}]
+    health = training_health(steady_training, [], 30, evals)
+    assert health["state_norm_growth"] < DRIFT_THRESHOLD  # training alone looks healthy
+    assert health["eval_state_norm_final"] == 40.0  # the last evaluation, not the worst one
+    assert health["eval_state_norm_growth"] == pytest.approx(20.0)
+    assert len(health["warnings"]) == 1 and "evaluation drift" in health["warnings"][0]
+    recovered = training_health(steady_training, [], 30, evals[::-1])
+    assert recovered["warnings"] == []
+
+
 def test_q_runaway_needs_a_rising_scale_at_the_end() -> None:
     rising = training_health([], _train([1, 2, 3, 4, 5, 6, 7, 8, -20, -40, -80, -160]), 0)
     assert rising["q_scale_trend"] == pytest.approx((40 + 80 + 160) / (7 + 8 + 20))
@@ -88,9 +100,13 @@ def test_a_run_that_drifts_says_so(tmp_path: Path, capsys: pytest.CaptureFixture
     health = json.loads((out / "summary.json").read_text())["health"]
     assert health["state_norm_growth"] >= DRIFT_THRESHOLD, health
     assert any("state drift" in w for w in health["warnings"])
+    # The deterministic policy drifts in evaluation as well, and metrics.csv records it.
+    assert health["eval_state_norm_growth"] >= DRIFT_THRESHOLD, health
+    assert any("evaluation drift" in w for w in health["warnings"])
     err = capsys.readouterr().err
     assert "tacrl: warning: state drift" in err
     assert (out / "episodes.csv").read_text().splitlines()[0].count("max_state_norm") == 1
+    assert "max_state_norm" in (out / "metrics.csv").read_text().splitlines()[0].split(",")
 
 
 def test_a_random_policy_raises_no_drift_warning(tmp_path: Path) -> None:

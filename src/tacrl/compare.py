@@ -121,8 +121,8 @@ def compare(
     warned = int(summary["runs_with_health_warnings"].sum())
     if warned:
         print(
-            f"{warned} of {len(jobs)} runs reported training-health warnings (state drift or "
-            "Q-value runaway): see 'health' in their summary.json"
+            f"{warned} of {len(jobs)} runs reported training-health warnings (state drift in "
+            "training or evaluation, Q-value runaway): see 'health' in their summary.json"
         )
     print(f"\nwrote {out}/summary.csv, results.csv, curves.csv and comparison.png")
     return summary

@@ -3,6 +3,8 @@
 All evaluation episodes of all tasks run in lockstep: one policy forward pass per step for the
 whole ``[tasks * episodes]`` batch (per agent, for strategies that keep one agent per task).
 Success is ``info["success"]`` true at any step of the episode, where the env reports it.
+Each episode also records the largest observation norm it reached (a training-health signal:
+a policy that drifts the state away on some task shows it here even when training looks fine).
 """
 
 from __future__ import annotations
@@ -60,12 +62,14 @@ class UniformRandomPolicy:
 
 @dataclass
 class TaskEvaluation:
-    """Results on one task: mean and std of the episode return, success rate (or None)."""
+    """Results on one task: mean and std of the episode return, success rate (or None), and
+    the median over its episodes of each episode's largest observation norm."""
 
     task: int
     return_mean: float
     return_std: float
     success: float | None
+    max_state_norm: float
 
 
 class Evaluator:
@@ -90,10 +94,9 @@ class Evaluator:
             groups.setdefault(id(agent), (agent, []))[1].append(i)
         returns = np.zeros(len(self.envs))
         success = np.zeros(len(self.envs), dtype=bool)
+        norms = np.zeros(len(self.envs))
         for agent, env_ids in groups.values():
-            r, s = self._run(agent, env_ids)
-            returns[env_ids] = r
-            success[env_ids] = s
+            returns[env_ids], success[env_ids], norms[env_ids] = self._run(agent, env_ids)
         self._reset_seeds = [None] * len(self.envs)  # later evaluations continue the env RNGs
         results = []
         for t in range(self.benchmark.num_tasks):
@@ -104,6 +107,7 @@ class Evaluator:
                     return_mean=float(returns[mask].mean()),
                     return_std=float(returns[mask].std()),
                     success=float(success[mask].mean()) if self.benchmark.has_success else None,
+                    max_state_norm=float(np.median(norms[mask])),
                 )
             )
         return results
@@ -123,7 +127,8 @@ class Evaluator:
             set_env_rng_state(env, rng_state)
         self._reset_seeds = [None] * len(self.envs)
 
-    def _run(self, agent: Policy, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    def _run(self, agent: Policy, env_ids: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Returns, successes and largest observation norms of one episode per env."""
         envs = [self.envs[i] for i in env_ids]
         n = len(envs)
         obs = np.stack(
@@ -139,6 +144,7 @@ class Evaluator:
             history.start_episodes(slice(None), obs_t)
         returns = np.zeros(n)
         success = np.zeros(n, dtype=bool)
+        norms = np.linalg.norm(obs, axis=1)
         active = np.ones(n, dtype=bool)
         while active.any():
             action = agent.act(
@@ -153,6 +159,7 @@ class Evaluator:
             for j in np.flatnonzero(active):
                 o, r, terminated, truncated, info = envs[j].step(action_np[j])
                 next_obs[j] = o
+                norms[j] = max(norms[j], float(np.linalg.norm(o)))
                 rewards[j] = r
                 returns[j] += r
                 success[j] |= bool(info.get("success", False))
@@ -162,14 +169,16 @@ class Evaluator:
             obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             if history is not None:
                 history.push(obs_t, action, torch.as_tensor(rewards, device=self.device))
-        return returns, success
+        return returns, success, norms
 
 
 def aggregate(results: list[TaskEvaluation], current_task: int) -> dict[str, float]:
-    """Global (mean over all tasks) and current-task return and success."""
+    """Global (mean over all tasks) and current-task return and success, and the largest state
+    norm of the worst task (``max_state_norm``)."""
     row = {
         "global_return": float(np.mean([r.return_mean for r in results])),
         "current_return": results[current_task].return_mean,
+        "max_state_norm": float(np.max([r.max_state_norm for r in results])),
     }
     if results[0].success is not None:
         row["global_success"] = float(np.mean([r.success for r in results]))

@@ -3,11 +3,15 @@
 On tasks with an unbounded state (the quadratic benchmark: ``x <- x + a`` with a quadratic
 penalty), a policy can drift: it pushes the state ever further in one direction, the penalty
 grows quadratically, and the critic has to follow returns thousands below anything seen during
-the random warm-up. Two signals, both computed from what every run already records, show it:
+the random warm-up. Three signals, all computed from what every run already records, show it:
 
 - **state drift**: the largest observation norm of each training episode (``episodes.csv``,
   ``max_state_norm``), at the end of training against the warm-up, when actions were uniformly
   random: ``state_norm_growth = median(last 10% of episodes) / median(warm-up episodes)``.
+- **evaluation drift**: the same ratio for the final evaluation (``metrics.csv``,
+  ``max_state_norm``: per task the median over its episodes of each one's largest norm, worst
+  task): ``eval_state_norm_growth``. A continual run can be healthy on the task it trains and
+  drift on an earlier one, which only evaluation sees.
 - **Q-value runaway**: the scale of the critic's Q-values (``train.csv``, ``q_mean``) still
   growing when training ends: ``q_scale_trend = mean |q_mean|`` over the last quarter of the
   logged updates divided by the same over the quarter before it.
@@ -40,8 +44,10 @@ def training_health(
     episode_rows: Sequence[dict[str, Any]],
     train_rows: Sequence[dict[str, Any]],
     warmup_steps: int,
+    eval_rows: Sequence[dict[str, Any]] = (),
 ) -> dict[str, Any]:
-    """The health signals of a run from its episode and training rows (see the module doc).
+    """The health signals of a run from its episode, training and evaluation rows (see the
+    module doc).
 
     Returns a JSON-ready mapping: the signals (None where a run is too short to tell) and
     ``warnings``, a list of one-line messages (empty when healthy).
@@ -50,6 +56,8 @@ def training_health(
         "state_norm_warmup": None,
         "state_norm_final": None,
         "state_norm_growth": None,
+        "eval_state_norm_final": None,
+        "eval_state_norm_growth": None,
         "q_scale_final": None,
         "q_scale_trend": None,
         "warnings": [],
@@ -72,6 +80,17 @@ def training_health(
                     f"state drift: the largest state norm per training episode grew {growth:.0f}x "
                     f"over the random warm-up ({start:.3g} -> {final:.3g}); the policy pushes the "
                     "state far from where it started"
+                )
+        evaluated = [row for row in eval_rows if "max_state_norm" in row]
+        if evaluated and start > 0:
+            final_eval = float(evaluated[-1]["max_state_norm"])
+            growth = final_eval / start
+            health["eval_state_norm_final"], health["eval_state_norm_growth"] = final_eval, growth
+            if growth >= DRIFT_THRESHOLD:
+                health["warnings"].append(
+                    f"evaluation drift: in the final evaluation the worst task's episodes reach "
+                    f"a state norm {growth:.0f}x the random warm-up's ({start:.3g} -> "
+                    f"{final_eval:.3g}); the policy pushes the state away on that task"
                 )
     q = [abs(float(row["q_mean"])) for row in train_rows if "q_mean" in row]
     q = [v for v in q if math.isfinite(v)]

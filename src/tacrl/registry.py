@@ -161,13 +161,14 @@ def sac_defaults(benchmark: str, strategy: str, head: str) -> SACDefaults:
     - ``quadratic``: a fixed alpha = 0.2 and no clipping, for every method. In the ablation of
       ``docs/sac-ablation.md`` (2, 4, 8 dims; one task and a 3-task sequence; 10 seeds;
       FineTuning, ER and 3RL) it was the only setting without collapses where SB3 has none,
-      while automatic tuning (it drives alpha below 0.1) and clipping at 1 (it shrinks the
-      critic's steps by ~1000x once returns fall) made MLP SAC collapse on half the seeds. It
+      while automatic tuning (it lets the policy's entropy collapse) and clipping at 1 (it
+      shrinks the critic's steps by orders of magnitude once returns fall) made MLP SAC
+      collapse on half the seeds. It
       is also one of the paper's code's own quadratic settings (``use_auto_entropy False``,
       ``alpha 0.2``, no ``grad_clip``).
     - ``gym``: Stable-Baselines3's recipe (automatic tuning from alpha = 1, no clipping), the
-      SAC users of single gymnasium envs compare against; equivalent to SB3 over 20 seeds on
-      the quadratic and as good as any setting on Pendulum-v1 in the same document.
+      SAC users of single gymnasium envs compare against; checked on Pendulum-v1 in the same
+      document.
     - Meta-World (``cw10``, ``cw20``, ``mw20``, ``mt10``, ``metaworld``): the paper's table,
       not re-measured here (CPU-only machines): clipping 1, 10 with multi-head models, none for
       Independent; automatic tuning on except in multi-task runs.

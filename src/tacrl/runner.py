@@ -546,7 +546,7 @@ class Runner:
         if "global_success" in metrics:
             summary["final_global_success"] = float(last["global_success"])
         summary["health"] = training_health(
-            self.episode_rows, self.train_rows, self.config.sac.warmup_steps
+            self.episode_rows, self.train_rows, self.config.sac.warmup_steps, self.metrics_rows
         )
         if self.out_dir is not None:
             self._write_tables()
