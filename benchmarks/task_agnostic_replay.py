@@ -54,26 +54,43 @@ def bootstrap_interval(
     return float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
 
 
-def _table(name: str, results: pd.DataFrame, quantity: str, rng: np.random.Generator) -> str:
+def _table(
+    name: str,
+    results: pd.DataFrame,
+    quantity: str,
+    rng: np.random.Generator,
+    random_policy: float | None = None,
+) -> str:
     lines = [
-        f"\n#### {name}: final {quantity.replace('_', ' ')}\n",
-        "| method | mean [95% CI] | per seed |",
-        "| --- | --- | --- |",
+        f"\n#### {name}: {quantity.replace('_', ' ')}\n",
+        "| method | mean [95% CI] | median | per seed |",
+        "| --- | --- | --- | --- |",
     ]
     for method, group in results.groupby("method", sort=False):
         values = group.sort_values("seed")[quantity].to_numpy()
         lo, hi = bootstrap_interval(values, rng)
         seeds = ", ".join(f"{v:.1f}" for v in values)
-        lines.append(f"| {method} | {values.mean():.1f} [{lo:.1f}, {hi:.1f}] | {seeds} |")
-    lines += ["", "| boundary-free minus boundary-aware (paired by seed) | mean [95% CI] |"]
-    lines.append("| --- | --- |")
+        lines.append(
+            f"| {method} | {values.mean():.1f} [{lo:.1f}, {hi:.1f}] | {np.median(values):.1f} "
+            f"| {seeds} |"
+        )
+    if random_policy is not None:
+        lines.append(f"| uniformly random policy | {random_policy:.1f} | | |")
+    lines += [
+        "",
+        "| boundary-free minus boundary-aware (paired by seed) | mean [95% CI] | median |",
+    ]
+    lines.append("| --- | --- | --- |")
     for free, aware in PAIRS:
         a = results[results["method"] == free].sort_values("seed")[quantity].to_numpy()
         b = results[results["method"] == aware].sort_values("seed")[quantity].to_numpy()
         if len(a) and len(a) == len(b):
             diff = a - b
             lo, hi = bootstrap_interval(diff, rng)
-            lines.append(f"| {free} - {aware} | {diff.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] |")
+            lines.append(
+                f"| {free} - {aware} | {diff.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] "
+                f"| {np.median(diff):+.1f} |"
+            )
     return "\n".join(lines)
 
 
@@ -105,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
             if code != 0:
                 return code
         results = pd.read_csv(out / "results.csv")
-        sections.append(_table(name, results, "final_global_return", rng))
+        random_return = float(pd.read_csv(out / "summary.csv")["random_policy_return"].iloc[0])
+        sections.append(_table(name, results, "final_global_return", rng, random_return))
         if "final_global_success" in results:
             sections.append(_table(name, results, "final_global_success", rng))
     text = "\n".join(sections) + "\n"

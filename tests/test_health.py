@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tacrl.cli import main
-from tacrl.health import DRIFT_THRESHOLD, training_health
+from tacrl.health import DRIFT_THRESHOLD, EVAL_DRIFT_THRESHOLD, training_health
 
 DRIFT_ENV = "tacrl-test/LinearDrift-v0"
 
@@ -101,7 +101,7 @@ def test_a_run_that_drifts_says_so(tmp_path: Path, capsys: pytest.CaptureFixture
     assert health["state_norm_growth"] >= DRIFT_THRESHOLD, health
     assert any("state drift" in w for w in health["warnings"])
     # The deterministic policy drifts in evaluation as well, and metrics.csv records it.
-    assert health["eval_state_norm_growth"] >= DRIFT_THRESHOLD, health
+    assert health["eval_state_norm_growth"] >= EVAL_DRIFT_THRESHOLD, health
     assert any("evaluation drift" in w for w in health["warnings"])
     err = capsys.readouterr().err
     assert "tacrl: warning: state drift" in err

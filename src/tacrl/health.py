@@ -32,6 +32,13 @@ import numpy as np
 DRIFT_THRESHOLD = 6.0
 """``state_norm_growth`` at or above which a run is flagged as drifting."""
 
+EVAL_DRIFT_THRESHOLD = 2.0
+"""``eval_state_norm_growth`` at or above which the final evaluation is flagged as drifting.
+Lower than the training threshold: a trained deterministic policy stays near the optimum,
+well inside the random walk of the warm-up, while training episodes mix in exploration noise.
+Calibrated on the 49 quadratic runs of ``make run`` and ``docs/boundary-knowledge.md``: the 40
+runs above the random policy reach at most 1.5, the 7 collapsed ones 2.3 to 11.8."""
+
 Q_TREND_THRESHOLD = 2.0
 """``q_scale_trend`` at or above which the Q-value scale is flagged as still running away."""
 
@@ -86,7 +93,7 @@ def training_health(
             final_eval = float(evaluated[-1]["max_state_norm"])
             growth = final_eval / start
             health["eval_state_norm_final"], health["eval_state_norm_growth"] = final_eval, growth
-            if growth >= DRIFT_THRESHOLD:
+            if growth >= EVAL_DRIFT_THRESHOLD:
                 health["warnings"].append(
                     f"evaluation drift: in the final evaluation the worst task's episodes reach "
                     f"a state norm {growth:.0f}x the random warm-up's ({start:.3g} -> "
