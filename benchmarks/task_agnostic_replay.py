@@ -5,7 +5,8 @@ Runs ``tacrl compare`` (the library's own command) for ``3rl, 3rl-ta, er, er-ta`
 - the quadratic benchmark, 8 dims, 4 tasks, with boundaries *aligned* with episode ends
   (3,000 steps per task, episodes of 100) and *not aligned* (3,025 steps per task: every
   switch cuts an episode);
-- a 3-task Meta-World sequence (``--metaworld``; slow on a CPU: minutes per thousand steps),
+- a 3-task Meta-World sequence (``--metaworld``: 20,000 steps per task, 3 seeds; about 50
+  minutes on 2 CPU cores),
 
 then writes ``boundary-knowledge.md`` beside the runs: per setting and method, the mean final
 global return (and success on Meta-World) with a 95% percentile-bootstrap interval over seeds,
@@ -66,13 +67,14 @@ def _table(
         "| method | mean [95% CI] | median | per seed |",
         "| --- | --- | --- | --- |",
     ]
+    digits = 2 if "success" in quantity else 1
     for method, group in results.groupby("method", sort=False):
         values = group.sort_values("seed")[quantity].to_numpy()
         lo, hi = bootstrap_interval(values, rng)
-        seeds = ", ".join(f"{v:.1f}" for v in values)
+        seeds = ", ".join(f"{v:.{digits}f}" for v in values)
         lines.append(
-            f"| {method} | {values.mean():.1f} [{lo:.1f}, {hi:.1f}] | {np.median(values):.1f} "
-            f"| {seeds} |"
+            f"| {method} | {values.mean():.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}] "
+            f"| {np.median(values):.{digits}f} | {seeds} |"
         )
     if random_policy is not None:
         lines.append(f"| uniformly random policy | {random_policy:.1f} | | |")
@@ -88,8 +90,8 @@ def _table(
             diff = a - b
             lo, hi = bootstrap_interval(diff, rng)
             lines.append(
-                f"| {free} - {aware} | {diff.mean():+.1f} [{lo:+.1f}, {hi:+.1f}] "
-                f"| {np.median(diff):+.1f} |"
+                f"| {free} - {aware} | {diff.mean():+.{digits}f} [{lo:+.{digits}f}, "
+                f"{hi:+.{digits}f}] | {np.median(diff):+.{digits}f} |"
             )
     return "\n".join(lines)
 
