@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 run: $(STAMP)
 	$(BIN)/tacrl compare --benchmark quadratic --methods 3rl,er,finetuning --tasks 3 --dims 8 \
 		--steps 6000 --eval-every 500 --seeds 0,1,2 --out runs/make-run --overwrite
+	$(BIN)/tacrl report runs/make-run --out runs/make-run/report
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

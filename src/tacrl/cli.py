@@ -1,4 +1,4 @@
-"""The ``tacrl`` command line: ``run``, ``compare`` and ``list``.
+"""The ``tacrl`` command line: ``run``, ``compare``, ``metrics``, ``report`` and ``list``.
 
 Errors a user can cause (bad flags, impossible configs, an existing run directory) are printed as
 one line without a traceback, and the command exits with status 2.
@@ -267,6 +267,17 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from tacrl.analysis.report import write_report
+
+    report = write_report(args.runs, args.out, reps=args.bootstrap_reps, seed=args.seed)
+    for what, why in report.skipped:
+        print(f"skipped {what}: {why}")
+    print(f"{report.num_runs} runs; {len(report.files)} figures and tables")
+    print(f"report: {report.index}")
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     if args.what in ("all", "methods"):
         print(
@@ -353,6 +364,19 @@ def make_parser() -> argparse.ArgumentParser:
     )
     met.add_argument("--window", type=int, default=5, help="evaluations averaged for end points")
     met.set_defaults(func=cmd_metrics)
+
+    rep = sub.add_parser(
+        "report", help="figures, tables and an index.html from run directories (any number)"
+    )
+    rep.add_argument(
+        "runs", nargs="+", type=Path, help="run directories, or directories holding runs"
+    )
+    rep.add_argument("--out", type=Path, required=True, help="report directory")
+    rep.add_argument(
+        "--bootstrap-reps", type=int, default=2000, help="bootstrap replicates per interval"
+    )
+    rep.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
+    rep.set_defaults(func=cmd_report)
 
     lst = sub.add_parser("list", help="list the methods and the benchmarks")
     lst.add_argument(
