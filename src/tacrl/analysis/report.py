@@ -149,13 +149,14 @@ class _Builder:
     def several_settings(self) -> bool:
         return len(self.settings) > 1
 
-    def score_column(self, metric: str) -> tuple[str, str]:
-        """The column compared across methods and how to name it: raw within one setting,
-        standardised across several."""
+    def score_column(self, metric: str) -> tuple[str, str, str]:
+        """The column compared across methods, its name in captions and on an axis: raw within
+        one setting, standardised across several."""
         label = metric.replace("_", " ")
         if self.several_settings:
-            return f"z.{metric}", f"standardised {label} (z-score within each setting)"
-        return metric, label
+            caption = f"standardised {label} (z-score within each setting)"
+            return f"z.{metric}", caption, f"z-score of {label}"
+        return metric, label, label
 
     # --- sections ------------------------------------------------------------------------------
 
@@ -265,7 +266,7 @@ class _Builder:
             f"10% and mean over runs, with {self.reps}-replicate stratified-bootstrap 95% "
             "percentile intervals (runs resampled within each setting).",
         )
-        score, label = self.score_column(self.metric)
+        score, label, axis = self.score_column(self.metric)
         chosen = aggregates[aggregates["metric"] == score]
         figures.plot_intervals(
             chosen,
@@ -278,10 +279,10 @@ class _Builder:
                 f"stratified-bootstrap interval, black tick: the estimate. "
                 + self._runs_note(methods),
             ),
-            label,
+            axis,
         )
         self._improvement(section, methods, score, label)
-        self._profiles(section, methods, score, label)
+        self._profiles(section, methods, score, label, axis)
 
     def _runs_note(self, methods: Sequence[str]) -> str:
         counts = self.runs.groupby("method", sort=False).size()
@@ -340,13 +341,16 @@ class _Builder:
             ),
         )
 
-    def _profiles(self, section: Section, methods: list[str], score: str, label: str) -> None:
+    def _profiles(
+        self, section: Section, methods: list[str], score: str, label: str, axis: str
+    ) -> None:
         values = self.runs[score].to_numpy(np.float64)
         values = values[np.isfinite(values)]
         if values.size < 2 or np.all(values == values[0]):
             self.skip("performance profiles", "needs at least two different scores")
             return
-        taus = np.linspace(values.min(), values.max(), 101)
+        margin = 0.05 * (values.max() - values.min())
+        taus = np.linspace(values.min() - margin, values.max() + margin, 101)
         per_method = strata(self.runs, score)
         frames = []
         for method in methods:
@@ -370,7 +374,7 @@ class _Builder:
                 "(band: 95% stratified-bootstrap interval). A curve above another everywhere "
                 "dominates it stochastically.",
             ),
-            f"τ ({label})",
+            f"τ ({axis})",
         )
 
     def synthetic_section(self) -> None:
@@ -381,6 +385,7 @@ class _Builder:
             return
         metric = f"z.{self.metric}"
         label = f"standardised {self.metric.replace('_', ' ')}"
+        axis = f"z-score of {self.metric.replace('_', ' ')}"
         for variable, name in SYNTHETIC_VARIABLES:
             values = sorted(quadratic[variable].unique())
             if len(values) < 2:
@@ -423,7 +428,7 @@ class _Builder:
                     "z-scores within each (timesteps, dims, tasks) setting, so they rank the "
                     "methods within a setting and do not compare difficulty across settings.",
                 ),
-                label,
+                axis,
             )
 
     def cl_vs_mtl_section(self) -> None:
@@ -444,7 +449,7 @@ class _Builder:
             )
             self.skip("CL vs MTL", why)
             return
-        metric, label = self.score_column(self.metric)
+        metric, label, axis = self.score_column(self.metric)
         rows = []
         for model in models:
             mine = runs[runs["model"] == model]
@@ -481,7 +486,7 @@ class _Builder:
                 f"IQM of the {label}, error bars 95% bootstrap intervals. A continual method "
                 "close to its multi-task analog suffers little from the non-stationarity.",
             ),
-            f"IQM of {label}",
+            f"IQM of {axis}",
         )
 
     def correlation_section(self) -> None:
@@ -527,7 +532,7 @@ class _Builder:
         if "q_mean_std_over_training" not in self.runs:
             self.skip("gradient conflict / Q stability scatter", "train.csv has no q_mean column")
             return
-        score, label = self.score_column(self.metric)
+        score, label, axis = self.score_column(self.metric)
         columns = ["run", "method", score, *available, "q_mean_std_over_training"]
         table = self.runs[columns]
         notes = []
@@ -556,7 +561,7 @@ class _Builder:
                 "the Q-value instability (std of the mean Q over training). Transparent: runs; "
                 "opaque: method means. " + ("; ".join(notes) + "." if notes else ""),
             ),
-            label,
+            axis,
         )
 
     def entropy_section(self) -> None:
