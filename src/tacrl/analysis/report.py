@@ -286,7 +286,13 @@ class _Builder:
 
     def _runs_note(self, methods: Sequence[str]) -> str:
         counts = self.runs.groupby("method", sort=False).size()
-        return "Runs: " + ", ".join(f"{m} {counts[m]}" for m in methods) + "."
+        note = "Runs: " + ", ".join(f"{m} {counts[m]}" for m in methods) + "."
+        if counts.min() < 4:
+            note += (
+                " With fewer than 4 runs the IQM trims nothing (it drops floor(n/4) from each "
+                "end) and is the plain mean; with fewer than 10 the top 10% is the best run."
+            )
+        return note
 
     def _interval(self, values: list[np.ndarray], statistic: str) -> dict[str, float]:
         if not any(len(v) for v in values):
@@ -612,9 +618,9 @@ class _Builder:
         table = pd.DataFrame(rows)
         if table["forward_transfer"].isna().all():
             why = (
-                "needs an Independent run among the inputs"
-                if references.empty
-                else "needs success rates in [0, 1]; this benchmark reports returns only"
+                "needs success rates in [0, 1]; this benchmark reports returns only"
+                if (table["quantity"] == "return").all()
+                else "needs an Independent run of the same setting among the inputs"
             )
             self.skip("forward transfer", why)
         self.table(
