@@ -228,3 +228,25 @@ def test_method_attributes_from_configs() -> None:
     assert attrs("mtl", "taskid", "multi")["ER"] == 0
     assert attrs("mtl", "taskid", "multi")["TaskID"] == 1
     assert attrs("finetuning", "none", "multi")["MH"] == 1
+
+
+def test_incomplete_runs_are_listed_and_left_out_of_summaries(sweep: Path, tmp_path: Path) -> None:
+    runs_dir = tmp_path / "runs"
+    shutil.copytree(sweep / "dims3", runs_dir)
+    summary_file = runs_dir / "er" / "seed_1" / "summary.json"
+    summary = json.loads(summary_file.read_text())
+    summary["status"] = "diverged"
+    summary_file.write_text(json.dumps(summary))
+    out = tmp_path / "report"
+    assert main(["report", str(runs_dir), "--out", str(out), "--bootstrap-reps", "50"]) == 0
+    manifest, _ = _check_report(out, {"runs.csv", "aggregates.csv"})
+    assert (
+        dict(manifest["skipped"])["run er/seed_1"] == "status 'diverged': left out of every summary"
+    )
+    runs = pd.read_csv(out / "runs.csv")
+    assert len(runs) == 4 and runs["z.final_global_return"].isna().sum() == 1
+    completed = runs.dropna(subset=["z.final_global_return"])
+    assert completed["z.final_global_return"].mean() == pytest.approx(0.0, abs=1e-9)
+    assert completed["z.final_global_return"].std(ddof=0) == pytest.approx(1.0)
+    aggregates = pd.read_csv(out / "aggregates.csv")
+    assert set(aggregates.loc[aggregates["method"] == "er", "runs"]) == {1}

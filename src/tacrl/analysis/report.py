@@ -108,7 +108,12 @@ class _Builder:
         finite = pd.to_numeric(final, errors="coerce").notna()
         usable = (runs["status"] == "completed") & finite
         for _, row in runs[~usable].iterrows():
-            self.skip(f"run {row['run']}", f"status '{row['status']}': left out of every summary")
+            why = (
+                f"status '{row['status']}'"
+                if row["status"] != "completed"
+                else "no final global return in summary.json"
+            )
+            self.skip(f"run {row['run']}", f"{why}: left out of every summary")
         self.runs = runs[usable].reset_index(drop=True)
         self.metric = "final_global_return"
         if "final_global_success" in self.runs and self.runs["final_global_success"].notna().all():
@@ -162,13 +167,16 @@ class _Builder:
 
     def runs_section(self) -> None:
         section = self.section("Runs")
+        standardised = [c for c in self.runs if c.startswith("z.")]
+        table = self.all_runs.merge(self.runs[["run", *standardised]], on="run", how="left")
         self.table(
             section,
             "runs.csv",
-            self.all_runs,
+            table,
             f"All {len(self.all_runs)} runs, one row each: the summary.json fields, the flattened "
             "configuration (config.*), the last evaluation (final_eval.*), the mean of the last "
-            "10% of train.csv (train_tail.*), the method attributes and the setting.",
+            "10% of train.csv (train_tail.*), the method attributes, the setting, and the "
+            "scores standardised within each setting (z.*; completed runs only).",
         )
         if self.runs.empty:
             return
