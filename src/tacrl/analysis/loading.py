@@ -20,8 +20,9 @@ Columns of :func:`load_runs`:
   (strategy ``er`` or ``er-ta``), ``RNN``, ``TX``, ``TaskID`` (the encoder), ``MH`` (head
   ``multi`` or ``tamh``), ``MTL`` (strategy ``mtl``), as 0/1, ``hidden_size`` (the widest trunk
   layer) and ``num_parameters`` (actor and twin critic; Independent keeps one agent per task);
-* the setting the paper standardises within (:data:`SETTING_COLUMNS`): ``benchmark``, ``tasks``,
-  ``total_steps`` and ``dims`` (quadratic only), and a readable ``setting`` label.
+* the setting the paper standardises within: ``benchmark``, ``tasks``, ``total_steps`` and
+  ``dims`` (quadratic only), and ``setting``, a readable label that differs between any two
+  such combinations (it names the tasks of ``gym`` and custom ``metaworld`` sequences).
 """
 
 from __future__ import annotations
@@ -42,7 +43,6 @@ from tacrl.errors import RunDirectoryError
 RUN_FILES = ("summary.json", "config.yaml")
 TRAIN_TAIL_FRACTION = 0.1
 ATTRIBUTES = ("ER", "RNN", "TX", "TaskID", "MH", "hidden_size", "num_parameters")
-SETTING_COLUMNS = ("benchmark", "tasks", "total_steps", "dims")
 
 
 def is_run_dir(path: Path) -> bool:
@@ -255,6 +255,8 @@ def setting_of(summary: dict[str, Any], config: dict[str, Any]) -> dict[str, Any
     total_steps = summary.get("total_steps", config.get("total_steps"))
     dims = config.get("benchmark", {}).get("dims") if benchmark == "quadratic" else np.nan
     label = f"{benchmark}, {len(tasks)} tasks"
+    if benchmark in ("gym", "metaworld"):  # sequences of any tasks: name them
+        label = f"{benchmark} ({', '.join(tasks)})"
     if benchmark == "quadratic":
         label += f", {dims} dims"
     label += f", {total_steps:,} steps" if isinstance(total_steps, int) else ""

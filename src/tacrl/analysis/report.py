@@ -143,7 +143,7 @@ class _Builder:
         buffer = io.StringIO()
         frame.to_csv(buffer, index=False)
         atomic_write_text(self.out_dir / name, buffer.getvalue())
-        inline = frame if len(frame) <= 40 and len(frame.columns) <= 14 else None
+        inline = frame if len(frame) <= 24 and len(frame.columns) <= 14 else None
         section.items.append(Item("table", name, caption, inline))
 
     def figure(self, section: Section, name: str, caption: str) -> Path:
@@ -788,7 +788,7 @@ def render_html(report: Report, inputs: Sequence[str]) -> str:
             name, caption = html.escape(item.file), html.escape(item.caption)
             if item.kind == "figure":
                 parts.append(
-                    f'<figure><img src="{name}" alt="{name}">'
+                    f'<figure><a href="{name}"><img src="{name}" alt="{name}"></a>'
                     f"<figcaption>{caption}</figcaption></figure>"
                 )
             else:
