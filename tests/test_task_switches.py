@@ -173,8 +173,8 @@ def _check_independent(runner: Runner, spy: EvalSpy, alignment: str) -> None:
             assert changed == (t == k), f"agent {t} during task {k}"
     per_task = STEPS_PER_TASK[alignment]
     for t, agent in enumerate(strategy.agents):
-        steps = {int(s["step"]) for s in agent.optimizer.state_dict()["state"].values()}
-        assert steps == {per_task - BURNIN}, t  # burn-in counted from the agent's task start
+        steps = agent.table.adam_step[agent.row].item()
+        assert steps == per_task - BURNIN, t  # burn-in counted from the agent's task start
     assert strategy.store_.task[: len(strategy.store_)].tolist() == [TASKS - 1] * per_task
 
 

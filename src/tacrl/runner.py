@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from tacrl import __version__
 from tacrl.agents.sac import SAC
+from tacrl.batch import Batch
 from tacrl.buffers import Transition
 from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tacrl.config import RunConfig
@@ -70,6 +71,10 @@ class _Episode:
     actions: list[torch.Tensor] = field(default_factory=list)
 
 
+ActRequest = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]
+"""What an agent acts on: ``(obs [1, O], task [1] or None, window [1, h, D] or None)``."""
+
+
 @dataclass
 class RunResult:
     """What a run returns (and writes to ``summary.json``)."""
@@ -99,8 +104,10 @@ class Runner:
         resume: bool = False,
         progress: bool = True,
         benchmark: Benchmark | None = None,
+        pad_hidden_to: tuple[int, ...] | None = None,
     ) -> None:
         self.config = cfg = resolve(config)
+        self.pad_hidden_to = pad_hidden_to  # set by a population of mixed widths
         self.device = select_device(cfg.device)
         self.benchmark = benchmark if benchmark is not None else make_benchmark(cfg.benchmark)
         if resume:
@@ -114,15 +121,20 @@ class Runner:
             torch.set_num_threads(cfg.torch_threads)
 
         # Independent streams for every source of randomness, all derived from the run seed.
-        torch_seed, action_seed, env_seed, eval_seed, sample_seed = (
-            int(s) for s in np.random.SeedSequence(cfg.seed).generate_state(5)
+        torch_seed, action_seed, env_seed, eval_seed, sample_seed, policy_seed = (
+            int(s) for s in np.random.SeedSequence(cfg.seed).generate_state(6)
         )
+        # The global RNG only initialises the networks (and draws transformer dropout); every
+        # draw during training comes from the run's own generators, so that the run computes
+        # the same numbers alone and as a member of a population.
         torch.manual_seed(torch_seed)
         random.seed(torch_seed)
         self.action_rng = np.random.default_rng(action_seed)
         self.env_seed = env_seed
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(sample_seed)
+        self.policy_generator = torch.Generator(device=self.device)
+        self.policy_generator.manual_seed(policy_seed)
 
         bench = self.benchmark
         self.model_spec = ModelSpec(
@@ -161,6 +173,8 @@ class Runner:
         self.episodes_started = 0
         self.episode: _Episode | None = None
         self.live_task = 0  # the task of the latest training step ("current" in evaluations)
+        self.agent_step = 0  # steps since the training agent started (warm-up, burn-in)
+        self.pending_action = torch.zeros(bench.act_dim, device=self.device)
         self.task_switches: list[int] = []  # steps at which the strategy was told of a switch
         self.metrics_rows: list[dict[str, Any]] = []
         self.train_rows: list[dict[str, Any]] = []
@@ -181,6 +195,8 @@ class Runner:
             self.config.sac,
             bench.num_tasks,
             self.device,
+            self.policy_generator,
+            self.pad_hidden_to,
         )
 
     # --- the loop ----------------------------------------------------------------------------
@@ -193,7 +209,7 @@ class Runner:
         status ``interrupted``.
         """
         cfg = self.config
-        self._write_start()
+        self.write_start()
         previous_handlers = self._install_signal_handlers()
         started = time.perf_counter()
         start_step = self.step
@@ -207,29 +223,39 @@ class Runner:
         try:
             while self.step < cfg.total_steps:
                 self._train_step()
-                self.step += 1
+                interrupted = self.end_step(self._stop_signal is not None)
                 bar.update(1)
-                if self.step % cfg.eval.every == 0 or self.step == cfg.total_steps:
-                    row = self._evaluate()
-                    bar.set_postfix(global_return=f"{row['global_return']:.1f}")
-                if self.step < cfg.total_steps and self.out_dir is not None:
-                    if self._stop_signal is not None:
-                        self._save_checkpoint()
-                        return self._stop("interrupted", time.perf_counter() - started, start_step)
-                    if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                        self._save_checkpoint()
+                if self.metrics_rows and self.metrics_rows[-1]["step"] == self.step:
+                    bar.set_postfix(global_return=f"{self.metrics_rows[-1]['global_return']:.1f}")
+                if interrupted:
+                    return self.stop("interrupted", time.perf_counter() - started, start_step)
         except DivergenceError as exc:
-            exc.step = self.step
-            exc.args = (f"diverged: {exc.quantity} became non-finite at step {self.step}",)
-            self._stop("diverged", time.perf_counter() - started, start_step, divergence=exc)
+            self.fail(exc, time.perf_counter() - started, start_step)
             raise
         finally:
             bar.close()
             self._restore_signal_handlers(previous_handlers)
-        return self._finish(time.perf_counter() - started, start_step)
+        return self.finish(time.perf_counter() - started, start_step)
 
     def _train_step(self) -> None:
-        cfg, device, act_dim = self.config, self.device, self.benchmark.act_dim
+        """One environment step and (after the burn-in) one update, as the phases below that a
+        population (:mod:`tacrl.population`) runs for many runs at once."""
+        request = self.begin_step()
+        action = self.pending_action
+        if request is not None:
+            obs, task, window = request
+            action = self.strategy.agent.act(obs, task, window)[0]
+        self.finish_step(action)
+        batch = self.training_batch()
+        if batch is not None:
+            self.record_update(self.strategy.agent.update(batch))
+
+    # --- the phases of a training step (called in this order) --------------------------------
+
+    def begin_step(self) -> ActRequest | None:
+        """Switch task if the scenario says so, start an episode if none runs, and say what the
+        agent must act on: ``(obs [1, O], task [1] or None, window [1, h, D] or None)``, or None
+        during the warm-up, when :attr:`pending_action` already holds a uniform random action."""
         step = self.step
         new_task = self.scenario.switch_at(step)
         if new_task is not None:
@@ -241,16 +267,23 @@ class Runner:
             )
         self.live_task = episode.task
         agent = self.strategy.agent
-
-        agent_step = step - self.strategy.agent_started_at
-        if agent_step < cfg.sac.warmup_steps:
-            action = torch.as_tensor(
-                self.action_rng.uniform(-1.0, 1.0, act_dim), dtype=torch.float32, device=device
+        self.agent_step = step - self.strategy.agent_started_at
+        if self.agent_step < self.config.sac.warmup_steps:
+            self.pending_action = torch.as_tensor(
+                self.action_rng.uniform(-1.0, 1.0, self.benchmark.act_dim),
+                dtype=torch.float32,
+                device=self.device,
             )
-        else:
-            task_t = torch.tensor([episode.task], device=device) if agent.uses_task_id else None
-            window = None if self.history is None else self.history.window
-            action = agent.act(episode.obs.unsqueeze(0), task_t, window)[0]
+            return None
+        task_t = torch.tensor([episode.task], device=self.device) if agent.uses_task_id else None
+        window = None if self.history is None else self.history.window
+        return episode.obs.unsqueeze(0), task_t, window
+
+    def finish_step(self, action: torch.Tensor) -> None:
+        """Execute ``action`` ([A]) in the running episode and store the transition."""
+        device, step = self.device, self.step
+        episode = self.episode
+        assert episode is not None
         next_obs, reward, terminated, truncated, _ = self.train_envs[episode.task].step(
             action.cpu().numpy()
         )
@@ -279,18 +312,44 @@ class Runner:
         episode.step += 1
         episode.prev_action, episode.prev_reward = action, reward
         episode.obs = next_obs_t
-        self.episode = episode
         if terminated or truncated:
             self.episode_rows.append(_episode_row(episode, step + 1, cut_by_task_switch=False))
             self.episode = None
 
-        if agent_step >= cfg.sac.burnin_steps:
-            diagnostics = agent.update(self.strategy.sample_batch(cfg.sac.batch_size))
-            if (step + 1) % cfg.log_every == 0:
-                agent.check_parameters()
-                self.train_rows.append(
-                    {"step": step + 1, **{k: float(v) for k, v in diagnostics.items()}}
-                )
+    def training_batch(self) -> Batch | None:
+        """The batch of this step's update, or None before the burn-in has passed."""
+        if self.agent_step < self.config.sac.burnin_steps:
+            return None
+        return self.strategy.sample_batch(self.config.sac.batch_size)
+
+    def record_update(self, diagnostics: dict[str, torch.Tensor]) -> None:
+        """Log an update's diagnostics every ``log_every`` steps (and check the parameters)."""
+        if (self.step + 1) % self.config.log_every == 0:
+            self.strategy.agent.check_parameters()
+            self.train_rows.append(
+                {"step": self.step + 1, **{k: float(v) for k, v in diagnostics.items()}}
+            )
+
+    def end_step(self, stop_requested: bool) -> bool:
+        """Count the step; evaluate and checkpoint when due. With ``stop_requested`` (a
+        signal), checkpoint and return True: the caller stops with status ``interrupted``."""
+        cfg = self.config
+        self.step += 1
+        if self.step % cfg.eval.every == 0 or self.step == cfg.total_steps:
+            self._evaluate()
+        if self.step < cfg.total_steps and self.out_dir is not None:
+            if stop_requested:
+                self._save_checkpoint()
+                return True
+            if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                self._save_checkpoint()
+        return False
+
+    def fail(self, exc: DivergenceError, elapsed: float, start_step: int) -> RunResult:
+        """Stop with status ``diverged``: name the quantity and the step, write the outputs."""
+        exc.step = self.step
+        exc.args = (f"diverged: {exc.quantity} became non-finite at step {self.step}",)
+        return self.stop("diverged", elapsed, start_step, divergence=exc)
 
     def _switch_task(self, task: int, step: int) -> None:
         """Task ``task`` starts at ``step``: cut the running episode, if one runs across the
@@ -371,6 +430,7 @@ class Runner:
             "rng": {
                 "torch": torch.get_rng_state(),
                 "sampling": self.generator.get_state(),
+                "policy": self.policy_generator.get_state(),
                 "actions": self.action_rng.bit_generator.state,
                 "python": random.getstate(),
             },
@@ -412,6 +472,7 @@ class Runner:
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         self.generator.set_state(rng["sampling"])
+        self.policy_generator.set_state(rng["policy"])
         self.action_rng.bit_generator.state = rng["actions"]
         random.setstate(rng["python"])
 
@@ -483,7 +544,7 @@ class Runner:
 
     # --- outputs -----------------------------------------------------------------------------
 
-    def _write_start(self) -> None:
+    def write_start(self) -> None:
         if self.out_dir is None:
             return
         atomic_write_text(self.out_dir / "config.yaml", self.config.to_yaml())
@@ -517,7 +578,7 @@ class Runner:
         write_csv(self.out_dir / "train.csv", self.train_rows)
         write_csv(self.out_dir / "episodes.csv", self.episode_rows)
 
-    def _stop(
+    def stop(
         self,
         status: str,
         elapsed: float,
@@ -533,7 +594,7 @@ class Runner:
             write_json(self.out_dir / "summary.json", summary)
         return RunResult(summary, pd.DataFrame(self.metrics_rows), pd.DataFrame(self.train_rows))
 
-    def _finish(self, elapsed: float, start_step: int) -> RunResult:
+    def finish(self, elapsed: float, start_step: int) -> RunResult:
         metrics = pd.DataFrame(self.metrics_rows)
         last = metrics.iloc[-1]
         summary = self._summary_base("completed")

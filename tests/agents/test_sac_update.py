@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
-from tacrl.agents.sac import SAC
+from tacrl.agents.sac import SAC, loss_data, sac_gradients
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
 from tacrl.models import ModelSpec
@@ -59,8 +61,7 @@ def test_every_parameter_takes_one_adam_step_per_update(order: str) -> None:
     agent = _agent(update_order=order, max_grad_norm=1.0)
     for seed in range(3):
         diagnostics = agent.update(_batch(seed))
-    steps = {int(s["step"]) for s in agent.optimizer.state_dict()["state"].values()}
-    assert steps == {3}
+    assert agent.table.adam_step.tolist() == [3.0]
     assert diagnostics["critic_grad_norm"] > 0 and diagnostics["actor_grad_norm"] > 0
 
 
@@ -75,5 +76,66 @@ def test_target_entropy_steers_the_entropy_coefficient() -> None:
 
 
 def test_default_target_entropy_is_minus_the_action_dimension() -> None:
-    assert _agent().target_entropy == -2.0
-    assert _agent(target_entropy=0.5).target_entropy == 0.5
+    assert _agent().table.hyper["target_entropy"].tolist() == [-2.0]
+    assert _agent(target_entropy=0.5).table.hyper["target_entropy"].tolist() == [0.5]
+
+
+def test_a_fixed_entropy_coefficient_does_not_move() -> None:
+    for alpha in (0.2, 0.0):  # 0: log alpha is -inf, which must not make the loss NaN
+        agent = _agent(auto_entropy=False, alpha=alpha)
+        before = agent.log_alpha.clone()
+        for seed in range(3):
+            diagnostics = agent.update(_batch(seed))
+        assert torch.equal(agent.log_alpha, before)
+        assert torch.isfinite(diagnostics["critic_loss"])
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.0, 0.5])
+def test_the_table_step_is_torch_adam_with_clipping(max_grad_norm: float) -> None:
+    """The row-wise Adam and clipping of AgentTable against torch.optim.Adam and
+    clip_grad_norm_ fed the same gradients (the SAC loss's, taken by autograd)."""
+    agent = _agent(max_grad_norm=max_grad_norm, lr=1e-2)
+    reference = copy.deepcopy(agent.nets)
+    actor_params = list(reference.actor.parameters())
+    critic_params = list(reference.critic.parameters())
+    trained = [*actor_params, *critic_params, reference.log_alpha]
+    for p in trained:
+        p.requires_grad_(True)
+    optimizer = torch.optim.Adam(trained, lr=1e-2)
+    for seed in range(5):
+        batch = _batch(seed)
+        state = agent.generator.get_state()
+        agent.update(batch)
+        generator = torch.Generator().set_state(state)
+        noise_next = torch.randn(len(batch), 2, generator=generator)
+        noise = torch.randn(len(batch), 2, generator=generator)
+        hyper = {k: v[0] for k, v in agent.own_table.hyper.items()}
+        loss, _ = reference(
+            loss_data(batch, torch.ones(len(batch)), noise_next, noise), hyper, "joint"
+        )
+        optimizer.zero_grad()
+        loss.backward()
+        if max_grad_norm:
+            torch.nn.utils.clip_grad_norm_(actor_params, max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(critic_params, max_grad_norm)
+        optimizer.step()
+        with torch.no_grad():
+            for target, online in zip(
+                reference.critic_target.parameters(), critic_params, strict=True
+            ):
+                target.lerp_(online, 5e-3)
+        for (name, p), q in zip(agent.nets.named_parameters(), reference.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_joint_gradients_give_each_network_only_its_own_loss() -> None:
+    agent = _agent()
+    data = loss_data(_batch(), torch.ones(32), torch.randn(32, 2), torch.randn(32, 2))
+    hyper = {k: v[0] for k, v in agent.table.hyper.items()}
+    params = {name: agent.nets.get_parameter(name) for name in agent.layout.names}
+    joint, _ = sac_gradients(agent.nets, params, data, hyper, "joint")
+    critic, _ = sac_gradients(agent.nets, params, data, hyper, "critic")
+    actor, _ = sac_gradients(agent.nets, params, data, hyper, "actor")
+    for name, g in joint.items():
+        alone = critic[name] if name.startswith("critic.") else actor[name]
+        torch.testing.assert_close(g, alone, rtol=1e-6, atol=1e-7, msg=name)

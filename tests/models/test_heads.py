@@ -145,7 +145,6 @@ def test_sac_updates_on_one_task_leave_other_heads_exactly_unchanged() -> None:
     cfg = SACConfig(auto_entropy=True, max_grad_norm=10.0)
     agent = SAC(3, 2, ModelSpec("none", "multi", (16, 16)), cfg, num_tasks=3)
     assert agent.uses_task_id
-    assert agent.optimizer.defaults["weight_decay"] == 0  # the exactness argument needs it
     before = {name: t.detach().clone() for name, t in _heads(agent).items()}
     for _ in range(5):
         agent.update(_task_batch(0, 3, 2, gen))
@@ -155,10 +154,11 @@ def test_sac_updates_on_one_task_leave_other_heads_exactly_unchanged() -> None:
         for k in (1, 2):
             assert torch.equal(_slice(name, before[name], k), _slice(name, after[name], k)), name
     # ... and the unused heads' Adam moments are exactly zero: no stale state at first use.
-    for param in (agent.actor.head.linear.weight, agent.critic.head.linear.weight):
-        state = agent.optimizer.state[param]
-        for moment in (state["exp_avg"], state["exp_avg_sq"]):
-            unused = moment[1:] if param is agent.actor.head.linear.weight else moment[:, 1:]
+    layout, table = agent.layout, agent.table
+    for name, per_head in (("actor.head.linear.weight", 0), ("critic.head.linear.weight", 1)):
+        for moment in (table.adam_m, table.adam_v):
+            values = layout.views(moment[agent.row], [name])[name]
+            unused = values[1:] if per_head == 0 else values[:, 1:]
             assert torch.count_nonzero(unused) == 0
 
 

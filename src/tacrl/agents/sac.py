@@ -1,27 +1,433 @@
 """Soft Actor-Critic (Haarnoja et al., 2018) over the models of :mod:`tacrl.models`.
 
-``SAC.update`` is the whole algorithm, top to bottom: critic loss, actor loss, entropy
-coefficient loss, gradient-norm clipping and the Polyak update of the target critic. The agent
-knows nothing about tasks or buffers: it receives a :class:`~tacrl.batch.Batch` and reports
-diagnostics as (unsynchronised) tensors, which the runner reads only when it logs.
+One implementation serves a single run and a population of runs trained in lockstep:
+
+- :meth:`SACNetworks.forward` is the whole loss, top to bottom: the critic's soft Bellman
+  regression, the actor's soft value, the entropy coefficient's loss. It is a pure function of
+  the parameters it is called with (``torch.func.functional_call``), so ``torch.func.grad`` of it
+  gives one agent's gradients and ``vmap(grad(...))`` those of ``K`` agents at once.
+- :class:`AgentTable` holds the trained state of ``N`` agents as rows of flat tensors
+  (parameters, target critic, Adam moments, step counts and every per-agent hyperparameter).
+  :meth:`AgentTable.step` is the rest of an update for any set of rows: gradient-norm clipping,
+  the divergence guard, Adam and the Polyak update of the target critic, all as row-wise tensor
+  ops, so per-agent learning rates, clipping norms, tau and entropy settings cost nothing extra.
+- :class:`SAC` is one agent: its networks are views of one row of a table (its own table of one
+  row, or a population's, see :mod:`tacrl.population`). Its :meth:`SAC.update` is the loss's
+  gradient plus the table step; :class:`tacrl.population.PopulationLearner` runs the same two
+  for many agents with ``vmap``.
+
+The agent knows nothing about tasks or buffers: it receives a :class:`~tacrl.batch.Batch` and
+reports diagnostics as (unsynchronised) tensors, which the runner reads only when it logs. Its
+random draws (the policy's Gaussian noise) come from the run's own generator, never from the
+global RNG, so an agent computes the same numbers alone and in a population.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.func import functional_call
 
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
 from tacrl.errors import DivergenceError
-from tacrl.models.networks import ModelSpec, build_actor_critic
+from tacrl.models.networks import Actor, ModelSpec, TwinCritic, build_actor_critic
+
+ADAM_BETAS = (0.9, 0.999)
+ADAM_EPS = 1e-8
+CLIP_EPS = 1e-6  # as torch.nn.utils.clip_grad_norm_: coefficient max_norm / (norm + 1e-6)
+
+ROW_ALIGNMENT = 16  # floats: 64 bytes
+
+# Per-agent hyperparameters held by the table (one float per row each).
+HYPER_FIELDS = ("lr", "gamma", "tau", "max_grad_norm", "auto_entropy", "target_entropy")
+
+# Quantities watched by the divergence guard, in computation order (the first non-finite one
+# is named in the error).
+WATCHED = ("q_values", "target_q", "critic_loss", "log_prob", "actor_loss", "alpha_loss")
+
+
+class SACNetworks(nn.Module):
+    """Actor, twin critic, target critic and ``log_alpha`` of one agent, and the SAC loss.
+
+    Parameter names are the table's layout: ``actor.*``, ``critic.*`` and ``log_alpha`` are
+    trained; ``critic_target.*`` follows the critic by Polyak averaging.
+    """
+
+    def __init__(self, actor: Actor, critic: TwinCritic, log_alpha: float) -> None:
+        super().__init__()
+        self.actor = actor
+        self.critic = critic
+        self.critic_target = copy.deepcopy(critic)
+        self.log_alpha = nn.Parameter(torch.tensor(log_alpha))
+
+    def forward(
+        self,
+        data: dict[str, Tensor],
+        hyper: dict[str, Tensor],
+        part: str,
+        frozen_critic: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The loss of ``part`` (``"joint"``, ``"critic"`` or ``"actor"``) and diagnostics.
+
+        ``data``: the batch fields (:class:`~tacrl.batch.Batch` names) plus ``weight: [B]``
+        (1 for a real sample, 0 for padding: an agent with a smaller batch than its population's
+        is padded) and the Gaussian draws ``noise_next``, ``noise: [B, A]``. ``hyper``: this
+        agent's :data:`HYPER_FIELDS`, scalars. Every mean is over the real samples only.
+        ``frozen_critic``: the critic parameters the actor loss sees (the updated critic in
+        ``sequential`` order); by default this call's own critic, detached.
+
+        The critic parameters never get a gradient from the actor loss (they are detached), and
+        the actor never gets one from the critic loss (the target is computed without
+        gradients), so one gradient of the ``joint`` sum gives each network exactly its own.
+        """
+        weight = data["weight"]
+        count = weight.sum().clamp(min=1.0)  # an agent without data this step: no NaN
+        task, history = data.get("task"), data.get("history")
+        alpha = self.log_alpha.detach().exp()
+        losses: dict[str, Tensor] = {}
+        aux: dict[str, Tensor] = {"alpha": alpha}
+
+        if part in ("joint", "critic"):
+            # Critic: regress both Q-networks on the soft Bellman target of the target critic.
+            with torch.no_grad():
+                next_action, next_log_prob = self.actor.sample(
+                    data["next_obs"], task, data.get("next_history"), data["noise_next"]
+                )
+                next_q = self.critic_target(
+                    data["next_obs"], next_action, task, data.get("next_history")
+                ).amin(0)
+                target_q = data["reward"] + hyper["gamma"] * (1.0 - data["terminated"]) * (
+                    next_q - alpha * next_log_prob
+                )
+            q = self.critic(data["obs"], data["action"], task, history)  # [2, B]
+            critic_loss = 0.5 * ((q - target_q).pow(2) * weight).sum() / count
+            losses["critic"] = critic_loss
+            q_mean = (q.detach() * weight).sum() / (2 * count)
+            q_var = ((q.detach() - q_mean).pow(2) * weight).sum() / (2 * count - 1)
+            aux.update(
+                critic_loss=critic_loss.detach(),
+                q_mean=q_mean,
+                q_std=q_var.sqrt(),
+                target_q_mean=(target_q * weight).sum() / count,
+                q_values=q.detach(),
+                target_q=target_q,
+            )
+
+        if part in ("joint", "actor"):
+            # Actor: maximise the critic's soft value. The critic is frozen here, so the actor
+            # loss sends gradients only through the action.
+            if frozen_critic is None:
+                frozen_critic = {n: p.detach() for n, p in self.critic.named_parameters()}
+            action, log_prob = self.actor.sample(data["obs"], task, history, data["noise"])
+            q_pi = functional_call(
+                self.critic, frozen_critic, (data["obs"], action, task, history), tie_weights=False
+            ).amin(0)
+            actor_loss = ((alpha * log_prob - q_pi) * weight).sum() / count
+            # Entropy coefficient: move the policy entropy towards the target (default -|A|).
+            # An agent with a fixed coefficient has a zero loss here, hence a zero gradient and
+            # no Adam movement; ``where`` keeps a fixed alpha of 0 (log -inf) from making a NaN.
+            alpha_term = -(self.log_alpha * (log_prob.detach() + hyper["target_entropy"]))
+            alpha_loss = torch.where(
+                hyper["auto_entropy"] > 0, (alpha_term * weight).sum() / count, 0.0
+            )
+            losses["actor"] = actor_loss
+            losses["alpha"] = alpha_loss
+            aux.update(
+                actor_loss=actor_loss.detach(),
+                alpha_loss=alpha_loss.detach(),
+                entropy=-(log_prob.detach() * weight).sum() / count,
+                log_prob=log_prob.detach(),
+            )
+        total = sum(losses.values())
+        assert isinstance(total, Tensor)
+        aux["loss"] = total.detach()
+        return total, aux
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each trained parameter of an agent lies in a table row: names, shapes, offsets.
+
+    A row is ``[actor parameters | log_alpha | critic parameters]``: what the actor part of an
+    update trains (actor and entropy coefficient) and what the critic part trains are two
+    contiguous column ranges. The target row holds the target critic in the critic's order.
+    """
+
+    names: tuple[str, ...]
+    shapes: tuple[torch.Size, ...]
+    offsets: tuple[int, ...]
+    actor_size: int
+    critic_size: int
+
+    @staticmethod
+    def of(nets: SACNetworks) -> Layout:
+        names: list[str] = []
+        shapes: list[torch.Size] = []
+        offsets: list[int] = []
+        offset = 0
+        sizes = {"actor": 0, "critic": 0}
+
+        def add(name: str, shape: torch.Size) -> None:
+            nonlocal offset
+            names.append(name)
+            shapes.append(shape)
+            offsets.append(offset)
+            offset += shape.numel()
+
+        for name, p in nets.actor.named_parameters():
+            add(f"actor.{name}", p.shape)
+            sizes["actor"] += p.numel()
+        add("log_alpha", torch.Size([]))
+        for name, p in nets.critic.named_parameters():
+            add(f"critic.{name}", p.shape)
+            sizes["critic"] += p.numel()
+        return Layout(tuple(names), tuple(shapes), tuple(offsets), sizes["actor"], sizes["critic"])
+
+    @property
+    def used(self) -> int:
+        """Columns holding parameters."""
+        return self.actor_size + 1 + self.critic_size
+
+    @property
+    def size(self) -> int:
+        """Row length: :attr:`used` rounded up to 16 floats, so that every row of a table
+        starts 64-byte aligned, as a lone agent's does: CPU matmul kernels can take other
+        paths (and round differently) for misaligned operands."""
+        return -(-self.used // ROW_ALIGNMENT) * ROW_ALIGNMENT
+
+    @property
+    def actor_slice(self) -> slice:
+        """The actor's columns (without log_alpha)."""
+        return slice(0, self.actor_size)
+
+    @property
+    def critic_slice(self) -> slice:
+        return slice(self.actor_size + 1, self.used)
+
+    def part_slice(self, part: str) -> slice:
+        """The columns a part of an update trains: everything, the critic, or actor + alpha."""
+        return {
+            "joint": slice(0, self.size),
+            "critic": self.critic_slice,
+            "actor": slice(0, self.actor_size + 1),
+        }[part]
+
+    def views(self, flat: Tensor, names: Iterable[str] | None = None) -> dict[str, Tensor]:
+        """Named views ``[*lead, *shape]`` of ``flat: [*lead, size]`` (no copies)."""
+        lead = flat.shape[:-1]
+        wanted = set(self.names if names is None else names)
+        return {
+            name: flat[..., off : off + shape.numel()].view(torch.Size([*lead, *shape]))
+            for name, shape, off in zip(self.names, self.shapes, self.offsets, strict=True)
+            if name in wanted
+        }
+
+    def target_views(self, flat: Tensor) -> dict[str, Tensor]:
+        """Named views of a target row ``[*lead, critic_size]`` as ``critic_target.*``."""
+        base = self.critic_slice.start
+        return {
+            "critic_target" + name[len("critic") :]: flat[
+                ..., off - base : off - base + shape.numel()
+            ].view(torch.Size([*flat.shape[:-1], *shape]))
+            for name, shape, off in zip(self.names, self.shapes, self.offsets, strict=True)
+            if name.startswith("critic.")
+        }
+
+    def flatten(self, grads: dict[str, Tensor], lead: int) -> Tensor:
+        """Gradients by name (``[lead, *shape]`` each) to one ``[lead, size]`` tensor."""
+        parts = [grads[name].reshape(lead, -1) for name in self.names]
+        if self.size > self.used:
+            parts.append(parts[0].new_zeros(lead, self.size - self.used))
+        return torch.cat(parts, dim=1)
+
+
+class AgentTable:
+    """The trained state of ``N`` agents sharing one :class:`Layout`, as rows of flat tensors.
+
+    ``params``/``adam_m``/``adam_v``: ``[N, size]``; ``target``: ``[N, critic_size]``;
+    ``adam_step``: ``[N]``; one ``[N]`` tensor per hyperparameter in :data:`HYPER_FIELDS`. An
+    agent's modules are views of its row, so what the table's step writes is what the agent acts
+    with, and reading or saving a row needs no bookkeeping.
+    """
+
+    def __init__(self, layout: Layout, rows: int, device: torch.device) -> None:
+        self.layout = layout
+        self.rows = rows
+        self.device = device
+        self.params = torch.zeros(rows, layout.size, device=device)
+        self.target = torch.zeros(rows, layout.critic_size, device=device)
+        self.adam_m = torch.zeros_like(self.params)
+        self.adam_v = torch.zeros_like(self.params)
+        self.adam_step = torch.zeros(rows, device=device)
+        self.hyper = {name: torch.zeros(rows, device=device) for name in HYPER_FIELDS}
+
+    def param_views(self) -> dict[str, Tensor]:
+        return self.layout.views(self.params)
+
+    def target_param_views(self) -> dict[str, Tensor]:
+        return self.layout.target_views(self.target)
+
+    @torch.no_grad()
+    def step(
+        self, grads: Tensor, part: str, active: Tensor | None, first_part: bool = True
+    ) -> dict[str, Tensor]:
+        """Apply one optimiser step for ``part`` (``joint``, ``critic`` or ``actor``).
+
+        ``grads: [N, size]``; ``active``: None (every row moves, the common case, without
+        masking) or ``[N]`` bool (the other rows are left exactly as they were). Per row: the
+        actor's and the critic's gradient norms are clipped to ``max_grad_norm`` (0: not
+        clipped; the norm is reported either way), Adam moves the part's columns with the row's
+        learning rate, and after a ``joint`` or ``actor`` part the target critic moves ``tau``
+        of the way to the critic. ``first_part``: the Adam step count advances (once per update,
+        also in sequential order). Returns the norms before clipping.
+        """
+        layout, hyper = self.layout, self.hyper
+        columns = layout.part_slice(part)
+        norms = {
+            "actor_grad_norm": grads[:, layout.actor_slice].norm(dim=1),
+            "critic_grad_norm": grads[:, layout.critic_slice].norm(dim=1),
+        }
+        max_norm = hyper["max_grad_norm"]
+        clipping = max_norm > 0
+        for key, cols in (
+            ("actor_grad_norm", layout.actor_slice),
+            ("critic_grad_norm", layout.critic_slice),
+        ):
+            coef = torch.where(clipping, (max_norm / (norms[key] + CLIP_EPS)).clamp(max=1.0), 1.0)
+            grads[:, cols] *= coef.unsqueeze(1)
+
+        if first_part:
+            self.adam_step += 1.0 if active is None else active.float()
+        beta1, beta2 = ADAM_BETAS
+        step = self.adam_step.unsqueeze(1)
+        g = grads[:, columns]
+        m, v, p = self.adam_m[:, columns], self.adam_v[:, columns], self.params[:, columns]
+        new_m = m.lerp(g, 1.0 - beta1)
+        new_v = (v * beta2).addcmul_(g, g, value=1.0 - beta2)
+        step_size = hyper["lr"].unsqueeze(1) / (1.0 - beta1**step)
+        denom = (new_v.sqrt() / (1.0 - beta2**step).sqrt()).add_(ADAM_EPS)
+        new_p = p - step_size * (new_m / denom)
+        if active is not None:
+            keep = ~active.unsqueeze(1)
+            new_m = torch.where(keep, m, new_m)
+            new_v = torch.where(keep, v, new_v)
+            new_p = torch.where(keep, p, new_p)
+        m.copy_(new_m)
+        v.copy_(new_v)
+        p.copy_(new_p)
+
+        if part in ("joint", "actor"):
+            # Target critic: Polyak averaging, target <- target + tau * (critic - target).
+            tau = hyper["tau"] if active is None else hyper["tau"] * active.float()
+            self.target.lerp_(self.params[:, layout.critic_slice], tau.unsqueeze(1))
+        return norms
+
+    def row_state(self, row: int) -> dict[str, Tensor]:
+        """Copies of one row (for checkpoints)."""
+        return {
+            "params": self.params[row].clone(),
+            "target": self.target[row].clone(),
+            "adam_m": self.adam_m[row].clone(),
+            "adam_v": self.adam_v[row].clone(),
+            "adam_step": self.adam_step[row].clone(),
+        }
+
+    @torch.no_grad()
+    def load_row(self, row: int, state: dict[str, Tensor]) -> None:
+        for name in ("params", "target", "adam_m", "adam_v", "adam_step"):
+            getattr(self, name)[row].copy_(state[name])
+
+
+def hyperparameters(config: SACConfig, act_dim: int) -> dict[str, float]:
+    """An agent's :data:`HYPER_FIELDS` values from its SAC config."""
+    return {
+        "lr": config.lr,
+        "gamma": config.gamma,
+        "tau": config.tau,
+        "max_grad_norm": float(config.max_grad_norm or 0.0),
+        "auto_entropy": float(bool(config.auto_entropy)),
+        "target_entropy": (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        ),
+    }
+
+
+def loss_data(batch: Batch, weight: Tensor, noise_next: Tensor, noise: Tensor) -> dict[str, Tensor]:
+    """The ``data`` argument of :meth:`SACNetworks.forward` (fields that are None left out)."""
+    data = {
+        name: value
+        for name in (
+            "obs",
+            "action",
+            "reward",
+            "next_obs",
+            "terminated",
+            "task",
+            "history",
+            "next_history",
+        )
+        if (value := getattr(batch, name)) is not None
+    }
+    data.update(weight=weight, noise_next=noise_next, noise=noise)
+    return data
+
+
+def sac_gradients(
+    nets: SACNetworks,
+    trained: dict[str, Tensor],
+    data: dict[str, Tensor],
+    hyper: dict[str, Tensor],
+    part: str,
+    frozen_critic: dict[str, Tensor] | None = None,
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """One agent's gradients of the ``part`` loss with respect to its trained parameters
+    ``trained`` (the leaves its modules hold, by name) and the diagnostics, by autograd.
+
+    A population computes the same function with ``vmap(grad(...))`` over stacked parameters
+    (:func:`functional_loss`); on CPU both give the same numbers (tested), and plain autograd
+    is the faster of the two for one agent (torch.func's per-op wrapping roughly doubles the
+    cost of a small network's backward pass).
+    """
+    loss, aux = nets(data, hyper, part, frozen_critic)
+    names = list(trained)
+    grads = torch.autograd.grad(loss, [trained[n] for n in names], allow_unused=True)
+    return {
+        n: torch.zeros_like(trained[n]) if g is None else g
+        for n, g in zip(names, grads, strict=True)
+    }, aux
+
+
+def functional_loss(
+    nets: SACNetworks,
+    part: str,
+    trained: dict[str, Tensor],
+    target: dict[str, Tensor],
+    data: dict[str, Tensor],
+    hyper: dict[str, Tensor],
+    frozen_critic: dict[str, Tensor] | None = None,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """:meth:`SACNetworks.forward` as a pure function of the parameters (for ``torch.func``)."""
+    return functional_call(
+        nets, (trained, target), (data, hyper, part, frozen_critic), tie_weights=False
+    )
 
 
 class SAC:
-    """Twin-critic SAC with a tanh-Gaussian policy and optional automatic entropy tuning."""
+    """One twin-critic SAC agent with a tanh-Gaussian policy and optional entropy tuning.
+
+    ``generator`` draws the policy's Gaussian noise (acting and updates); by default one seeded
+    from the global torch RNG. ``pad_hidden_to``: build the networks with these (larger) hidden
+    sizes, the extra units zero (they start and stay exactly zero), initialised exactly as the
+    agent's own sizes would be: how a population holds agents of different widths.
+    """
 
     def __init__(
         self,
@@ -31,30 +437,87 @@ class SAC:
         config: SACConfig,
         num_tasks: int,
         device: torch.device | str = "cpu",
+        generator: torch.Generator | None = None,
+        pad_hidden_to: tuple[int, ...] | None = None,
     ) -> None:
         self.config = config
         self.model = model
+        self.act_dim = act_dim
         self.device = torch.device(device)
-        self.actor, self.critic = build_actor_critic(model, obs_dim, act_dim, num_tasks)
-        self.actor.to(self.device)
-        self.critic.to(self.device)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # The entropy coefficient is learned in log-space; a fixed alpha is the same tensor, frozen.
-        self.log_alpha = torch.tensor(config.initial_alpha(), device=self.device).log()
-        self.log_alpha.requires_grad_(bool(config.auto_entropy))
-        self.target_entropy = (
-            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
-        )
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
-        trained = self._actor_params + self._critic_params
-        if config.auto_entropy:
-            trained.append(self.log_alpha)
-        # One Adam over all trained parameters: a single fused kernel call per update.
-        self.optimizer = torch.optim.Adam(
-            trained, lr=config.lr, fused=self.device.type in ("cpu", "cuda")
-        )
+        actor, critic = build_actor_critic(model, obs_dim, act_dim, num_tasks)
+        if pad_hidden_to is not None and tuple(pad_hidden_to) != tuple(model.hidden_sizes):
+            actor, critic = _zero_padded(
+                actor, critic, model, pad_hidden_to, obs_dim, act_dim, num_tasks
+            )
+        alpha = config.initial_alpha()
+        log_alpha = math.log(alpha) if alpha > 0 else -math.inf
+        self.nets = SACNetworks(actor, critic, log_alpha).to(self.device)
+        if generator is None:
+            generator = torch.Generator(device=self.device)
+            generator.manual_seed(int(torch.randint(0, 2**62, (1,))))
+        self.generator = generator
+        self.layout = Layout.of(self.nets)
+        # An agent alone owns a table of one row; a population moves it into its own table.
+        table = AgentTable(self.layout, 1, self.device)
+        with torch.no_grad():
+            for name, view in table.param_views().items():
+                view[0].copy_(self.nets.get_parameter(name))
+            for name, view in table.target_param_views().items():
+                view[0].copy_(self.nets.get_parameter(name))
+            for name, value in hyperparameters(config, act_dim).items():
+                table.hyper[name][0] = value
+        self.own_table = table
+        self.attach(table, 0)
+
+    # --- where the parameters live ---------------------------------------------------------
+
+    def attach(self, table: AgentTable, row: int) -> None:
+        """Make ``table`` row ``row`` this agent's state: its modules become views of it.
+
+        The row must already hold the agent's values (see :meth:`move_to`)."""
+        self.table, self.row = table, row
+        views = {
+            **table.layout.views(table.params[row]),
+            **table.layout.target_views(table.target[row]),
+        }
+        for name, view in views.items():
+            module_name, _, leaf = name.rpartition(".")
+            module = self.nets.get_submodule(module_name) if module_name else self.nets
+            # Leaves that require grad: a lone agent's update takes gradients by autograd.
+            module._parameters[leaf] = nn.Parameter(
+                view, requires_grad=not name.startswith("critic_target")
+            )
+        self._trained = {name: self.nets.get_parameter(name) for name in table.layout.names}
+
+    @torch.no_grad()
+    def move_to(self, table: AgentTable, row: int) -> None:
+        """Copy this agent's whole state into ``table`` row ``row`` and attach to it."""
+        state = self.table.row_state(self.row)
+        table.load_row(row, state)
+        for name in HYPER_FIELDS:
+            table.hyper[name][row] = self.table.hyper[name][self.row]
+        self.attach(table, row)
+
+    def detach_from_population(self) -> None:
+        """Move back into the agent's own one-row table (a population drops it)."""
+        if self.table is not self.own_table:
+            self.move_to(self.own_table, 0)
+
+    @property
+    def actor(self) -> Actor:
+        return self.nets.actor
+
+    @property
+    def critic(self) -> TwinCritic:
+        return self.nets.critic
+
+    @property
+    def critic_target(self) -> TwinCritic:
+        return self.nets.critic_target
+
+    @property
+    def log_alpha(self) -> Tensor:
+        return self.nets.log_alpha
 
     @property
     def uses_task_id(self) -> bool:
@@ -63,6 +526,8 @@ class SAC:
     @property
     def uses_history(self) -> bool:
         return self.model.needs_history
+
+    # --- acting and learning -----------------------------------------------------------------
 
     @torch.no_grad()
     def act(
@@ -73,7 +538,12 @@ class SAC:
         deterministic: bool = False,
     ) -> Tensor:
         """Actions ``[N, A]`` in [-1, 1] for ``obs: [N, O]`` (plus task / window if used)."""
-        return self.actor.act(obs, task, history, deterministic)
+        noise = None if deterministic else self.draw_noise(obs.shape[0])
+        return self.actor.act(obs, task, history, noise)
+
+    def draw_noise(self, n: int) -> Tensor:
+        """``[n, A]`` standard normal draws from the agent's generator."""
+        return torch.randn(n, self.act_dim, generator=self.generator, device=self.device)
 
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient step on critic, actor and entropy coefficient. Returns diagnostics.
@@ -81,144 +551,133 @@ class SAC:
         ``update_order`` (see :class:`~tacrl.config.SACConfig`) decides when the critic moves:
 
         - ``joint``: all three losses are computed from the same pre-update parameters and
-          applied in one optimiser step (the original softlearning implementation). Their
-          parameter sets are disjoint, so one backward pass over their sum gives each exactly
-          its own gradient.
+          applied in one optimiser step (the original softlearning implementation).
         - ``sequential``: the critic takes its step first and the actor loss is computed on the
           updated critic (the paper's code, Stable-Baselines3, CleanRL, SpinningUp).
         """
-        cfg = self.config
-        sequential = cfg.update_order == "sequential"
-        alpha = self.log_alpha.detach().exp()
-
-        # Critic: regress both Q-networks on the soft Bellman target of the target critic.
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(
-                batch.next_obs, batch.task, batch.next_history
+        if self.table is not self.own_table:
+            raise RuntimeError(
+                "this agent trains in a population: update it through the population"
             )
-            next_q = self.critic_target(
-                batch.next_obs, next_action, batch.task, batch.next_history
-            ).amin(0)
-            target_q = batch.reward + cfg.gamma * (1.0 - batch.terminated) * (
-                next_q - alpha * next_log_prob
-            )
-        critic_context = self.critic.encoder(batch.task, batch.history)
-        q = self.critic.q_values(batch.obs, batch.action, critic_context, batch.task)  # [2, B]
-        critic_loss = 0.5 * (q - target_q).pow(2).mean(1).sum()
-        culprits = {"q_values": q, "target_q": target_q, "critic_loss": critic_loss}
-        if sequential:
-            critic_grad_norm, _ = self._step(critic_loss, culprits, critic=True, actor=False)
-            with torch.no_grad():  # the updated critic's context, for the actor loss below
-                critic_context = self.critic.encoder(batch.task, batch.history)
-
-        # Actor: maximise the critic's soft value. The critic is frozen here, so the actor loss
-        # sends gradients only through the action (none wasted on, or leaked into, critic weights).
-        action, log_prob = self.actor.sample(batch.obs, batch.task, batch.history)
-        self.critic.requires_grad_(False)
-        q_pi = self.critic.q_values(batch.obs, action, _detach(critic_context), batch.task).amin(0)
-        self.critic.requires_grad_(True)
-        actor_loss = (alpha * log_prob - q_pi).mean()
-        loss = actor_loss if sequential else critic_loss + actor_loss
-
-        # Entropy coefficient: move the policy entropy towards the target (default -|A|).
-        if cfg.auto_entropy:
-            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-            loss = loss + alpha_loss
-
-        culprits.update(log_prob=log_prob, actor_loss=actor_loss)
-        if sequential:
-            _, actor_grad_norm = self._step(loss, culprits, critic=False, actor=True)
-        else:
-            critic_grad_norm, actor_grad_norm = self._step(loss, culprits, critic=True, actor=True)
-
-        # Target critic: Polyak averaging, target <- target + tau * (critic - target).
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
-
-        diagnostics = {
-            "critic_loss": critic_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "alpha": alpha,
-            "q_mean": q.detach().mean(),
-            "q_std": q.detach().std(),
-            "target_q_mean": target_q.mean(),
-            "entropy": -log_prob.detach().mean(),
-        }
-        if cfg.auto_entropy:
-            diagnostics["alpha_loss"] = alpha_loss.detach()
-        if critic_grad_norm is not None:
-            diagnostics["critic_grad_norm"] = critic_grad_norm
-            diagnostics["actor_grad_norm"] = actor_grad_norm
-        return diagnostics
-
-    def _step(
-        self, loss: Tensor, culprits: dict[str, Tensor], *, critic: bool, actor: bool
-    ) -> tuple[Tensor | None, Tensor | None]:
-        """Backpropagate ``loss``, clip the gradient norms of the networks it trains, check
-        for divergence and take the optimiser step (parameters without a gradient are left
-        alone by Adam). Returns the critic's and the actor's norms before clipping (None where
-        not clipped)."""
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        critic_grad_norm = self._clip(self._critic_params) if critic else None
-        actor_grad_norm = self._clip(self._actor_params) if actor else None
-        # Divergence guard: refuse the step (parameters stay finite) and name the culprit.
-        watched = [loss, *(n for n in (critic_grad_norm, actor_grad_norm) if n is not None)]
-        if not bool(torch.isfinite(torch.stack(watched)).all()):
-            raise DivergenceError(
-                _first_nonfinite(
-                    **culprits,
-                    critic_gradient=critic_grad_norm,
-                    actor_gradient=actor_grad_norm,
-                    loss=loss,
-                )
-            )
-        self.optimizer.step()
-        return critic_grad_norm, actor_grad_norm
+        n = len(batch)
+        weight = torch.ones(n, device=self.device)
+        noise_next, noise = self.draw_noise(n), self.draw_noise(n)
+        data = loss_data(batch, weight, noise_next, noise)
+        table, layout = self.table, self.layout
+        hyper = {name: value[0] for name, value in table.hyper.items()}
+        parts = ("joint",) if self.config.update_order == "joint" else ("critic", "actor")
+        diagnostics: dict[str, Tensor] = {}
+        for i, part in enumerate(parts):
+            frozen = None
+            if part == "actor":  # the updated critic, for the actor loss
+                critic_names = [name for name in layout.names if name.startswith("critic.")]
+                frozen = {
+                    name[len("critic.") :]: view
+                    for name, view in layout.views(table.params[0], critic_names).items()
+                }
+            grads, aux = sac_gradients(self.nets, self._trained, data, hyper, part, frozen)
+            flat = layout.flatten({k: g.unsqueeze(0) for k, g in grads.items()}, 1)
+            # Divergence guard (one host sync): a non-finite step is refused, not applied.
+            if not bool(torch.isfinite(flat).all() & torch.isfinite(aux["loss"])):
+                raise DivergenceError(first_nonfinite(aux, flat[0], layout))
+            norms = table.step(flat, part, None, first_part=i == 0)
+            aux.update({k: v[0] for k, v in own_norms(norms, part).items()})
+            diagnostics.update(aux)
+        return summarise(diagnostics, self.config.auto_entropy)
 
     def check_parameters(self) -> None:
-        """Raise :class:`DivergenceError` if any network parameter is non-finite."""
-        for name, module in (("actor", self.actor), ("critic", self.critic)):
-            norms = torch._foreach_norm(list(module.parameters()))
-            if not bool(torch.isfinite(torch.stack(norms)).all()):
+        """Raise :class:`DivergenceError` if any trained parameter is non-finite."""
+        row = self.table.params[self.row]
+        layout = self.layout
+        for name, columns in (
+            ("actor", slice(0, layout.actor_size)),
+            ("critic", layout.critic_slice),
+        ):
+            if not bool(torch.isfinite(row[columns]).all()):
                 raise DivergenceError(f"{name} parameters")
         # A fixed alpha of 0 is log(alpha) = -inf by design; only a learned one can diverge.
-        if self.config.auto_entropy and not bool(torch.isfinite(self.log_alpha)):
+        if self.config.auto_entropy and not bool(torch.isfinite(row[layout.actor_size])):
             raise DivergenceError("entropy coefficient")
 
-    def _clip(self, params: Any) -> Tensor | None:
-        """Clip the gradient norm to ``max_grad_norm`` (0 disables); returns the norm before."""
-        max_norm = self.config.max_grad_norm
-        if not max_norm:
-            return None
-        return nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
-
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training exactly (networks, optimisers, alpha)."""
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(),
-        }
+        """Everything needed to continue training exactly (its table row: networks, target,
+        Adam moments and step count)."""
+        buffers = {name: b.clone() for name, b in self.nets.named_buffers()}
+        return {"row": self.table.row_state(self.row), "buffers": buffers}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.table.load_row(self.row, state["row"])
         with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
+            for name, b in self.nets.named_buffers():
+                b.copy_(state["buffers"][name])
 
 
-def _detach(z: Tensor | None) -> Tensor | None:
-    return None if z is None else z.detach()
+def own_norms(step_outputs: dict[str, Tensor], part: str) -> dict[str, Tensor]:
+    """The step's outputs without the gradient norm of the network ``part`` does not train
+    (in sequential order, the critic's norm comes from the critic part, the actor's from the
+    actor part)."""
+    dropped = {"critic": "actor_grad_norm", "actor": "critic_grad_norm"}.get(part)
+    return {k: v for k, v in step_outputs.items() if k != dropped}
 
 
-def _first_nonfinite(**quantities: Tensor | None) -> str:
-    """Name of the first quantity (in computation order) holding a non-finite value."""
-    for name, value in quantities.items():
+def summarise(aux: dict[str, Tensor], auto_entropy: bool | None) -> dict[str, Tensor]:
+    """The diagnostics a run logs, from the loss's and the step's outputs."""
+    keys = ["critic_loss", "actor_loss", "alpha", "q_mean", "q_std", "target_q_mean", "entropy"]
+    if auto_entropy:
+        keys.append("alpha_loss")
+    keys += ["critic_grad_norm", "actor_grad_norm"]
+    return {key: aux[key] for key in keys}
+
+
+def first_nonfinite(aux: dict[str, Tensor], grads: Tensor, layout: Layout) -> str:
+    """Name of the first quantity (in computation order) holding a non-finite value: one of
+    :data:`WATCHED`, then ``critic_gradient`` / ``actor_gradient``, else ``loss``
+    (``aux``: one agent's loss outputs; ``grads``: its ``[size]`` gradient row)."""
+    for name in WATCHED:
+        value = aux.get(name)
         if value is not None and not bool(torch.isfinite(value).all()):
             return name
+    for name, columns in (("critic", layout.critic_slice), ("actor", layout.part_slice("actor"))):
+        if not bool(torch.isfinite(grads[columns]).all()):
+            return f"{name}_gradient"
     return "loss"
+
+
+def _zero_padded(
+    actor: Actor,
+    critic: TwinCritic,
+    model: ModelSpec,
+    hidden_sizes: tuple[int, ...],
+    obs_dim: int,
+    act_dim: int,
+    num_tasks: int,
+) -> tuple[Actor, TwinCritic]:
+    """Networks with ``hidden_sizes`` holding ``actor``/``critic`` (built with the model's own,
+    smaller sizes) in their leading units and zeros elsewhere.
+
+    The extra units stay exactly zero in training: their pre-activations are 0, ReLU passes no
+    gradient at 0, and their outgoing weights only ever see zero inputs, so every gradient into
+    them is 0 and Adam leaves them at 0. The network computes what the small one does.
+    """
+    if len(hidden_sizes) != len(model.hidden_sizes) or any(
+        big < small for big, small in zip(hidden_sizes, model.hidden_sizes, strict=True)
+    ):
+        raise ValueError(
+            f"model.hidden_sizes: {list(model.hidden_sizes)} cannot be padded to "
+            f"{list(hidden_sizes)} (same number of layers, each at most as wide)"
+        )
+    padded_spec = dataclasses.replace(model, hidden_sizes=tuple(hidden_sizes))
+    # Built on the meta device: no random draws, so the global RNG is where a solo run leaves it.
+    with torch.device("meta"):
+        big_actor, big_critic = build_actor_critic(padded_spec, obs_dim, act_dim, num_tasks)
+    for small, big in ((actor, big_actor), (critic, big_critic)):
+        big.to_empty(device="cpu")
+        with torch.no_grad():
+            for p_big, p_small in zip(big.parameters(), small.parameters(), strict=True):
+                p_big.zero_()
+                p_big[tuple(slice(0, s) for s in p_small.shape)] = p_small
+            for (_, b_big), (_, b_small) in zip(
+                big.named_buffers(), small.named_buffers(), strict=True
+            ):
+                b_big.copy_(b_small)
+    return big_actor, big_critic

@@ -73,8 +73,47 @@ class GRUEncoder(ContextEncoder):
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
         if history is None:
             raise ValueError("GRUEncoder needs the history window")
-        _, last_hidden = self.gru(history)  # last_hidden: [num_layers, B, context]
-        return last_hidden[-1]
+        x = history
+        for layer in range(self.gru.num_layers):
+            x = _gru_layer(
+                x,
+                getattr(self.gru, f"weight_ih_l{layer}"),
+                getattr(self.gru, f"weight_hh_l{layer}"),
+                getattr(self.gru, f"bias_ih_l{layer}"),
+                getattr(self.gru, f"bias_hh_l{layer}"),
+                keep_sequence=layer < self.gru.num_layers - 1,
+            )
+        return x
+
+
+def _gru_layer(
+    x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, keep_sequence: bool
+) -> Tensor:
+    """One GRU layer over ``x: [B, h, D]`` from a zero state, with ``nn.GRU``'s equations
+    and parameters (gates ordered r, z, n): the last hidden state ``[B, H]``, or every hidden
+    state ``[B, h, H]`` when ``keep_sequence``.
+
+    Written out rather than calling ``nn.GRU`` so that the same code runs for one agent and,
+    under ``torch.func.vmap``, for a population of agents with identical numbers (``nn.GRU``'s
+    fused kernel has no batching rule and falls back to a different decomposition). The input
+    projections of all ``h`` steps are one matmul; the recurrence is a few ops per step, and
+    its first step (zero state) needs no hidden matmul. Agrees with ``nn.GRU`` to rounding
+    (tested to 1e-5).
+    """
+    hidden = w_hh.shape[1]
+    gates_x = F.linear(x, w_ih, b_ih)  # [B, h, 3H]
+    states = []
+    h: Tensor | None = None
+    for t in range(x.shape[1]):
+        gx = gates_x[:, t]
+        gh = b_hh.expand_as(gx) if h is None else F.linear(h, w_hh, b_hh)
+        rz = torch.sigmoid(gx[:, : 2 * hidden] + gh[:, : 2 * hidden])
+        r, z = rz[:, :hidden], rz[:, hidden:]
+        n = torch.tanh(gx[:, 2 * hidden :] + r * gh[:, 2 * hidden :])
+        h = (1.0 - z) * n if h is None else n + z * (h - n)  # (1 - z) * n + z * h
+        states.append(h)
+    assert h is not None, "an empty history window"
+    return torch.stack(states, dim=1) if keep_sequence else h
 
 
 POSITIONAL = ("learned", "sinusoidal")

@@ -108,11 +108,14 @@ class Actor(nn.Module):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(
-        self, obs: Tensor, task: Tensor | None, history: Tensor | None
+        self, obs: Tensor, task: Tensor | None, history: Tensor | None, noise: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """A reparameterised action ``[B, A]`` and its log-probability ``[B]``."""
+        """A reparameterised action ``[B, A]`` and its log-probability ``[B]``.
+
+        ``noise: [B, A]`` is the standard normal draw; the caller draws it from the run's own
+        generator, so that an agent's random stream is the same alone and in a population.
+        """
         mean, log_std = self(obs, task, history)
-        noise = torch.randn_like(mean)
         pre_tanh = mean + log_std.exp() * noise
         action = torch.tanh(pre_tanh)
         gaussian_log_prob = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
@@ -121,13 +124,14 @@ class Actor(nn.Module):
         return action, gaussian_log_prob - squash_correction
 
     def act(
-        self, obs: Tensor, task: Tensor | None, history: Tensor | None, deterministic: bool
+        self, obs: Tensor, task: Tensor | None, history: Tensor | None, noise: Tensor | None
     ) -> Tensor:
-        """The action to execute: the tanh of the mean when deterministic, else a sample."""
-        if deterministic:
-            mean, _ = self(obs, task, history)
+        """The action to execute: a sample with ``noise`` (``[B, A]``), or the tanh of the mean
+        when ``noise`` is None (deterministic). No log-probability is computed."""
+        mean, log_std = self(obs, task, history)
+        if noise is None:
             return torch.tanh(mean)
-        return self.sample(obs, task, history)[0]
+        return torch.tanh(mean + log_std.exp() * noise)
 
 
 class TwinCritic(nn.Module):

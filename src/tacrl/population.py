@@ -1,0 +1,430 @@
+"""Population training: many runs in lockstep in one process.
+
+A population is ``K`` ordinary runs (:class:`~tacrl.runner.Runner`, each with its own config,
+benchmark tasks, strategy, buffers, evaluator, generators and run directory) whose per-step
+network work is done as one batched computation:
+
+- every member keeps its own bookkeeping (task switches, episodes, replay, evaluation,
+  checkpoints) through the runner's step phases (``begin_step``, ``finish_step``,
+  ``training_batch``, ``record_update``, ``end_step``), the same code a single run executes;
+- the training agents' state lives in one :class:`~tacrl.agents.sac.AgentTable` of ``K`` rows
+  (each member agent's modules are views of its row), and :class:`PopulationLearner` computes
+  the members' actions and SAC gradients with ``torch.func.vmap`` over the rows of the same loss
+  (:meth:`~tacrl.agents.sac.SACNetworks.forward`) and applies the table's row-wise Adam step:
+  per-member learning rates, clipping norms, tau, gamma and entropy settings are tensors.
+
+Members may differ in everything a sweep varies except the shapes of the networks: seed, task
+seed, learning rate, tau, gamma, entropy settings, warm-up and burn-in, clipping, buffer size,
+replay cap and strategy, total steps, and also batch size and hidden sizes: a smaller batch is
+padded with zero-weight samples, narrower layers are zero-padded units that start and stay
+exactly zero (:class:`~tacrl.agents.sac.SAC` ``pad_hidden_to``). What must be shared (the
+benchmark's observation and action sizes, the encoder and its sizes, the head and its number of
+heads, the number of hidden layers, the update order, the device) is checked by
+:func:`check_compatible` with an error naming the field. Finished and diverged members leave the
+batch.
+
+Equivalence with single runs: every random draw of a member comes from its own generators and
+every member computes the loss of a single run, so a member gives the same numbers as the same
+config run alone. On CPU they are bit-identical for members whose batch and hidden sizes are the
+population's (vmap of these ops computes each member's matrices exactly as the unbatched ops);
+members with a smaller batch or narrower layers differ by float rounding (sums over padded
+zeros are associated differently), which is tested to stay within a stated tolerance over a
+short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from the
+global RNG for all members at once, so TX members with ``tx_dropout > 0`` are statistically,
+not numerically, equivalent to single runs.
+
+Each member writes its own run directory and checkpoints exactly like a single run, so
+``tacrl metrics`` and every analysis work unchanged, and a population resumes after a kill from
+its members' checkpoints (members may have checkpointed at different steps; each continues from
+its own).
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.func import grad, vmap
+from tqdm.auto import tqdm
+
+from tacrl.agents.sac import (
+    SAC,
+    AgentTable,
+    first_nonfinite,
+    functional_loss,
+    loss_data,
+    own_norms,
+    summarise,
+)
+from tacrl.batch import Batch
+from tacrl.config import RunConfig
+from tacrl.errors import ConfigError, DivergenceError
+from tacrl.registry import resolve
+from tacrl.runner import ActRequest, Runner, RunResult
+
+# Config fields every member of a population must share (the network shapes and how an update
+# is computed), and when each matters; the check names the first that differs.
+SHARED_FIELDS: dict[str, str] = {
+    "benchmark.name": "always",
+    "benchmark.dims": "quadratic",
+    "benchmark.env_ids": "gym",
+    "model.encoder": "always",
+    "model.head": "always",
+    "model.num_heads": "multi-head",
+    "model.context_size": "history",
+    "model.history_length": "history",
+    "model.tx_hidden_size": "tx",
+    "model.tx_heads": "tx",
+    "model.tx_positional": "tx",
+    "model.tx_token_embedding": "tx",
+    "model.tx_dropout": "tx",
+    "sac.update_order": "always",
+    "device": "always",
+}
+
+
+def _applies(condition: str, config: RunConfig) -> bool:
+    return {
+        "always": True,
+        "quadratic": config.benchmark.name == "quadratic",
+        "gym": config.benchmark.name == "gym",
+        "multi-head": config.model.head in ("multi", "tamh"),
+        "history": config.model.encoder in ("rnn", "tx"),
+        "tx": config.model.encoder == "tx",
+    }[condition]
+
+
+def _get(config: RunConfig, path: str) -> Any:
+    value: Any = config
+    for part in path.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def check_compatible(configs: Sequence[RunConfig]) -> None:
+    """Raise :class:`ConfigError` naming the first field that keeps ``configs`` (resolved)
+    from sharing a population."""
+    if not configs:
+        raise ConfigError("population: no member configs given")
+    first = configs[0]
+    for index, cfg in enumerate(configs[1:], start=1):
+        for path, condition in SHARED_FIELDS.items():
+            if _applies(condition, first) and _get(cfg, path) != _get(first, path):
+                raise ConfigError(
+                    f"population: member {index} has {path}={_get(cfg, path)!r}, member 0 "
+                    f"{_get(first, path)!r}; members must share {path} (run them in separate "
+                    "populations)"
+                )
+        if len(cfg.model.hidden_sizes) != len(first.model.hidden_sizes):
+            raise ConfigError(
+                f"population: member {index} has model.hidden_sizes={cfg.model.hidden_sizes} "
+                f"and member 0 {first.model.hidden_sizes}; members must have the same number "
+                "of hidden layers (widths may differ)"
+            )
+        task_shaped = first.model.encoder == "taskid" or first.model.head in ("multi", "tamh")
+        if task_shaped and cfg.benchmark.num_tasks != first.benchmark.num_tasks:
+            raise ConfigError(
+                f"population: member {index} has benchmark.num_tasks={cfg.benchmark.num_tasks}"
+                f", member 0 {first.benchmark.num_tasks}; a {first.model.encoder}/"
+                f"{first.model.head} model has per-task parameters, so members must share it"
+            )
+
+
+class PopulationLearner:
+    """Acts and updates the training agents of ``K`` runs in one batched computation.
+
+    ``agents[k]`` moves into row ``k`` of the learner's table (its modules become views of it);
+    :meth:`replace` swaps in another agent of a member (Independent's per-task agents) and
+    :meth:`release` moves every agent back into its own table.
+    """
+
+    def __init__(self, agents: Sequence[SAC], batch_size: int) -> None:
+        self.agents = list(agents)
+        first = agents[0]
+        self.layout = first.layout
+        for k, agent in enumerate(agents):
+            if agent.layout.shapes != self.layout.shapes:
+                raise ConfigError(
+                    f"population: member {k}'s networks have other shapes than member 0's"
+                )
+        self.device = first.device
+        self.batch_size = batch_size  # the population's batch: every member's is padded to it
+        self.table = AgentTable(self.layout, len(agents), self.device)
+        for k, agent in enumerate(agents):
+            agent.move_to(self.table, k)
+        self.template = first.nets
+        self.sequential = first.config.update_order == "sequential"
+        self._critic_names = [n for n in self.layout.names if n.startswith("critic.")]
+        # Transformer dropout draws inside the loss: vmap must allow (and batch) random ops.
+        randomness = "different" if first.model.encoder == "tx" else "error"
+        self._grads = {
+            part: vmap(
+                grad(partial(functional_loss, self.template, part), has_aux=True),
+                in_dims=(0, 0, 0, 0, 0 if part == "actor" and self.sequential else None),
+                randomness=randomness,
+            )
+            for part in (("critic", "actor") if self.sequential else ("joint",))
+        }
+
+    def replace(self, k: int, agent: SAC) -> None:
+        """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""
+        self.agents[k].detach_from_population()
+        agent.move_to(self.table, k)
+        self.agents[k] = agent
+
+    def release(self) -> None:
+        """Move every agent back into its own one-row table."""
+        for agent in self.agents:
+            agent.detach_from_population()
+
+    @torch.no_grad()
+    def act(self, requests: dict[int, ActRequest]) -> dict[int, Tensor]:
+        """Stochastic actions ``[A]`` for the members in ``requests`` (member -> what it acts
+        on; the others are in their warm-up).
+
+        Each member acts through its own modules (views of its table row), one forward pass
+        each: a single row's matmul takes another kernel path when batched over members
+        (measured: actions differ in the last bit), and acting must be bit-identical to a
+        single run for members to follow the same trajectories. The update, batched over
+        members, has no such difference at the batch sizes of training.
+        """
+        return {k: self.agents[k].act(*request)[0] for k, request in requests.items()}
+
+    def update(self, batches: dict[int, Batch]) -> dict[int, dict[str, Tensor] | DivergenceError]:
+        """One SAC update of every member in ``batches`` (member -> its batch); the other
+        members' rows do not move. Returns each updated member's diagnostics, or the
+        :class:`DivergenceError` that refused its step (its row is left as it was)."""
+        if not batches:
+            return {}
+        K, B = len(self.agents), self.batch_size
+        data = self._stack(batches, B)
+        hyper = self.table.hyper
+        target = self.layout.target_views(self.table.target)
+        present = torch.zeros(K, dtype=torch.bool, device=self.device)
+        present[list(batches)] = True
+        results: dict[int, dict[str, Tensor] | DivergenceError] = {}
+        merged: dict[str, Tensor] = {}
+        parts = ("critic", "actor") if self.sequential else ("joint",)
+        for i, part in enumerate(parts):
+            frozen = None
+            if part == "actor":  # the updated critic, for the actor loss
+                frozen = {
+                    name[len("critic.") :]: view
+                    for name, view in self.layout.views(
+                        self.table.params, self._critic_names
+                    ).items()
+                }
+            params = self.layout.views(self.table.params)
+            grads, aux = self._grads[part](params, target, data, hyper, frozen)
+            flat = self.layout.flatten(grads, K)
+            finite = torch.isfinite(flat).all(dim=1) & torch.isfinite(aux["loss"])
+            active = present & finite
+            present = active  # a member refused in the critic part takes no actor step
+            all_active = bool(active.all())  # one host sync per update, as a single run
+            if not all_active:
+                for k in batches:
+                    if k not in results and not bool(finite[k]):
+                        quantity = first_nonfinite(
+                            {n: v[k] for n, v in aux.items()}, flat[k], self.layout
+                        )
+                        results[k] = DivergenceError(quantity)
+            norms = self.table.step(flat, part, None if all_active else active, first_part=i == 0)
+            merged.update(aux)
+            merged.update(own_norms(norms, part))
+        for k in batches:
+            if k not in results:
+                member = {name: value[k] for name, value in merged.items()}
+                results[k] = summarise(member, self.agents[k].config.auto_entropy)
+        return results
+
+    def _stack(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
+        """The members' batches as ``[K, B, ...]`` loss data: each padded to ``B`` samples
+        with weight 0 (zeros for members without a batch), with its own noise draws."""
+        K = len(self.agents)
+        some = next(iter(batches.values()))
+        act_dim = self.agents[0].act_dim
+        weight = torch.zeros(K, B, device=self.device)
+        noise_next = torch.zeros(K, B, act_dim, device=self.device)
+        noise = torch.zeros(K, B, act_dim, device=self.device)
+        template = loss_data(
+            some, weight[0, : len(some)], noise[0, : len(some)], noise[0, : len(some)]
+        )
+        data = {
+            name: torch.zeros(K, B, *value.shape[1:], dtype=value.dtype, device=self.device)
+            for name, value in template.items()
+            if name not in ("weight", "noise_next", "noise")
+        }
+        for k, batch in batches.items():
+            n = len(batch)
+            weight[k, :n] = 1.0
+            agent = self.agents[k]
+            noise_next[k, :n] = agent.draw_noise(n)  # the order of a single run's update
+            noise[k, :n] = agent.draw_noise(n)
+            for name, value in loss_data(batch, weight[k, :n], noise[k, :n], noise[k, :n]).items():
+                if name in data:
+                    data[name][k, :n] = value
+        data.update(weight=weight, noise_next=noise_next, noise=noise)
+        return data
+
+
+@dataclass
+class _Member:
+    runner: Runner
+    started: float
+    start_step: int
+    result: RunResult | None = None
+
+
+class Population:
+    """``K`` runs trained in lockstep: :meth:`run` returns one :class:`RunResult` per member.
+
+    ``configs`` (one per member) must be able to share a population (:func:`check_compatible`);
+    ``out_dirs``: each member's run directory (None: nothing written). Hidden sizes are padded
+    to the widest member per layer and batches to the largest batch size.
+    """
+
+    def __init__(
+        self,
+        configs: Sequence[RunConfig],
+        out_dirs: Sequence[str | Path | None] | None = None,
+        *,
+        overwrite: bool = False,
+        resume: bool = False,
+        progress: bool = True,
+    ) -> None:
+        resolved = [resolve(c) for c in configs]  # every config is checked before any work
+        check_compatible(resolved)
+        dirs: list[str | Path | None] = (
+            list(out_dirs) if out_dirs is not None else [None] * len(resolved)
+        )
+        if len(dirs) != len(resolved):
+            raise ConfigError(
+                f"population: {len(resolved)} configs but {len(dirs)} run directories"
+            )
+        widths = [c.model.hidden_sizes for c in resolved]
+        pad = tuple(max(sizes) for sizes in zip(*widths, strict=True))
+        self.progress = progress
+        self.runners = [
+            Runner(
+                cfg,
+                out,
+                overwrite=overwrite,
+                resume=resume,
+                progress=False,
+                pad_hidden_to=pad,
+            )
+            for cfg, out in zip(resolved, dirs, strict=True)
+        ]
+        self.batch_size = max(c.sac.batch_size for c in resolved)
+        self._stop_signal: int | None = None
+
+    def run(self) -> list[RunResult]:
+        """Train every member to its ``total_steps``; write and return their results.
+
+        A member that diverges is stopped with status ``diverged`` (its outputs written) and
+        the others go on; on SIGTERM/SIGINT every member checkpoints and stops with status
+        ``interrupted``.
+        """
+        now = time.perf_counter()
+        members = [_Member(r, now, r.step) for r in self.runners]
+        for m in members:
+            m.runner.write_start()
+        running = [m for m in members if m.runner.step < m.runner.config.total_steps]
+        for m in members:
+            if m not in running:  # already complete (a resumed population)
+                m.result = m.runner.finish(0.0, m.runner.step)
+        if not running:
+            return [m.result for m in members if m.result is not None]
+        total = sum(m.runner.config.total_steps - m.runner.step for m in running)
+        bar = tqdm(total=total, disable=not self.progress, unit="member-step", dynamic_ncols=True)
+        previous = self._install_signal_handlers()
+        learner = self._learner(running)
+        try:
+            while running:
+                for k, m in enumerate(running):
+                    if m.runner.strategy.agent is not learner.agents[k]:
+                        learner.replace(k, m.runner.strategy.agent)  # Independent's switch
+                requests = {}
+                for k, m in enumerate(running):
+                    request = m.runner.begin_step()
+                    if request is not None:
+                        requests[k] = request
+                actions = learner.act(requests)
+                for k, m in enumerate(running):
+                    m.runner.finish_step(actions.get(k, m.runner.pending_action))
+                batches = {}
+                for k, m in enumerate(running):
+                    batch = m.runner.training_batch()
+                    if batch is not None:
+                        batches[k] = batch
+                left: list[_Member] = []
+                for k, outcome in learner.update(batches).items():
+                    m = running[k]
+                    try:
+                        if isinstance(outcome, DivergenceError):
+                            raise outcome
+                        m.runner.record_update(outcome)
+                    except DivergenceError as exc:
+                        elapsed = time.perf_counter() - m.started
+                        m.result = m.runner.fail(exc, elapsed, m.start_step)
+                        left.append(m)
+                stop = self._stop_signal is not None
+                for m in running:
+                    if m in left:
+                        continue
+                    interrupted = m.runner.end_step(stop)
+                    bar.update(1)
+                    if interrupted:
+                        m.result = m.runner.stop(
+                            "interrupted", time.perf_counter() - m.started, m.start_step
+                        )
+                        left.append(m)
+                    elif m.runner.step >= m.runner.config.total_steps:
+                        m.result = m.runner.finish(time.perf_counter() - m.started, m.start_step)
+                        left.append(m)
+                if left:  # finished and diverged members leave the batch
+                    running = [m for m in running if m not in left]
+                    learner.release()
+                    if running:
+                        learner = self._learner(running)
+        finally:
+            bar.close()
+            learner.release()
+            self._restore_signal_handlers(previous)
+        return [m.result for m in members if m.result is not None]
+
+    def _learner(self, running: list[_Member]) -> PopulationLearner:
+        return PopulationLearner([m.runner.strategy.agent for m in running], self.batch_size)
+
+    def _install_signal_handlers(self) -> dict[int, Any]:
+        def request_stop(signum: int, frame: Any) -> None:
+            self._stop_signal = signum
+
+        previous = {}
+        try:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous[sig] = signal.signal(sig, request_stop)
+        except ValueError:  # not the main thread: leave signals alone
+            return {}
+        return previous
+
+    @staticmethod
+    def _restore_signal_handlers(previous: dict[int, Any]) -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run_population(
+    configs: Sequence[RunConfig],
+    out_dirs: Sequence[str | Path | None] | None = None,
+    **options: Any,
+) -> list[RunResult]:
+    """Train ``configs`` as one population (see :class:`Population`); one result per member."""
+    return Population(configs, out_dirs, **options).run()
