@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from tacrl.config import RunConfig, set_by_path
+from tacrl.config import RunConfig, read_yaml_mapping, set_by_path
 from tacrl.errors import ConfigError, DivergenceError, RunDirectoryError, TacrlError
 from tacrl.registry import METHODS, MODELS, benchmark_table, resolve
 
@@ -138,7 +138,16 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
 
 def build_config(args: argparse.Namespace) -> RunConfig:
     """Merge ``--config``, the flags and ``--set`` into a RunConfig (not yet resolved)."""
-    data: dict[str, Any] = RunConfig.from_yaml(args.config).to_dict() if args.config else {}
+    return RunConfig.from_dict(_config_data(args))
+
+
+def _config_data(args: argparse.Namespace) -> dict[str, Any]:
+    """:func:`build_config` as a dict (the ``population`` section of ``--config`` left out)."""
+    data: dict[str, Any] = {}
+    if args.config:
+        raw = read_yaml_mapping(args.config)
+        raw.pop("population", None)
+        data = RunConfig.from_dict(raw).to_dict()
     for flag, path in _FLAG_PATHS.items():
         value = getattr(args, flag, None)
         if value is not None:
@@ -163,7 +172,30 @@ def build_config(args: argparse.Namespace) -> RunConfig:
 
         num_tasks = resolve(RunConfig.from_dict(data)).benchmark.num_tasks
         data = apply_preset(args.preset, data, num_tasks)
-    return RunConfig.from_dict(data)
+    return data
+
+
+def _population_members(args: argparse.Namespace) -> list[tuple[str, RunConfig]] | None:
+    """The members asked for by ``--seeds`` and the config's ``population`` section, or None
+    for a single run."""
+    from tacrl.population import expand_members, parse_seeds
+
+    section: dict[str, Any] = {}
+    if args.config:
+        section = read_yaml_mapping(args.config).get("population") or {}
+        if not isinstance(section, dict) or set(section) - {"seeds", "overrides"}:
+            raise ConfigError(
+                "population: expected a section with 'seeds' (e.g. 0-31) and/or 'overrides' "
+                "(dotted path -> list of values, one per member)"
+            )
+    seeds_text = args.seeds if args.seeds is not None else section.get("seeds")
+    overrides = section.get("overrides")
+    if seeds_text is None and not overrides:
+        return None
+    seeds = None if seeds_text is None else parse_seeds(seeds_text, "--seeds")
+    if args.seed is not None and seeds is not None:
+        raise ConfigError("--seed: give either --seed (one run) or --seeds (a population)")
+    return expand_members(_config_data(args), seeds, overrides)
 
 
 def _default_out(config: RunConfig) -> Path:
@@ -175,6 +207,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tacrl.runner import Runner
 
     if args.resume is not None:
+        if (Path(args.resume) / POPULATION_MANIFEST).is_file():
+            return _resume_population(args)
         config = _resume_config(args)
         out = args.resume
         status = _run_status(out)
@@ -183,6 +217,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             return 0
         runner = Runner(config, out, resume=True, progress=not args.no_progress)
     else:
+        members = _population_members(args)
+        if members is not None:
+            return _run_population(args, members)
         config = build_config(args)
         out = args.out or _default_out(config)
         runner = Runner(config, out, overwrite=args.overwrite, progress=not args.no_progress)
@@ -201,6 +238,66 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     for warning in s["health"]["warnings"]:
         print(f"tacrl: warning: {warning} (health in summary.json)", file=sys.stderr)
+    return 0
+
+
+POPULATION_MANIFEST = "population.json"
+
+
+def _run_population(args: argparse.Namespace, members: list[tuple[str, RunConfig]]) -> int:
+    """Train the members as one population under ``--out``: ``OUT/<member>/`` run directories
+    and ``OUT/population.json`` listing them (``tacrl run --resume OUT`` continues it)."""
+    from tacrl.io import write_json
+    from tacrl.population import Population
+
+    first = members[0][1]
+    out = args.out or _default_out(first).with_name(
+        _default_out(first).name.replace(f"seed{first.seed}", "population")
+    )
+    population = Population(
+        [cfg for _, cfg in members],
+        [out / name for name, _ in members],
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )  # every member's config is checked and its directory prepared before anything runs
+    write_json(
+        out / POPULATION_MANIFEST,
+        {"members": [name for name, _ in members], "size": len(members)},
+    )
+    return _report_population(out, [name for name, _ in members], population.run())
+
+
+def _resume_population(args: argparse.Namespace) -> int:
+    from tacrl.population import Population
+
+    out = Path(args.resume)
+    names = json.loads((out / POPULATION_MANIFEST).read_text())["members"]
+    configs = []
+    for name in names:
+        member_args = argparse.Namespace(**{**vars(args), "resume": out / name})
+        configs.append(_resume_config(member_args))
+    population = Population(
+        configs, [out / n for n in names], resume=True, progress=not args.no_progress
+    )
+    return _report_population(out, names, population.run())
+
+
+def _report_population(out: Path, names: list[str], results: list[Any]) -> int:
+    print(f"population directory: {out} ({len(names)} members)")
+    interrupted = False
+    for name, result in zip(names, results, strict=True):
+        s = result.summary
+        if s["status"] == "completed":
+            print(
+                f"  {name}: final global return {s['final_global_return']:.2f}, "
+                f"final current return {s['final_current_return']:.2f}"
+            )
+        else:
+            print(f"  {name}: {s['status']} at step {s['steps_done']}")
+            interrupted = interrupted or s["status"] == "interrupted"
+    if interrupted:
+        print(f"interrupted; continue with: tacrl run --resume {out}")
+        return 130
     return 0
 
 
@@ -341,6 +438,11 @@ def make_parser() -> argparse.ArgumentParser:
         "--resume", type=Path, metavar="RUN_DIR", help="continue a stopped run from its checkpoint"
     )
     run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (0: off)")
+    run.add_argument(
+        "--seeds",
+        help="train a population, one member per seed, in lockstep in one process: 0-31 or "
+        "0,3,7 (members in OUT/seed_<s>/)",
+    )
     run.set_defaults(func=cmd_run)
 
     comp = sub.add_parser("compare", help="train several methods x seeds and compare them")

@@ -161,22 +161,26 @@ class RunConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> RunConfig:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config: file not found: {path}")
-        try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise ConfigError(
-                f"config: {path} is not valid YAML ({exc.__class__.__name__})"
-            ) from None
-        if data is None:
-            data = {}
-        if not isinstance(data, dict):
-            raise ConfigError(
-                f"config: {path} must hold a mapping of fields, got {type(data).__name__}"
-            )
-        return cls.from_dict(data)
+        return cls.from_dict(read_yaml_mapping(path))
+
+
+def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """The mapping a YAML config file holds, with one-line errors for a missing file, invalid
+    YAML or anything but a mapping."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config: file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config: {path} is not valid YAML ({exc.__class__.__name__})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"config: {path} must hold a mapping of fields, got {type(data).__name__}"
+        )
+    return data
 
 
 def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:

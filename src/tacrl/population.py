@@ -41,6 +41,8 @@ its own).
 
 from __future__ import annotations
 
+import copy
+import json
 import signal
 import time
 from collections.abc import Sequence
@@ -49,6 +51,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import torch
 from torch import Tensor
 from torch.func import grad, vmap
@@ -274,7 +277,7 @@ class PopulationLearner:
         return data
 
 
-@dataclass
+@dataclass(eq=False)
 class _Member:
     runner: Runner
     started: float
@@ -311,17 +314,17 @@ class Population:
         widths = [c.model.hidden_sizes for c in resolved]
         pad = tuple(max(sizes) for sizes in zip(*widths, strict=True))
         self.progress = progress
-        self.runners = [
-            Runner(
-                cfg,
-                out,
-                overwrite=overwrite,
-                resume=resume,
-                progress=False,
-                pad_hidden_to=pad,
+        # A resumed population skips members that had completed (their checkpoint is gone).
+        self.completed: dict[int, RunResult] = {}
+        self.runners: dict[int, Runner] = {}
+        for index, (cfg, out) in enumerate(zip(resolved, dirs, strict=True)):
+            if resume and out is not None and _status(Path(out)) == "completed":
+                self.completed[index] = _completed_result(Path(out))
+                continue
+            self.runners[index] = Runner(
+                cfg, out, overwrite=overwrite, resume=resume, progress=False, pad_hidden_to=pad
             )
-            for cfg, out in zip(resolved, dirs, strict=True)
-        ]
+        self.size = len(resolved)
         self.batch_size = max(c.sac.batch_size for c in resolved)
         self._stop_signal: int | None = None
 
@@ -333,15 +336,12 @@ class Population:
         ``interrupted``.
         """
         now = time.perf_counter()
-        members = [_Member(r, now, r.step) for r in self.runners]
-        for m in members:
+        members = {i: _Member(r, now, r.step) for i, r in self.runners.items()}
+        for m in members.values():
             m.runner.write_start()
-        running = [m for m in members if m.runner.step < m.runner.config.total_steps]
-        for m in members:
-            if m not in running:  # already complete (a resumed population)
-                m.result = m.runner.finish(0.0, m.runner.step)
+        running = list(members.values())
         if not running:
-            return [m.result for m in members if m.result is not None]
+            return self._results(members)
         total = sum(m.runner.config.total_steps - m.runner.step for m in running)
         bar = tqdm(total=total, disable=not self.progress, unit="member-step", dynamic_ncols=True)
         previous = self._install_signal_handlers()
@@ -398,7 +398,19 @@ class Population:
             bar.close()
             learner.release()
             self._restore_signal_handlers(previous)
-        return [m.result for m in members if m.result is not None]
+        return self._results(members)
+
+    def _results(self, members: dict[int, _Member]) -> list[RunResult]:
+        """One result per member, in member order."""
+        results = []
+        for index in range(self.size):
+            if index in self.completed:
+                results.append(self.completed[index])
+            else:
+                result = members[index].result
+                assert result is not None, f"member {index} has no result"
+                results.append(result)
+        return results
 
     def _learner(self, running: list[_Member]) -> PopulationLearner:
         return PopulationLearner([m.runner.strategy.agent for m in running], self.batch_size)
@@ -419,6 +431,89 @@ class Population:
     def _restore_signal_handlers(previous: dict[int, Any]) -> None:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _status(run_dir: Path) -> str | None:
+    try:
+        return json.loads((run_dir / "summary.json").read_text()).get("status")
+    except (OSError, ValueError):
+        return None
+
+
+def _completed_result(run_dir: Path) -> RunResult:
+    """The result of a member that completed in an earlier invocation, read back."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    train = run_dir / "train.csv"
+    return RunResult(
+        summary,
+        pd.read_csv(run_dir / "metrics.csv"),
+        pd.read_csv(train) if train.is_file() and train.stat().st_size else pd.DataFrame(),
+    )
+
+
+def parse_seeds(text: str, field: str = "seeds") -> list[int]:
+    """Seeds from ``"0-31"``, ``"0,3,7"`` or a mix (``"0-3,8"``); each at most once."""
+    seeds: list[int] = []
+    for part in str(text).replace(" ", "").split(","):
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                low, high = (int(x) for x in part.split("-", 1))
+                if high < low:
+                    raise ValueError
+                seeds.extend(range(low, high + 1))
+            else:
+                seeds.append(int(part))
+        except ValueError:
+            raise ConfigError(
+                f"{field}: {part!r} is not a seed or a range like 0-31 (e.g. 0-31 or 0,3,7)"
+            ) from None
+    if not seeds:
+        raise ConfigError(f"{field}: no seeds given (e.g. 0-31 or 0,3,7)")
+    if any(seed < 0 for seed in seeds) or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{field}: seeds must be distinct and >= 0, got {text!r}")
+    return seeds
+
+
+def expand_members(
+    base: dict[str, Any], seeds: Sequence[int] | None, overrides: dict[str, Any] | None
+) -> list[tuple[str, RunConfig]]:
+    """The members of a population: ``(name, config)`` for every seed x override set.
+
+    ``base``: a config as a dict; ``overrides``: dotted config path -> list of values, all of
+    one length L (member i of the overrides takes the i-th value of each), e.g.
+    ``{"sac.lr": [1e-3, 3e-4]}``. Members are named ``seed_<s>`` when only seeds vary, else
+    ``member_<i>`` (numbered in order: overrides outer, seeds inner).
+    """
+    from tacrl.config import set_by_path
+
+    overrides = overrides or {}
+    lengths = set()
+    for path, values in overrides.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(
+                f"population.overrides.{path}: expected a non-empty list of values, one per "
+                f"member, got {values!r}"
+            )
+        lengths.add(len(values))
+    if len(lengths) > 1:
+        raise ConfigError(
+            "population.overrides: every list must have the same length (one value per "
+            f"member), got lengths {sorted(lengths)}"
+        )
+    variants = lengths.pop() if lengths else 1
+    seed_list = list(seeds) if seeds is not None else [int(base.get("seed", 0))]
+    members = []
+    for i in range(variants):
+        for seed in seed_list:
+            data = copy.deepcopy(base)
+            for path, values in overrides.items():
+                set_by_path(data, path, values[i])
+            set_by_path(data, "seed", seed)
+            name = f"seed_{seed}" if not overrides else f"member_{len(members):03d}"
+            members.append((name, RunConfig.from_dict(data)))
+    return members
 
 
 def run_population(

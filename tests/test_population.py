@@ -1,0 +1,293 @@
+"""Population training: members compute what the same configs compute alone.
+
+Every test runs whole runs through :class:`tacrl.population.Population` (or the CLI) and
+:class:`tacrl.runner.Runner`, with tiny configs (3 quadratic tasks, a few hundred steps).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from tacrl.cli import main
+from tacrl.config import RunConfig
+from tacrl.errors import ConfigError
+from tacrl.population import Population, expand_members, parse_seeds, run_population
+from tacrl.runner import Runner
+
+STEPS = 240
+
+
+def _config(method: str, seed: int = 0, **changes: Any) -> RunConfig:
+    cfg = RunConfig(method=method, total_steps=STEPS, seed=seed)
+    cfg.benchmark.num_tasks, cfg.benchmark.dims = 3, 2
+    cfg.benchmark.episode_length = 30  # boundaries (every 80 steps) cut episodes
+    cfg.eval.every, cfg.eval.episodes = 80, 1
+    cfg.sac.warmup_steps, cfg.sac.burnin_steps = 30, 40
+    cfg.sac.batch_size = 32
+    cfg.model.hidden_sizes = [16, 16]
+    cfg.model.history_length = 3
+    cfg.log_every = 20
+    cfg.checkpoint_every = 0
+    for path, value in changes.items():
+        section, name = path.split("__")
+        setattr(getattr(cfg, section), name, value)
+    return cfg
+
+
+def _solo(cfg: RunConfig) -> tuple[pd.DataFrame, pd.DataFrame]:
+    result = Runner(cfg, progress=False).run()
+    return result.metrics, result.train
+
+
+def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
+    assert list(a.columns) == list(b.columns)
+    if atol == 0.0:
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+    else:
+        np.testing.assert_allclose(
+            a.select_dtypes("number").to_numpy(), b.select_dtypes("number").to_numpy(), atol=atol
+        )
+
+
+METHODS = ["er", "3rl", "finetuning", "mtl", "independent", "er-mh", "er-tamh", "er-tx"]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_members_are_bit_identical_to_single_runs(method: str) -> None:
+    """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
+    clipping and replay cap give exactly the numbers of the same configs run alone."""
+    tx = {"model__tx_dropout": 0.0} if method.endswith("tx") else {}
+    configs = [
+        _config(method, 0, **tx),
+        _config(method, 1, sac__lr=3e-4, sac__tau=0.01, sac__max_grad_norm=1.0, **tx),
+        _config(method, 2, sac__gamma=0.9, sac__auto_entropy=True, sac__warmup_steps=50, **tx),
+    ]
+    if method == "er":
+        configs.append(_config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100))
+    results = run_population(configs, progress=False)
+    for cfg, result in zip(configs, results, strict=True):
+        metrics, train = _solo(cfg)
+        if method.endswith("tx"):
+            # The transformer's attention under vmap rounds differently (last bits).
+            _assert_same(result.metrics, metrics, atol=1e-3)
+            _assert_same(result.train, train, atol=1e-2)
+        else:
+            _assert_same(result.metrics, metrics)
+            _assert_same(result.train, train)
+        assert result.summary["status"] == "completed"
+
+
+@pytest.mark.parametrize("method", ["er", "3rl"])
+def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
+    method: str,
+) -> None:
+    """Members with a smaller batch (zero-weight samples) or narrower layers (zero-padded
+    units) agree with their single runs to float rounding (sums over padding associate
+    differently), and the padded units stay exactly zero."""
+    wide = _config(method, 0, model__hidden_sizes=[32, 16])
+    small_batch = _config(method, 1, sac__batch_size=8)
+    narrow = _config(method, 2, model__hidden_sizes=[8, 16])
+    population = Population([wide, small_batch, narrow], progress=False)
+    results = population.run()
+    for index, cfg in ((1, small_batch), (2, narrow)):
+        metrics, train = _solo(cfg)
+        _assert_same(results[index].metrics, metrics, atol=1e-2)
+        _assert_same(results[index].train, train, atol=1e-2)
+    # The padded units of the narrow member are still exactly zero after training.
+    agent = population.runners[2].strategy.agent
+    first_layer = agent.actor.trunk[0].weight  # [32, in]: units 8.. are padding
+    assert first_layer.shape[0] == 32 and torch.count_nonzero(first_layer[8:]) == 0
+    assert torch.count_nonzero(agent.actor.trunk[2].weight[:, 8:]) == 0
+
+
+def test_changing_one_member_changes_only_that_member() -> None:
+    base = run_population([_config("er", s) for s in (0, 1, 2)], progress=False)
+    changed = run_population(
+        [_config("er", 0), _config("er", 7), _config("er", 2, sac__lr=1e-4)], progress=False
+    )
+    _assert_same(base[0].metrics, changed[0].metrics)
+    assert not base[1].metrics.equals(changed[1].metrics)
+    assert not base[2].metrics.equals(changed[2].metrics)
+
+
+def test_members_never_see_each_others_data() -> None:
+    """Each member's replay buffer holds exactly what its single run's holds."""
+    configs = [_config("er", 0), _config("er", 1, benchmark__task_seed=5)]
+    population = Population(configs, progress=False)
+    population.run()
+    for cfg, runner in zip(configs, population.runners.values(), strict=True):
+        alone = Runner(cfg, progress=False)
+        alone.run()
+        for name in ("store_", "old_store"):
+            mine, theirs = getattr(runner.strategy, name), getattr(alone.strategy, name)
+            assert len(mine) == len(theirs)
+            assert torch.equal(mine.obs[: len(mine)], theirs.obs[: len(theirs)])
+            assert torch.equal(mine.reward[: len(mine)], theirs.reward[: len(theirs)])
+
+
+class _NanRewardAfter(gym.Wrapper):
+    """Reports a NaN reward from the ``after``-th step on (a member that must diverge)."""
+
+    def __init__(self, env: gym.Env, after: int) -> None:
+        super().__init__(env)
+        self.after, self.steps = after, 0
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        return obs, float("nan") if self.steps > self.after else reward, terminated, truncated, info
+
+
+def test_a_diverging_member_stops_alone(tmp_path: Path) -> None:
+    configs = [_config("er", s) for s in range(3)]
+    population = Population(configs, [tmp_path / f"m{s}" for s in range(3)], progress=False)
+    runner = population.runners[1]
+    runner.train_envs[0] = _NanRewardAfter(runner.benchmark.tasks[0].make_env(), after=50)
+    runner.train_envs[0].reset(seed=runner.env_seed)
+    results = population.run()
+    assert [r.summary["status"] for r in results] == ["completed", "diverged", "completed"]
+    summary = json.loads((tmp_path / "m1" / "summary.json").read_text())
+    assert summary["status"] == "diverged" and summary["divergence"]["quantity"]
+    for index in (0, 2):  # the others are untouched by it
+        _assert_same(results[index].metrics, _solo(configs[index])[0])
+
+
+KILL_SCRIPT = """
+import os, signal, sys
+from tacrl.runner import Runner
+from tacrl.cli import main
+end_step = Runner.end_step
+def end_step_then_maybe_die(self, stop_requested):
+    stop = end_step(self, stop_requested)
+    if self.config.seed == 1 and self.step == int(sys.argv[1]):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return stop
+Runner.end_step = end_step_then_maybe_die
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_a_population_resumes_exactly_after_sigkill(tmp_path: Path) -> None:
+    args = [
+        "run",
+        "--method",
+        "3rl",
+        "--tasks",
+        "3",
+        "--dims",
+        "2",
+        "--steps",
+        str(STEPS),
+        "--eval-every",
+        "80",
+        "--eval-episodes",
+        "1",
+        "--warmup-steps",
+        "30",
+        "--burnin-steps",
+        "40",
+        "--batch-size",
+        "32",
+        "--hidden",
+        "16,16",
+        "--history-length",
+        "3",
+        "--episode-length",
+        "30",
+        "--checkpoint-every",
+        "50",
+        "--seeds",
+        "0-2",
+        "--no-progress",
+    ]
+    reference = tmp_path / "reference"
+    assert main([*args, "--out", str(reference)]) == 0
+    killed = tmp_path / "killed"
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    proc = subprocess.run(
+        [sys.executable, "-c", KILL_SCRIPT, "175", *args, "--out", str(killed)],
+        env=env,
+        capture_output=True,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    assert main(["run", "--resume", str(killed), "--no-progress"]) == 0
+    for member in ("seed_0", "seed_1", "seed_2"):
+        for name in ("metrics.csv", "train.csv", "episodes.csv"):
+            assert (killed / member / name).read_text() == (reference / member / name).read_text()
+        summary = json.loads((killed / member / "summary.json").read_text())
+        assert summary["status"] == "completed"
+
+
+def test_cli_seeds_write_one_run_directory_per_member(tmp_path: Path, capsys: Any) -> None:
+    out = tmp_path / "pop"
+    common = ["--method", "er", "--tasks", "2", "--dims", "2", "--steps", "120"]
+    common += ["--eval-every", "60", "--eval-episodes", "1", "--no-progress"]
+    assert main(["run", *common, "--seeds", "0,3", "--out", str(out)]) == 0
+    assert json.loads((out / "population.json").read_text())["members"] == ["seed_0", "seed_3"]
+    for seed in (0, 3):
+        summary = json.loads((out / f"seed_{seed}" / "summary.json").read_text())
+        assert summary["seed"] == seed and summary["status"] == "completed"
+    assert "seed_3: final global return" in capsys.readouterr().out
+    # ... and the member equals the same run made alone.
+    alone = tmp_path / "alone"
+    assert main(["run", *common, "--seed", "3", "--out", str(alone)]) == 0
+    assert (alone / "metrics.csv").read_text() == (out / "seed_3" / "metrics.csv").read_text()
+
+
+def test_population_section_of_a_config_gives_per_member_overrides(tmp_path: Path) -> None:
+    config = tmp_path / "pop.yaml"
+    config.write_text(
+        "method: er\ntotal_steps: 100\nbenchmark: {num_tasks: 2, dims: 2}\n"
+        "eval: {every: 50, episodes: 1}\n"
+        "population:\n  seeds: 0-1\n  overrides:\n    sac.lr: [0.001, 0.0003]\n"
+    )
+    out = tmp_path / "out"
+    assert main(["run", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    members = json.loads((out / "population.json").read_text())["members"]
+    assert len(members) == 4
+    lrs = [
+        RunConfig.from_yaml(out / m / "config.yaml").sac.lr for m in members
+    ]  # overrides outer, seeds inner
+    assert lrs == [0.001, 0.001, 0.0003, 0.0003]
+
+
+def test_seed_lists_and_ranges() -> None:
+    assert parse_seeds("0-3") == [0, 1, 2, 3]
+    assert parse_seeds("0,3,7") == [0, 3, 7]
+    assert parse_seeds("0-1,5") == [0, 1, 5]
+    for bad in ("", "a", "3-1", "1,1", "-2"):
+        with pytest.raises(ConfigError, match="seeds"):
+            parse_seeds(bad)
+    with pytest.raises(ConfigError, match=r"population.overrides.sac.lr"):
+        expand_members({}, [0], {"sac.lr": 0.1})
+    with pytest.raises(ConfigError, match="same length"):
+        expand_members({}, [0], {"sac.lr": [0.1, 0.2], "sac.tau": [0.1]})
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"model__encoder": "rnn"}, "model.encoder"),
+        ({"benchmark__dims": 3}, "benchmark.dims"),
+        ({"model__hidden_sizes": [16]}, "model.hidden_sizes"),
+        ({"sac__update_order": "sequential"}, "sac.update_order"),
+    ],
+)
+def test_configs_that_cannot_share_a_population_are_refused_by_name(
+    change: dict[str, Any], field: str, tmp_path: Path
+) -> None:
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        Population([_config("er", 0), _config("er", 1, **change)], [tmp_path / "a", tmp_path / "b"])
+    assert not (tmp_path / "a").exists()  # refused before anything is written
