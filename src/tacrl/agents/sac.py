@@ -268,6 +268,9 @@ class AgentTable:
         self.adam_v = torch.zeros_like(self.params)
         self.adam_step = torch.zeros(rows, device=device)
         self.hyper = {name: torch.zeros(rows, device=device) for name in HYPER_FIELDS}
+        # The same values as Python floats: the optimiser groups rows by learning rate and
+        # skips clipping when no row clips, without reading tensors back.
+        self.hyper_values = {name: [0.0] * rows for name in HYPER_FIELDS}
 
     def param_views(self) -> dict[str, Tensor]:
         return self.layout.views(self.params)
@@ -275,58 +278,80 @@ class AgentTable:
     def target_param_views(self) -> dict[str, Tensor]:
         return self.layout.target_views(self.target)
 
+    def set_hyper(self, row: int, values: dict[str, float]) -> None:
+        """Set row ``row``'s hyperparameters (:data:`HYPER_FIELDS`)."""
+        for name, value in values.items():
+            self.hyper[name][row] = value
+            self.hyper_values[name][row] = float(value)
+
+    def row_hyper(self, row: int) -> dict[str, float]:
+        return {name: values[row] for name, values in self.hyper_values.items()}
+
     @torch.no_grad()
     def step(
         self, grads: Tensor, part: str, active: Tensor | None, first_part: bool = True
     ) -> dict[str, Tensor]:
         """Apply one optimiser step for ``part`` (``joint``, ``critic`` or ``actor``).
 
-        ``grads: [N, size]``; ``active``: None (every row moves, the common case, without
-        masking) or ``[N]`` bool (the other rows are left exactly as they were). Per row: the
-        actor's and the critic's gradient norms are clipped to ``max_grad_norm`` (0: not
-        clipped; the norm is reported either way), Adam moves the part's columns with the row's
-        learning rate, and after a ``joint`` or ``actor`` part the target critic moves ``tau``
-        of the way to the critic. ``first_part``: the Adam step count advances (once per update,
-        also in sequential order). Returns the norms before clipping.
+        ``grads: [N, size]``; ``active``: None (every row moves, the common case) or ``[N]``
+        bool (the other rows are left exactly as they were). Per row: the actor's and the
+        critic's gradient norms are clipped to ``max_grad_norm`` (0: not clipped; the norm is
+        reported either way), Adam moves the part's columns with the row's learning rate, and
+        after a ``joint`` or ``actor`` part the target critic moves ``tau`` of the way to the
+        critic. ``first_part``: the Adam step count advances (once per update, also in
+        sequential order). Returns the norms before clipping.
+
+        Adam is torch's fused kernel, called on each row's columns (rows grouped by learning
+        rate, one call per distinct rate): one pass over memory per row, and a row's numbers
+        do not depend on which other rows share the call, so an agent steps identically alone
+        and in a population.
         """
-        layout, hyper = self.layout, self.hyper
+        layout = self.layout
         columns = layout.part_slice(part)
         norms = {
             "actor_grad_norm": grads[:, layout.actor_slice].norm(dim=1),
             "critic_grad_norm": grads[:, layout.critic_slice].norm(dim=1),
         }
-        max_norm = hyper["max_grad_norm"]
-        clipping = max_norm > 0
-        for key, cols in (
-            ("actor_grad_norm", layout.actor_slice),
-            ("critic_grad_norm", layout.critic_slice),
-        ):
-            coef = torch.where(clipping, (max_norm / (norms[key] + CLIP_EPS)).clamp(max=1.0), 1.0)
-            grads[:, cols] *= coef.unsqueeze(1)
+        if any(value > 0 for value in self.hyper_values["max_grad_norm"]):
+            max_norm = self.hyper["max_grad_norm"]
+            clipping = max_norm > 0
+            for key, cols in (
+                ("actor_grad_norm", layout.actor_slice),
+                ("critic_grad_norm", layout.critic_slice),
+            ):
+                coef = (max_norm / (norms[key] + CLIP_EPS)).clamp(max=1.0)
+                grads[:, cols] *= torch.where(clipping, coef, 1.0).unsqueeze(1)
 
+        rows = range(self.rows) if active is None else active.nonzero().flatten().tolist()
         if first_part:
-            self.adam_step += 1.0 if active is None else active.float()
+            if active is None:
+                self.adam_step += 1.0
+            else:
+                self.adam_step.add_(active.float())
+        by_lr: dict[float, list[int]] = {}
+        for row in rows:
+            by_lr.setdefault(self.hyper_values["lr"][row], []).append(row)
         beta1, beta2 = ADAM_BETAS
-        step = self.adam_step.unsqueeze(1)
-        g = grads[:, columns]
-        m, v, p = self.adam_m[:, columns], self.adam_v[:, columns], self.params[:, columns]
-        new_m = m.lerp(g, 1.0 - beta1)
-        new_v = (v * beta2).addcmul_(g, g, value=1.0 - beta2)
-        step_size = hyper["lr"].unsqueeze(1) / (1.0 - beta1**step)
-        denom = (new_v.sqrt() / (1.0 - beta2**step).sqrt()).add_(ADAM_EPS)
-        new_p = p - step_size * (new_m / denom)
-        if active is not None:
-            keep = ~active.unsqueeze(1)
-            new_m = torch.where(keep, m, new_m)
-            new_v = torch.where(keep, v, new_v)
-            new_p = torch.where(keep, p, new_p)
-        m.copy_(new_m)
-        v.copy_(new_v)
-        p.copy_(new_p)
+        for lr, group in by_lr.items():
+            torch._fused_adam_(
+                [self.params[r, columns] for r in group],
+                [grads[r, columns] for r in group],
+                [self.adam_m[r, columns] for r in group],
+                [self.adam_v[r, columns] for r in group],
+                [],
+                [self.adam_step[r : r + 1] for r in group],
+                lr=lr,
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=0.0,
+                eps=ADAM_EPS,
+                amsgrad=False,
+                maximize=False,
+            )
 
         if part in ("joint", "actor"):
             # Target critic: Polyak averaging, target <- target + tau * (critic - target).
-            tau = hyper["tau"] if active is None else hyper["tau"] * active.float()
+            tau = self.hyper["tau"] if active is None else self.hyper["tau"] * active.float()
             self.target.lerp_(self.params[:, layout.critic_slice], tau.unsqueeze(1))
         return norms
 
@@ -464,8 +489,7 @@ class SAC:
                 view[0].copy_(self.nets.get_parameter(name))
             for name, view in table.target_param_views().items():
                 view[0].copy_(self.nets.get_parameter(name))
-            for name, value in hyperparameters(config, act_dim).items():
-                table.hyper[name][0] = value
+            table.set_hyper(0, hyperparameters(config, act_dim))
         self.own_table = table
         self.attach(table, 0)
 
@@ -494,8 +518,7 @@ class SAC:
         """Copy this agent's whole state into ``table`` row ``row`` and attach to it."""
         state = self.table.row_state(self.row)
         table.load_row(row, state)
-        for name in HYPER_FIELDS:
-            table.hyper[name][row] = self.table.hyper[name][self.row]
+        table.set_hyper(row, self.table.row_hyper(self.row))
         self.attach(table, row)
 
     def detach_from_population(self) -> None:
