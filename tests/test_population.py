@@ -112,6 +112,21 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
     assert torch.count_nonzero(agent.actor.trunk[2].weight[:, 8:]) == 0
 
 
+def test_the_batched_quadratic_env_gives_the_single_runs_numbers() -> None:
+    """Members stepping one batched torch env (float32 states, float64 rewards computed as a
+    tensor op) match their single runs: observations exactly, rewards to 1e-15 relative, so
+    the float32 replay and every evaluation agree."""
+    configs = [_config("er", s, benchmark__task_seed=s) for s in range(3)]
+    early = _config("er", 3)
+    early.total_steps = 160  # finishes early: the batched env is rebuilt without it
+    configs.append(early)
+    results = Population(configs, progress=False, batched_env=True).run()
+    for cfg, result in zip(configs, results, strict=True):
+        metrics, train = _solo(cfg)
+        _assert_same(result.metrics, metrics, atol=1e-6)
+        _assert_same(result.train, train, atol=1e-6)
+
+
 def test_changing_one_member_changes_only_that_member() -> None:
     base = run_population([_config("er", s) for s in (0, 1, 2)], progress=False)
     changed = run_population(

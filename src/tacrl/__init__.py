@@ -4,7 +4,7 @@ Importing ``tacrl`` registers the gymnasium env ``tacrl/QuadraticOptimization-v0
 packages do: ``import tacrl; gymnasium.make("tacrl/QuadraticOptimization-v0")``.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 from tacrl import envs as _envs  # registers the env (after __version__ on purpose)
 

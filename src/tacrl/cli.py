@@ -220,6 +220,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         members = _population_members(args)
         if members is not None:
             return _run_population(args, members)
+        if args.batched_env:
+            raise ConfigError(
+                "--batched-env: only for a population (--seeds or a population section)"
+            )
         config = build_config(args)
         out = args.out or _default_out(config)
         runner = Runner(config, out, overwrite=args.overwrite, progress=not args.no_progress)
@@ -259,6 +263,7 @@ def _run_population(args: argparse.Namespace, members: list[tuple[str, RunConfig
         [out / name for name, _ in members],
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        batched_env=args.batched_env,
     )  # every member's config is checked and its directory prepared before anything runs
     write_json(
         out / POPULATION_MANIFEST,
@@ -277,7 +282,11 @@ def _resume_population(args: argparse.Namespace) -> int:
         member_args = argparse.Namespace(**{**vars(args), "resume": out / name})
         configs.append(_resume_config(member_args))
     population = Population(
-        configs, [out / n for n in names], resume=True, progress=not args.no_progress
+        configs,
+        [out / n for n in names],
+        resume=True,
+        progress=not args.no_progress,
+        batched_env=args.batched_env,
     )
     return _report_population(out, names, population.run())
 
@@ -301,7 +310,7 @@ def _report_population(out: Path, names: list[str], results: list[Any]) -> int:
     return 0
 
 
-_RESUME_FLAGS = ("device", "threads", "checkpoint_every", "no_progress", "resume")
+_RESUME_FLAGS = ("device", "threads", "checkpoint_every", "no_progress", "resume", "batched_env")
 
 
 def _resume_config(args: argparse.Namespace) -> RunConfig:
@@ -442,6 +451,11 @@ def make_parser() -> argparse.ArgumentParser:
         "--seeds",
         help="train a population, one member per seed, in lockstep in one process: 0-31 or "
         "0,3,7 (members in OUT/seed_<s>/)",
+    )
+    run.add_argument(
+        "--batched-env",
+        action="store_true",
+        help="with --seeds on the quadratic benchmark: step the members' envs as one tensor op",
     )
     run.set_defaults(func=cmd_run)
 

@@ -68,6 +68,8 @@ from tacrl.agents.sac import (
 )
 from tacrl.batch import Batch
 from tacrl.config import RunConfig
+from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
+from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
 from tacrl.registry import resolve
 from tacrl.runner import ActRequest, Runner, RunResult
@@ -301,6 +303,7 @@ class Population:
         overwrite: bool = False,
         resume: bool = False,
         progress: bool = True,
+        batched_env: bool = False,
     ) -> None:
         resolved = [resolve(c) for c in configs]  # every config is checked before any work
         check_compatible(resolved)
@@ -327,6 +330,12 @@ class Population:
         self.size = len(resolved)
         self.batch_size = max(c.sac.batch_size for c in resolved)
         self._stop_signal: int | None = None
+        if batched_env and resolved[0].benchmark.name != "quadratic":
+            raise ConfigError(
+                f"population: batched_env steps Quadratic Optimization envs only, not "
+                f"{resolved[0].benchmark.name!r}"
+            )
+        self.batched_env = batched_env
 
     def run(self) -> list[RunResult]:
         """Train every member to its ``total_steps``; write and return their results.
@@ -346,6 +355,7 @@ class Population:
         bar = tqdm(total=total, disable=not self.progress, unit="member-step", dynamic_ncols=True)
         previous = self._install_signal_handlers()
         learner = self._learner(running)
+        envs, envs_tasks = self._batched_env(running)
         try:
             while running:
                 for k, m in enumerate(running):
@@ -357,8 +367,24 @@ class Population:
                     if request is not None:
                         requests[k] = request
                 actions = learner.act(requests)
-                for k, m in enumerate(running):
-                    m.runner.finish_step(actions.get(k, m.runner.pending_action))
+                chosen = [actions.get(k, m.runner.pending_action) for k, m in enumerate(running)]
+                if envs is None:
+                    for action, m in zip(chosen, running, strict=True):
+                        m.runner.finish_step(action)
+                else:
+                    for k, m in enumerate(running):
+                        episode = m.runner.episode
+                        if episode is not None and episode.step == 0:  # a new episode
+                            envs.start(k, envs_tasks[k][episode.task], episode.obs)
+                    next_obs, rewards, truncated = envs.step(torch.stack(chosen))
+                    for k, (action, m) in enumerate(zip(chosen, running, strict=True)):
+                        outcome = (
+                            next_obs[k].numpy(),
+                            float(rewards[k]),
+                            False,
+                            bool(truncated[k]),
+                        )
+                        m.runner.finish_step(action, outcome)
                 batches = {}
                 for k, m in enumerate(running):
                     batch = m.runner.training_batch()
@@ -394,6 +420,7 @@ class Population:
                     learner.release()
                     if running:
                         learner = self._learner(running)
+                        envs, envs_tasks = self._batched_env(running)
         finally:
             bar.close()
             learner.release()
@@ -411,6 +438,23 @@ class Population:
                 assert result is not None, f"member {index} has no result"
                 results.append(result)
         return results
+
+    def _batched_env(
+        self, running: list[_Member]
+    ) -> tuple[BatchedQuadratic | None, list[list[QuadraticTask]]]:
+        """The running members' training envs as one :class:`BatchedQuadratic` (if asked for),
+        with each member's tasks; running episodes carry on where they are."""
+        if not self.batched_env:
+            return None, []
+        configs = [m.runner.config.benchmark for m in running]
+        tasks = [sample_quadratic_tasks(b.num_tasks, b.dims, b.task_seed) for b in configs]
+        lengths = [m.runner.benchmark.tasks[0].max_episode_steps for m in running]
+        envs = BatchedQuadratic(len(running), configs[0].dims, lengths, running[0].runner.device)
+        for k, m in enumerate(running):
+            episode = m.runner.episode
+            if episode is not None:
+                envs.start(k, tasks[k][episode.task], episode.obs, episode.step)
+        return envs, tasks
 
     def _learner(self, running: list[_Member]) -> PopulationLearner:
         return PopulationLearner([m.runner.strategy.agent for m in running], self.batch_size)

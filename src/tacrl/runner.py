@@ -75,6 +75,10 @@ ActRequest = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]
 """What an agent acts on: ``(obs [1, O], task [1] or None, window [1, h, D] or None)``."""
 
 
+EnvOutcome = tuple[np.ndarray, float, bool, bool]
+"""``(next_obs, reward, terminated, truncated)`` of one env step."""
+
+
 @dataclass
 class RunResult:
     """What a run returns (and writes to ``summary.json``)."""
@@ -279,14 +283,20 @@ class Runner:
         window = None if self.history is None else self.history.window
         return episode.obs.unsqueeze(0), task_t, window
 
-    def finish_step(self, action: torch.Tensor) -> None:
-        """Execute ``action`` ([A]) in the running episode and store the transition."""
+    def finish_step(self, action: torch.Tensor, outcome: EnvOutcome | None = None) -> None:
+        """Execute ``action`` ([A]) in the running episode and store the transition.
+
+        ``outcome``: what the env returned, when the caller stepped it (a population's batched
+        env, :mod:`tacrl.envs.quadratic_batched`); by default the run's env is stepped here."""
         device, step = self.device, self.step
         episode = self.episode
         assert episode is not None
-        next_obs, reward, terminated, truncated, _ = self.train_envs[episode.task].step(
-            action.cpu().numpy()
-        )
+        if outcome is None:
+            next_obs, reward, terminated, truncated, _ = self.train_envs[episode.task].step(
+                action.cpu().numpy()
+            )
+        else:
+            next_obs, reward, terminated, truncated = outcome
         next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
         episode.max_state_norm = max(episode.max_state_norm, float(np.linalg.norm(next_obs)))
         reward = float(reward)

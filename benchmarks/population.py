@@ -1,0 +1,419 @@
+"""Population training throughput: K runs in lockstep against K single runs and SB3.
+
+Measured side by side in one invocation, on the quadratic benchmark at the synthetic study's
+sizes (hidden [64, 64], batch 128, history 8, dims 8 and 32), one torch thread:
+
+- tacrl single run (``Runner``), ER (MLP) and 3RL (ER + GRU);
+- populations of K = 1, 8, 32, 128 members (``Population``, seeds 0..K-1), same configs;
+- stable-baselines3 SAC (MLP) on the gymnasium quadratic env, same sizes.
+
+Throughput is member-steps per second (one env step + one update per member) over the
+training steps after the burn-in: every training env records a clock reading after each
+step and the rate is taken between the reading at the end of the burn-in and the last one, so
+construction, warm-up and the final evaluation are excluded alike for every implementation.
+Also reported: the update's matmul FLOPs (``torch.utils.flop_counter``) per second against this
+machine's measured sgemm peak (same invocation), bytes of state per member, and the projected
+cost of the paper's synthetic study from populations that grouping sampled paper configs
+produces (``--study``).
+
+    .venv/bin/python benchmarks/population.py            # the table (about 15 minutes)
+    .venv/bin/python benchmarks/population.py --quick    # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from tacrl.agents.sac import SAC
+from tacrl.batch import Batch
+from tacrl.config import RunConfig
+from tacrl.envs.base import Benchmark
+from tacrl.envs.quadratic import ENV_ID, register_quadratic_env
+from tacrl.models.networks import ModelSpec
+from tacrl.population import Population
+from tacrl.registry import resolve
+from tacrl.runner import Runner
+
+BURNIN = 100
+
+
+class StepClock(gym.Wrapper):
+    """Records ``time.perf_counter()`` after every ``step``."""
+
+    def __init__(self, env: gym.Env, times: list[float]) -> None:
+        super().__init__(env)
+        self.times = times
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.times.append(time.perf_counter())
+        return out
+
+
+def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:
+    """``benchmark`` whose training envs record step times (the evaluator's are made already)."""
+
+    def factory(make_env: Callable[[], gym.Env]) -> Callable[[], gym.Env]:
+        return lambda: StepClock(make_env(), times)
+
+    tasks = tuple(dataclasses.replace(t, make_env=factory(t.make_env)) for t in benchmark.tasks)
+    return dataclasses.replace(benchmark, tasks=tasks)
+
+
+def config(method: str, dims: int, seed: int, steps: int) -> RunConfig:
+    cfg = RunConfig(method=method, total_steps=steps, seed=seed, torch_threads=1)
+    cfg.benchmark.num_tasks, cfg.benchmark.dims = 2, dims
+    cfg.model.hidden_sizes = [64, 64]
+    cfg.model.history_length = 8
+    cfg.sac.batch_size = 128
+    cfg.sac.warmup_steps = cfg.sac.burnin_steps = BURNIN
+    cfg.eval.every, cfg.eval.episodes = steps, 1  # one evaluation, at the end (not timed)
+    cfg.checkpoint_every = 0
+    return cfg
+
+
+def _rate(times: list[float], steps: int, members: int = 1) -> float:
+    """Member-steps per second between the end of the burn-in and the last training step."""
+    window = times[BURNIN - 1 :: 1]
+    return members * (len(window) - 1) / (window[-1] - window[0])
+
+
+def time_single(method: str, dims: int, steps: int) -> float:
+    times: list[float] = []
+    runner = Runner(config(method, dims, 0, steps), progress=False)
+    runner.benchmark = _clocked(runner.benchmark, times)
+    runner.run()
+    return _rate(times, steps)
+
+
+def time_population(method: str, dims: int, size: int, steps: int) -> float:
+    population = Population([config(method, dims, s, steps) for s in range(size)], progress=False)
+    clocks: list[list[float]] = []
+    for runner in population.runners.values():
+        clocks.append([])
+        runner.benchmark = _clocked(runner.benchmark, clocks[-1])
+    population.run()
+    return _rate(clocks[0], steps, size)  # member 0 steps once per lockstep step
+
+
+def time_sb3(dims: int, steps: int) -> float:
+    from stable_baselines3 import SAC as SB3SAC
+
+    register_quadratic_env()
+    torch.set_num_threads(1)
+    times: list[float] = []
+    env = StepClock(gym.make(ENV_ID, dims=dims, num_tasks=2), times)
+    model = SB3SAC(
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": [64, 64]},
+        batch_size=128,
+        learning_starts=BURNIN,
+        train_freq=1,
+        gradient_steps=1,
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    model.learn(total_timesteps=steps, progress_bar=False)
+    return _rate(times, steps)
+
+
+def update_flops(
+    method: str,
+    dims: int,
+    hidden: tuple[int, ...] = (64, 64),
+    batch: int = 128,
+    history: int = 8,
+    **model: Any,
+) -> float:
+    """Matmul FLOPs of one SAC update (forward and backward) of one agent."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cfg = resolve(config(method, dims, 0, 1000))
+    spec = ModelSpec(
+        encoder=cfg.model.encoder,
+        head=cfg.model.head,
+        hidden_sizes=hidden,
+        history_length=history,
+        **model,
+    )
+    agent = SAC(dims, dims, spec, cfg.sac, 2)
+    windows = torch.randn(batch, history, 2 * dims + 1) if spec.needs_history else None
+    data = Batch(
+        obs=torch.randn(batch, dims),
+        action=torch.rand(batch, dims) * 2 - 1,
+        reward=torch.randn(batch),
+        next_obs=torch.randn(batch, dims),
+        terminated=torch.zeros(batch),
+        history=windows,
+        next_history=windows,
+        task=torch.zeros(batch, dtype=torch.long) if spec.needs_task_id else None,
+    )
+    counter = FlopCounterMode(display=False)
+    with counter:
+        agent.update(data)
+    return float(counter.get_total_flops())
+
+
+def matmul_peak() -> float:
+    torch.set_num_threads(1)
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    for _ in range(3):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(20):
+        a @ b
+    return 20 * 2 * 1024**3 / (time.perf_counter() - start)
+
+
+def member_bytes(method: str, dims: int, buffer_size: int) -> dict[str, int]:
+    """State bytes of one member: its table row (parameters, target, Adam moments) and its
+    replay stores at ``buffer_size``."""
+    cfg = config(method, dims, 0, 1000)
+    cfg.strategy.buffer_size = buffer_size
+    runner = Runner(cfg, progress=False)
+    agent = runner.strategy.agent
+    table = 3 * agent.layout.size * 4 + agent.layout.critic_size * 4
+    stores = runner.strategy.checkpoint_bytes()
+    return {"agent": table, "replay": stores, "total": table + stores}
+
+
+# --- the paper's synthetic study, grouped into populations ----------------------------------
+
+PAPER_METHODS = (
+    "er",
+    "er-taskid",
+    "er-mh",
+    "er-tamh",
+    "er-tx",
+    "3rl",
+    "3rl-mh",
+    "mtl",
+    "mtl-taskid",
+    "mtl-mh",
+    "mtl-rnn",
+    "mtl-tx",
+    "finetuning",
+    "finetuning-mh",
+)
+
+
+def sample_paper_configs(n: int, seed: int) -> list[dict[str, Any]]:
+    """Settings and hyperparameters as the paper's search (REFERENCE.md section 6): total
+    steps 2k..1.024M, dims 2..32, tasks 2..256 (powers of two), a method, and its draws."""
+    rng = np.random.default_rng(seed)
+    models = {m: resolve(RunConfig(method=m)).model for m in PAPER_METHODS}
+    out = []
+    for _ in range(n):
+        method = str(rng.choice(PAPER_METHODS))
+        out.append(
+            {
+                "method": method,
+                "encoder": models[method].encoder,
+                "head": models[method].head,
+                "steps": int(2000 * 2 ** rng.integers(0, 10)),
+                "dims": int(2 ** rng.integers(1, 6)),
+                "tasks": int(2 ** rng.integers(1, 9)),
+                "hidden": int(rng.choice([8, 16, 32, 64, 128])),
+                "batch": int(rng.integers(2, 257)),
+                "history": int(rng.choice([2, 4, 8, 16])),
+                "tx_hidden": int(rng.choice([8, 16])),
+                "tx_heads": int(rng.choice([1, 2])),
+            }
+        )
+    return out
+
+
+def group_into_populations(configs: list[dict[str, Any]], max_size: int) -> list[list[dict]]:
+    """Shape-compatible groups (model type, dims, history and TX sizes, tasks for per-task
+    models, total steps), each cut into populations of at most ``max_size``, sorted by width
+    and batch first so that padding stays small."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for c in configs:
+        history = c["encoder"] in ("rnn", "tx")
+        key = (
+            c["encoder"],
+            c["head"],
+            c["dims"],
+            c["steps"],
+            c["history"] if history else None,
+            (c["tx_hidden"], c["tx_heads"]) if c["encoder"] == "tx" else None,
+            c["tasks"] if c["encoder"] == "taskid" or c["head"] != "single" else None,
+        )
+        groups[key].append(c)
+    populations = []
+    for members in groups.values():
+        members.sort(key=lambda c: (c["hidden"], c["batch"]))
+        populations += [members[i : i + max_size] for i in range(0, len(members), max_size)]
+    return populations
+
+
+def project_study(
+    measured: dict[tuple[str, int], dict[int, float]], runs: int, max_size: int, seed: int
+) -> dict[str, Any]:
+    """Days of this machine for ``runs`` paper runs, from sampled populations.
+
+    Cost model, from the measurements of this invocation: a lockstep step of a population of
+    K costs ``a + b * K * w`` seconds, with ``a`` and ``b`` fitted on the K sweep of the same
+    encoder family (MLP or history model) at dims 8, and ``w`` the padded member's update
+    FLOPs relative to the measured configuration's (its width and batch padded to the
+    population's largest). Stated as an estimate: the FLOPs ratio stands in for all of a
+    member's cost, and member bookkeeping (env steps, replay) is folded into ``b``.
+    """
+    sample = sample_paper_configs(min(runs, 3000), seed)
+    scale = runs / len(sample)
+    reference_flops = {"mlp": update_flops("er", 8), "history": update_flops("3rl", 8)}
+    fits = {}
+    for family, method in (("mlp", "er"), ("history", "3rl")):
+        sizes = sorted(measured[(method, 8)])
+        seconds = [s / measured[(method, 8)][s] for s in sizes]  # per lockstep step
+        b, a = np.polyfit(sizes, seconds, 1)
+        fits[family] = (max(a, 0.0), b)
+    flops_cache: dict[tuple, float] = {}
+    total_seconds, padded, useful = 0.0, 0.0, 0.0
+    populations = group_into_populations(sample, max_size)
+    for pop in populations:
+        first = pop[0]
+        family = "history" if first["encoder"] in ("rnn", "tx") else "mlp"
+        hidden = max(c["hidden"] for c in pop)
+        batch = max(c["batch"] for c in pop)
+        key = (first["method"], first["dims"], hidden, batch, first["history"])
+        if key not in flops_cache:
+            extra = (
+                {
+                    "tx_hidden_size": first["tx_hidden"],
+                    "tx_heads": first["tx_heads"],
+                    "tx_dropout": 0.0,
+                }
+                if first["encoder"] == "tx"
+                else {}
+            )
+            flops_cache[key] = update_flops(
+                first["method"], first["dims"], (hidden, hidden), batch, first["history"], **extra
+            )
+        w = flops_cache[key] / reference_flops[family]
+        a, b = fits[family]
+        total_seconds += first["steps"] * (a + b * len(pop) * w)
+        padded += len(pop) * hidden * batch
+        useful += sum(c["hidden"] * c["batch"] for c in pop)
+    sizes = [len(p) for p in populations]
+    return {
+        "runs": runs,
+        "sampled_configs": len(sample),
+        "populations_per_sample": len(populations),
+        "mean_population_size": float(np.mean(sizes)),
+        "share_of_runs_in_populations_of_8_or_more": float(
+            sum(s for s in sizes if s >= 8) / sum(sizes)
+        ),
+        "padding_waste_hidden_x_batch": 1.0 - useful / padded,
+        "projected_days": total_seconds * scale / 86400,
+        "paper_days": 10260,
+        "cost_model": "lockstep step = a + b*K*(padded FLOPs / measured FLOPs), fitted here",
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    args = parser.parse_args()
+    sizes = (1, 8) if args.quick else (1, 8, 32, 128)
+    steps = BURNIN + (40 if args.quick else 300)
+    dims_list = (8,) if args.quick else (8, 32)
+
+    peak = matmul_peak()
+    rows: list[dict[str, Any]] = []
+    measured: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+    for dims in dims_list:
+        sb3 = time_sb3(dims, steps)
+        for method in ("er", "3rl"):
+            single = time_single(method, dims, steps)
+            flops = update_flops(method, dims)
+            for size in sizes:
+                # Fewer lockstep steps for the largest populations: the rate is steady.
+                n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+                rate = time_population(method, dims, size, n)
+                measured[(method, dims)][size] = rate
+                rows.append(
+                    {
+                        "model": "MLP" if method == "er" else "RNN",
+                        "method": method,
+                        "dims": dims,
+                        "K": size,
+                        "member_steps_per_s": round(rate, 1),
+                        "x_tacrl_single": round(rate / single, 2),
+                        "x_sb3": round(rate / sb3, 2) if method == "er" else None,
+                        "update_gflops_per_s": round(rate * flops / 1e9, 2),
+                        "share_of_matmul_peak": round(rate * flops / peak, 3),
+                    }
+                )
+            rows.append(
+                {
+                    "model": "MLP" if method == "er" else "RNN",
+                    "method": method,
+                    "dims": dims,
+                    "K": "single run",
+                    "member_steps_per_s": round(single, 1),
+                }
+            )
+        rows.append(
+            {
+                "model": "MLP",
+                "method": "sb3",
+                "dims": dims,
+                "K": "SB3 single run",
+                "member_steps_per_s": round(sb3, 1),
+            }
+        )
+
+    memory = {
+        f"{method} dims 32 buffer 1e5": member_bytes(method, 32, 100_000)
+        for method in ("finetuning", "er")
+    }
+    study = None if args.quick else project_study(measured, 82_160, 32, seed=0)
+
+    print(f"sgemm peak (1 thread, 1024^3): {peak / 1e9:.1f} GFLOP/s")
+    header = (
+        "model",
+        "dims",
+        "K",
+        "member_steps_per_s",
+        "x_tacrl_single",
+        "x_sb3",
+        "update_gflops_per_s",
+        "share_of_matmul_peak",
+    )
+    print(" | ".join(header))
+    for row in rows:
+        print(" | ".join("" if row.get(h) is None else str(row.get(h)) for h in header))
+    for name, sizes_bytes in memory.items():
+        total = sizes_bytes["total"]
+        print(
+            f"memory per member, {name}: {total / 2**20:.1f} MiB "
+            f"(agent {sizes_bytes['agent'] / 2**20:.2f} MiB); 128 members: "
+            f"{128 * total / 2**30:.2f} GiB"
+        )
+    if study is not None:
+        print("paper's synthetic study:", json.dumps(study, indent=2))
+    if args.out:
+        args.out.write_text(
+            json.dumps(
+                {"peak_flops": peak, "rows": rows, "memory": memory, "study": study}, indent=2
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()
