@@ -149,12 +149,17 @@ def test_add_stores_every_field() -> None:
     store.add(t)
     torch.testing.assert_close(store.obs[0], t.obs)
     torch.testing.assert_close(store.action[0], t.action)
-    torch.testing.assert_close(store.next_obs[0], t.next_obs)
-    torch.testing.assert_close(store.prev_action[0], t.prev_action)
     assert store.reward[0].item() == pytest.approx(t.reward)
-    assert store.prev_reward[0].item() == pytest.approx(t.prev_reward)
-    assert store.terminated[0].item() == 1.0
+    assert bool(store.terminated[0])
     assert (store.task[0].item(), store.episode[0].item(), store.step[0].item()) == (2, 7, 5)
+    # next_obs and the previous action/reward come back through gather (the newest row keeps
+    # them in its slot).
+    batch = store.gather(torch.tensor([0]), 1, with_task=True)
+    assert batch.history is not None and batch.task is not None
+    torch.testing.assert_close(batch.next_obs[0], t.next_obs, rtol=0, atol=0)
+    torch.testing.assert_close(batch.history[0, 0, OBS:-1], t.prev_action, rtol=0, atol=0)
+    assert batch.history[0, 0, -1].item() == pytest.approx(t.prev_reward)
+    assert batch.terminated[0].item() == 1.0 and batch.task.dtype == torch.long
 
 
 def test_sample_rows_is_uniform_over_stored_rows_and_seeded() -> None:
@@ -205,10 +210,13 @@ def test_state_dict_round_trip_preserves_rows_and_order() -> None:
     restored.load_state_dict(state)
     assert len(restored) == 6
     assert _rows(restored) == _rows(store)
-    for name in ("obs", "action", "reward", "next_obs", "prev_action", "prev_reward"):
-        a = getattr(store, name)[store.chronological_rows()]
-        b = getattr(restored, name)[restored.chronological_rows()]
+    a_rows, b_rows = store.chronological_rows(), restored.chronological_rows()
+    for name in ("obs", "action", "reward"):
+        a, b = getattr(store, name)[a_rows], getattr(restored, name)[b_rows]
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+    a_batch, b_batch = store.gather(a_rows, 1, False), restored.gather(b_rows, 1, False)
+    torch.testing.assert_close(a_batch.next_obs, b_batch.next_obs, rtol=0, atol=0)
+    torch.testing.assert_close(a_batch.history, b_batch.history, rtol=0, atol=0)
     # The physical layout is kept too (sampling indexes rows physically): same ring position.
     assert restored.pos == store.pos
     for name in ("obs", "episode", "step"):
@@ -381,3 +389,140 @@ def test_repeated_absorbs_stay_balanced_and_within_capacity() -> None:
         assert max(counts.values()) - min(counts.values()) <= ep_len
         for steps in _episodes(old).values():  # whole episodes only (60 = 6 x 10)
             assert steps == list(range(ep_len))
+
+
+# --- each observation stored once: gather against the transitions as added -------------------
+
+
+def _reference_batch(
+    store: ReplayStore, log: dict[tuple[int, int], Transition], h: int
+) -> dict[str, torch.Tensor]:
+    """What ``gather`` of every stored row must return, built from the added transitions alone:
+    window position ``k`` of a row at step ``s`` holds step ``s - (h-1-k)`` of its episode if
+    that step is still stored, else zeros."""
+    from tacrl.models.history import make_tuples
+
+    rows = store.chronological_rows()
+    keys = list(zip(store.episode[rows].tolist(), store.step[rows].tolist(), strict=True))
+    stored = set(keys)
+
+    def tup(obs: torch.Tensor, action: torch.Tensor, reward: float) -> torch.Tensor:
+        return make_tuples(obs[None], action[None], torch.tensor([reward]))[0]
+
+    names = ("obs", "next_obs", "history", "next", "valid")
+    out: dict[str, list[torch.Tensor]] = {n: [] for n in names}
+    for e, s in keys:
+        t = log[(e, s)]
+        window = torch.zeros(h, OBS + ACT + 1)
+        valid = torch.tensor([(e, s - (h - 1 - pos)) in stored for pos in range(h)])
+        for pos in range(h):
+            if valid[pos]:
+                w = log[(e, s - (h - 1 - pos))]
+                zero = w.step == 0
+                prev_action = torch.zeros(ACT) if zero else w.prev_action
+                window[pos] = tup(w.obs, prev_action, 0.0 if zero else w.prev_reward)
+        out["obs"].append(t.obs)
+        out["next_obs"].append(t.next_obs)
+        out["history"].append(window)
+        out["next"].append(torch.cat([window[1:], tup(t.next_obs, t.action, t.reward)[None]]))
+        out["valid"].append(valid)
+    return {n: torch.stack(v) for n, v in out.items()}
+
+
+def _check_against_reference(
+    store: ReplayStore, log: dict[tuple[int, int], Transition], h: int
+) -> None:
+    if len(store) == 0:
+        return
+    rows = store.chronological_rows()
+    batch = store.gather(rows, h, with_task=True)
+    ref = _reference_batch(store, log, h)
+    assert batch.history is not None and batch.next_history is not None
+    assert batch.task is not None
+    for got, name in ((batch.obs, "obs"), (batch.next_obs, "next_obs")):
+        assert torch.equal(got.view(torch.int32), ref[name].view(torch.int32)), name
+    # Bit for bit where the window holds a tuple; padding is zero (of either sign: it is a
+    # product with the mask).
+    valid = ref["valid"]
+    next_valid = torch.cat([valid[:, 1:], torch.ones_like(valid[:, :1])], dim=1)
+    for got, want, mask in (
+        (batch.history, ref["history"], valid),
+        (batch.next_history, ref["next"], next_valid),
+    ):
+        assert torch.equal(got[mask].view(torch.int32), want[mask].view(torch.int32))
+        assert torch.all(got[~mask] == 0)
+    keys = zip(store.episode[rows].tolist(), store.step[rows].tolist(), strict=True)
+    expected = [(log[k].task, log[k].terminated, log[k].reward) for k in keys]
+    got = list(zip(batch.task.tolist(), batch.terminated.bool().tolist(), strict=True))
+    assert got == [(task, term) for task, term, _ in expected]
+    rewards = torch.tensor([r for *_, r in expected])
+    assert torch.equal(batch.reward, rewards)
+
+
+@pytest.mark.parametrize("continuous", [True, False])
+@pytest.mark.parametrize("seed", range(8))
+def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
+    seed: int, continuous: bool
+) -> None:
+    """Random episode lengths (some longer than the stores), episodes cut by task switches,
+    ring eviction, balanced FIFO absorbs and state round trips: every stored row's obs,
+    next_obs, windows, task, reward and terminated are those of the transition as added.
+    ``continuous``: each transition starts where the previous one of its episode ended (as in a
+    run); otherwise some do not, and the store must keep what the neighbours cannot give."""
+    rng = random.Random(seed)
+    gen = torch.Generator().manual_seed(seed)
+    h = rng.choice([1, 3, 6])
+    current = ReplayStore(rng.randint(5, 40), OBS, ACT, CPU)
+    old = ReplayStore(rng.randint(5, 40), OBS, ACT, CPU)
+    log: dict[tuple[int, int], Transition] = {}
+    episode = 0
+    for task in range(rng.randint(2, 5)):
+        steps_left = rng.randint(1, 80)
+        while steps_left > 0:
+            length = rng.choice([1, 2, rng.randint(1, 12), rng.randint(30, 60)])
+            obs = torch.randn(OBS, generator=gen)
+            prev_action, prev_reward = torch.zeros(ACT), 0.0
+            for step in range(length):
+                if steps_left == 0:  # the task switch cuts the episode
+                    break
+                steps_left -= 1
+                if not continuous and rng.random() < 0.2:
+                    obs = torch.randn(OBS, generator=gen)
+                    prev_action = torch.randn(ACT, generator=gen)
+                    prev_reward = rng.choice([0.0, -0.0, 1.5])
+                t = Transition(
+                    obs=obs,
+                    action=torch.rand(ACT, generator=gen) * 2 - 1,
+                    reward=rng.choice([float(torch.randn((), generator=gen)), 0.0, -0.0]),
+                    next_obs=torch.randn(OBS, generator=gen),
+                    terminated=step == length - 1 and rng.random() < 0.5,
+                    task=task,
+                    episode=episode,
+                    step=step,
+                    prev_action=prev_action,
+                    prev_reward=prev_reward,
+                )
+                log[(episode, step)] = t
+                current.add(t)
+                obs, prev_action, prev_reward = t.next_obs, t.action, t.reward
+                if rng.random() < 0.1:
+                    _check_against_reference(current, log, h)
+                if rng.random() < 0.05:  # resume mid-episode: adding goes on where it stopped
+                    current = _round_trip(current)
+            episode += 1
+        _check_against_reference(current, log, h)
+        if continuous:  # one slot per stored episode (its last row) and at most one more
+            episodes = set(current.episode[current.chronological_rows()].tolist())
+            assert int((current.side >= 0).sum()) <= len(episodes) + 1
+        old.absorb(current)
+        _check_against_reference(old, log, h)
+        old = _round_trip(old)
+        _check_against_reference(old, log, h)
+        current.clear()
+
+
+def _round_trip(store: ReplayStore) -> ReplayStore:
+    """A new store loaded from the state of ``store``."""
+    restored = ReplayStore(store.capacity, OBS, ACT, CPU)
+    restored.load_state_dict(store.state_dict())
+    return restored

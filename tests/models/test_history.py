@@ -138,10 +138,13 @@ def test_h1_window_is_the_current_tuple() -> None:
     rows = torch.arange(len(records))
     batch = store.gather(rows, 1, with_task=True)
     assert batch.history is not None and batch.next_history is not None
-    expected = make_tuples(store.obs[rows], store.prev_action[rows], store.prev_reward[rows])
-    torch.testing.assert_close(batch.history[:, 0], expected, rtol=0, atol=0)
-    expected_next = make_tuples(store.next_obs[rows], store.action[rows], store.reward[rows])
+    # h = 1: the window is the current tuple, the next window the newest one.
+    torch.testing.assert_close(batch.history[:, 0], torch.stack([r.window[-1] for r in records]))
+    expected_next = make_tuples(batch.next_obs, store.action[rows], store.reward[rows])
     torch.testing.assert_close(batch.next_history[:, 0], expected_next, rtol=0, atol=0)
+    torch.testing.assert_close(
+        batch.next_history[:, 0], torch.stack([r.next_window[-1] for r in records])
+    )
     assert batch.task is not None
     assert batch.task.tolist() == [r.episode % 2 for r in records]
 
