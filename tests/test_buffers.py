@@ -460,7 +460,7 @@ def _check_against_reference(
 
 
 @pytest.mark.parametrize("continuous", [True, False])
-@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("seed", range(12))
 def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
     seed: int, continuous: bool
 ) -> None:
@@ -472,8 +472,8 @@ def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
     rng = random.Random(seed)
     gen = torch.Generator().manual_seed(seed)
     h = rng.choice([1, 3, 6])
-    current = ReplayStore(rng.randint(5, 40), OBS, ACT, CPU)
-    old = ReplayStore(rng.randint(5, 40), OBS, ACT, CPU)
+    current = ReplayStore(rng.choice([1, 2, 3, rng.randint(5, 40)]), OBS, ACT, CPU)
+    old = ReplayStore(rng.choice([1, 2, rng.randint(5, 40)]), OBS, ACT, CPU)
     log: dict[tuple[int, int], Transition] = {}
     episode = 0
     for task in range(rng.randint(2, 5)):

@@ -29,12 +29,16 @@ row's successor arrives, by comparing bits (the successor's ``obs`` with the row
 :meth:`ReplayStore.gather` returns exactly the numbers of the transitions as added, whatever the
 caller passes; the only rule imposed is that the previous action and reward of a step-0
 transition are zero (as :mod:`tacrl.models.history` defines them). The side table holds about
-one slot per stored episode and grows by doubling when it is full.
+one slot per stored episode; it doubles when full and never shrinks.
 
-Bytes per row: ``4 * (2 * O + A)`` floats before, ``4 * (O + A) + 17`` now (reward, a one-byte
-``terminated``, int32 ``task``, ``episode``, ``step`` and slot index) plus ``4 * (O + A + 1)``
-per slot, so at ``O = A = 32`` a row takes 548 bytes before and about 280 now. Episode ids and
-steps fit int32: they count environment steps of one run, far below 2**31 (2.1e9).
+Bytes per row (``O``/``A``: observation/action dims): ``4 * (2 * O + 2 * A + 3) + 24`` before
+(obs, next_obs, action, prev_action, three float32 and three int64 scalars) and
+``4 * (O + A) + 21`` now (float32 reward, one-byte ``terminated``, int32 ``task``, ``episode``,
+``step`` and slot index) plus ``4 * (O + A + 1)`` per allocated slot. At ``O = A = 32`` that
+is 548 bytes before and 277 now, about 280 with the slots of 100-step episodes; only one-step
+episodes (a slot for every row) would bring it back near the old size. Episode ids and steps
+fit int32: both are bounded by the environment steps of one run, orders of magnitude below
+2**31 (2.1e9).
 """
 
 from __future__ import annotations
