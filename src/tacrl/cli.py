@@ -1,4 +1,5 @@
-"""The ``tacrl`` command line: ``run``, ``compare``, ``metrics``, ``report`` and ``list``.
+"""The ``tacrl`` command line: ``run``, ``compare``, ``metrics``, ``report``, ``analyze`` and
+``list``.
 
 Errors a user can cause (bad flags, impossible configs, an existing run directory) are printed as
 one line without a traceback, and the command exits with status 2.
@@ -60,6 +61,7 @@ _FLAG_PATHS = {
     "eval_episodes": "eval.episodes",
     "log_every": "log_every",
     "checkpoint_every": "checkpoint_every",
+    "snapshot_every": "snapshot_every",
 }
 
 
@@ -384,6 +386,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from tacrl.analysis.representations import analyze_representations
+
+    figure = analyze_representations(args.run, args.out)
+    print(f"representations: {figure} (table: {figure.with_suffix('.csv')})")
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     if args.what in ("all", "methods"):
         print(
@@ -448,6 +458,11 @@ def make_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (0: off)")
     run.add_argument(
+        "--snapshot-every",
+        type=int,
+        help="keep the actor every N steps in RUN_DIR/snapshots (for tacrl analyze; 0: off)",
+    )
+    run.add_argument(
         "--seeds",
         help="train a population, one member per seed, in lockstep in one process: 0-31 or "
         "0,3,7 (members in OUT/seed_<s>/)",
@@ -493,6 +508,17 @@ def make_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     rep.set_defaults(func=cmd_report)
+
+    ana = sub.add_parser("analyze", help="analyses of one run (representations: RNN contexts)")
+    ana.add_argument(
+        "what",
+        choices=["representations"],
+        help="representations: PCA of the actor's contexts, one episode per task, at every "
+        "snapshot (the paper's Figure 1; needs --snapshot-every)",
+    )
+    ana.add_argument("run", type=Path, help="a run directory")
+    ana.add_argument("--out", type=Path, help="output directory (default: RUN/representations)")
+    ana.set_defaults(func=cmd_analyze)
 
     lst = sub.add_parser("list", help="list the methods and the benchmarks")
     lst.add_argument(

@@ -142,6 +142,7 @@ class RunConfig:
     device: str = field(default="cpu", metadata=_choices(*DEVICES))
     log_every: int = field(default=100, metadata=_range(1))
     checkpoint_every: int = field(default=10_000, metadata=_range(0))
+    snapshot_every: int = field(default=0, metadata=_range(0))  # actor snapshots (0: none)
     torch_threads: int | None = field(default=None, metadata=_range(1))
     benchmark: BenchmarkConfig = field(default_factory=BenchmarkConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

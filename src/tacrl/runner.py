@@ -52,6 +52,7 @@ from tacrl.strategies import STRATEGIES
 # Config fields that may differ between a checkpoint and the run resuming it: they do not change
 # what is computed on CPU.
 RESUMABLE_CHANGES = ("device", "torch_threads", "checkpoint_every")
+SNAPSHOT_DIR = "snapshots"
 
 
 @dataclass
@@ -347,6 +348,10 @@ class Runner:
         self.step += 1
         if self.step % cfg.eval.every == 0 or self.step == cfg.total_steps:
             self._evaluate()
+        if cfg.snapshot_every and (
+            self.step % cfg.snapshot_every == 0 or self.step == cfg.total_steps
+        ):
+            self._save_snapshot()
         if self.step < cfg.total_steps and self.out_dir is not None:
             if stop_requested:
                 self._save_checkpoint()
@@ -450,6 +455,32 @@ class Runner:
             "train_rows": self.train_rows,
             "episode_rows": self.episode_rows,
         }
+
+    def _save_snapshot(self) -> None:
+        """Keep the actor(s) at this step in ``snapshots/step_<n>.pt`` (``snapshot_every``):
+        what :mod:`tacrl.analysis.representations` reads. Checksummed like checkpoints; a
+        completed run keeps them."""
+        if self.out_dir is None:
+            return
+        strategy = self.strategy
+        tasks = range(self.benchmark.num_tasks)
+        agents = [
+            strategy.agent_for_task(t) if strategy.uses_boundaries else strategy.agent
+            for t in tasks
+        ]
+        unique: list[SAC] = []
+        for agent in agents:
+            if all(agent is not other for other in unique):
+                unique.append(agent)
+        state = {
+            "tacrl_version": __version__,
+            "step": self.step,
+            "live_task": self.live_task,
+            "actors": [{k: v.clone() for k, v in a.actor.state_dict().items()} for a in unique],
+            "actor_of_task": [next(i for i, u in enumerate(unique) if u is a) for a in agents],
+        }
+        (self.out_dir / SNAPSHOT_DIR).mkdir(exist_ok=True)
+        save_checkpoint(self.out_dir / SNAPSHOT_DIR / f"step_{self.step:09d}.pt", state)
 
     def _save_checkpoint(self) -> None:
         assert self.out_dir is not None
@@ -559,6 +590,8 @@ class Runner:
             return
         atomic_write_text(self.out_dir / "config.yaml", self.config.to_yaml())
         write_json(self.out_dir / "summary.json", self._summary_base("running"))
+        if self.config.snapshot_every and self.step == 0:
+            self._save_snapshot()  # the initial actor
 
     def _summary_base(self, status: str) -> dict[str, Any]:
         cfg = self.config
