@@ -101,15 +101,21 @@ def _gru_layer(
     (tested to 1e-5).
     """
     hidden = w_hh.shape[1]
+    sizes = [2 * hidden, hidden]
     gates_x = F.linear(x, w_ih, b_ih)  # [B, h, 3H]
+    # unbind / split rather than indexing: their backward passes are one stack / cat, where
+    # each index's backward would fill and add a zero tensor of the whole input's size.
+    bias_rz, bias_n = b_hh.split(sizes)
     states = []
     h: Tensor | None = None
-    for t in range(x.shape[1]):
-        gx = gates_x[:, t]
-        gh = b_hh.expand_as(gx) if h is None else F.linear(h, w_hh, b_hh)
-        rz = torch.sigmoid(gx[:, : 2 * hidden] + gh[:, : 2 * hidden])
-        r, z = rz[:, :hidden], rz[:, hidden:]
-        n = torch.tanh(gx[:, 2 * hidden :] + r * gh[:, 2 * hidden :])
+    for gx in gates_x.unbind(1):
+        gx_rz, gx_n = gx.split(sizes, dim=-1)
+        if h is None:
+            gh_rz, gh_n = bias_rz, bias_n
+        else:
+            gh_rz, gh_n = F.linear(h, w_hh, b_hh).split(sizes, dim=-1)
+        r, z = torch.sigmoid(gx_rz + gh_rz).chunk(2, dim=-1)
+        n = torch.tanh(gx_n + r * gh_n)
         h = (1.0 - z) * n if h is None else n + z * (h - n)  # (1 - z) * n + z * h
         states.append(h)
     assert h is not None, "an empty history window"
