@@ -59,6 +59,7 @@ _FLAG_PATHS = {
     "eval_every": "eval.every",
     "eval_episodes": "eval.episodes",
     "log_every": "log_every",
+    "diagnostics_every": "diagnostics_every",
     "checkpoint_every": "checkpoint_every",
 }
 
@@ -124,6 +125,11 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--eval-every", type=int, help="steps between evaluations")
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
     p.add_argument("--log-every", type=int, help="steps between training-diagnostic rows")
+    p.add_argument(
+        "--diagnostics-every",
+        type=int,
+        help="steps between gradient-conflict and parameter-entropy rows (0: off; default 1000)",
+    )
     p.add_argument("--device", help="cpu | cuda | auto")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument(

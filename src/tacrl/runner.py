@@ -36,6 +36,7 @@ from tacrl.batch import Batch
 from tacrl.buffers import Transition
 from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tacrl.config import RunConfig
+from tacrl.diagnostics import TrainingDiagnostics, summarise_training
 from tacrl.envs.base import Benchmark, env_rng_state, set_env_rng_state
 from tacrl.envs.factory import make_benchmark
 from tacrl.errors import CheckpointError, ConfigError, DivergenceError, RunDirectoryError
@@ -179,6 +180,7 @@ class Runner:
         self.metrics_rows: list[dict[str, Any]] = []
         self.train_rows: list[dict[str, Any]] = []
         self.episode_rows: list[dict[str, Any]] = []
+        self.diagnostics = TrainingDiagnostics(cfg.diagnostics_every)
         self._stop_signal: int | None = None
 
         if self.out_dir is not None and cfg.checkpoint_every:
@@ -320,14 +322,19 @@ class Runner:
         """The batch of this step's update, or None before the burn-in has passed."""
         if self.agent_step < self.config.sac.burnin_steps:
             return None
-        return self.strategy.sample_batch(self.config.sac.batch_size)
+        batch = self.strategy.sample_batch(self.config.sac.batch_size)
+        self.diagnostics.before_update(self.strategy.agent, batch, self.step + 1)
+        return batch
 
     def record_update(self, diagnostics: dict[str, torch.Tensor]) -> None:
-        """Log an update's diagnostics every ``log_every`` steps (and check the parameters)."""
-        if (self.step + 1) % self.config.log_every == 0:
+        """Log an update's diagnostics every ``log_every`` steps (and check the parameters),
+        with the gradient-conflict and parameter-entropy columns every ``diagnostics_every``."""
+        extra = self.diagnostics.after_update(self.strategy.agent)
+        if (self.step + 1) % self.config.log_every == 0 or extra:
             self.strategy.agent.check_parameters()
+            values = {**diagnostics, **extra}
             self.train_rows.append(
-                {"step": self.step + 1, **{k: float(v) for k, v in diagnostics.items()}}
+                {"step": self.step + 1, **{k: float(v) for k, v in values.items()}}
             )
 
     def end_step(self, stop_requested: bool) -> bool:
@@ -439,6 +446,7 @@ class Runner:
             "metrics_rows": self.metrics_rows,
             "train_rows": self.train_rows,
             "episode_rows": self.episode_rows,
+            "diagnostics": self.diagnostics.state_dict(),
         }
 
     def _save_checkpoint(self) -> None:
@@ -469,6 +477,7 @@ class Runner:
         self.metrics_rows = list(state["metrics_rows"])
         self.train_rows = list(state["train_rows"])
         self.episode_rows = list(state["episode_rows"])
+        self.diagnostics.load_state_dict(state["diagnostics"], self.device)
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         self.generator.set_state(rng["sampling"])
@@ -602,6 +611,7 @@ class Runner:
             final_global_return=float(last["global_return"]),
             final_current_return=float(last["current_return"]),
             mean_global_return=float(metrics["global_return"].mean()),
+            **summarise_training(self.train_rows),
             **_timing(self.step - start_step, elapsed),
         )
         if "global_success" in metrics:

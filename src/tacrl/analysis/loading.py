@@ -12,10 +12,13 @@ Columns of :func:`load_runs`:
   with commas (``tasks``), plus ``num_tasks`` and ``health_warnings`` (how many warnings);
 * the resolved configuration, flattened: ``config.sac.lr``, ``config.model.hidden_sizes``, ...;
 * the last evaluation row of ``metrics.csv``: ``final_eval.<column>``;
-* the mean over the last 10% of ``train.csv`` rows of each column: ``train_tail.<column>``
-  (``train_tail.q_std``, and the gradient statistics when a run records them), and the
-  training-stability measure ``q_mean_std_over_training``: the standard deviation of the mean
-  Q-value over all of training (paper Sec. 4.2);
+* the mean over the last 10% of the ``train.csv`` rows holding a value of each column:
+  ``train_tail.<column>`` (``train_tail.q_std``, and the gradient statistics when a run records
+  them, every ``diagnostics_every`` steps); the training-stability measure
+  ``q_mean_std_over_training`` (the standard deviation of the mean Q-value over all of
+  training, paper Sec. 4.2) comes from ``summary.json``, where a run writes it with the other
+  diagnostics summaries (:func:`tacrl.diagnostics.summarise_training`), or is computed by the
+  same definition from ``train.csv`` for runs that predate it;
 * the method attributes the paper correlates with performance (:data:`ATTRIBUTES`): ``ER``
   (strategy ``er`` or ``er-ta``), ``RNN``, ``TX``, ``TaskID`` (the encoder), ``MH`` (head
   ``multi`` or ``tamh``), ``MTL`` (strategy ``mtl``), as 0/1, ``hidden_size`` (the widest trunk
@@ -28,7 +31,6 @@ Columns of :func:`load_runs`:
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -168,8 +170,10 @@ def _run_row(run_dir: Path, parent: Path) -> dict[str, Any]:
     train = _read_csv(run_dir / "train.csv")
     if train is not None and not train.empty:
         row.update(train_tail_means(train))
-        if "q_mean" in train:
-            row["q_mean_std_over_training"] = float(train["q_mean"].std(ddof=0))
+        if "q_mean_std_over_training" not in row and "q_mean" in train:
+            from tacrl.diagnostics import q_mean_std_over_training
+
+            row["q_mean_std_over_training"] = q_mean_std_over_training(train["q_mean"])
 
     row.update(method_attributes(config))
     row.update(setting_of(summary, config))
@@ -180,11 +184,14 @@ def train_tail_means(
     train: pd.DataFrame, fraction: float = TRAIN_TAIL_FRACTION
 ) -> dict[str, float]:
     """``train_tail.<column>``: the mean of each numeric column (but ``step``) over the last
-    ``fraction`` of the rows (at least one row)."""
-    count = max(1, math.ceil(fraction * len(train) - 1e-9))
-    tail = train.sort_values("step", kind="stable").tail(count) if "step" in train else train
-    numeric = tail.drop(columns=["step"], errors="ignore").select_dtypes("number")
-    return {f"train_tail.{k}": float(v) for k, v in numeric.mean().items()}
+    ``fraction`` of the rows holding a value in it (at least one row;
+    :func:`tacrl.diagnostics.tail_mean`): the diagnostics columns, recorded every
+    ``diagnostics_every`` steps, are empty in the other rows."""
+    from tacrl.diagnostics import tail_mean
+
+    ordered = train.sort_values("step", kind="stable") if "step" in train else train
+    numeric = ordered.drop(columns=["step"], errors="ignore").select_dtypes("number")
+    return {f"train_tail.{k}": tail_mean(numeric[k], fraction) for k in numeric}
 
 
 def method_attributes(config: dict[str, Any]) -> dict[str, Any]:
