@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 from pathlib import Path
 
 import pandas as pd
@@ -19,6 +20,7 @@ from tacrl.diagnostics import (
     applied_gradient,
     gradient_std,
     movement_entropy,
+    parameter_counts,
     peek_update_noise,
     q_mean_std_over_training,
     summarise_training,
@@ -36,11 +38,11 @@ MODELS = {
 }
 
 
-def _agent(model: str, **config: object) -> SAC:
+def _agent(model: str, pad_hidden_to: tuple[int, ...] | None = None, **config: object) -> SAC:
     torch.manual_seed(0)
     cfg = SACConfig(**{"auto_entropy": True, "max_grad_norm": 0.0, **config})  # type: ignore[arg-type]
     generator = torch.Generator().manual_seed(1)
-    return SAC(OBS, ACT, MODELS[model], cfg, 1, generator=generator)
+    return SAC(OBS, ACT, MODELS[model], cfg, 1, generator=generator, pad_hidden_to=pad_hidden_to)
 
 
 def _batch(model: str, seed: int = 0) -> Batch:
@@ -99,6 +101,18 @@ def test_gradient_std_in_chunks_and_batch_of_one(monkeypatch: pytest.MonkeyPatch
         assert value.item() == pytest.approx(whole[key].item(), rel=1e-5)
     one = Batch(**{k: None if v is None else v[:1] for k, v in vars(batch).items()})
     assert all(math.isnan(v.item()) for v in gradient_std(agent, one).values())
+
+
+def test_gradient_std_of_a_zero_padded_agent_is_its_own() -> None:
+    """A population member of mixed widths is zero-padded: averaged over its own model's
+    parameters (``counts``), its gradient conflict is that of the unpadded agent."""
+    agent, padded, batch = _agent("gru"), _agent("gru", pad_hidden_to=(16, 16)), _batch("gru")
+    counts = parameter_counts(MODELS["gru"], OBS, ACT, 1)
+    assert counts == (agent.layout.actor_size, agent.layout.critic_size)
+    assert padded.layout.actor_size > counts[0]
+    own = gradient_std(agent, batch)
+    for key, value in gradient_std(padded, batch, counts=counts).items():
+        assert value.item() == pytest.approx(own[key].item(), rel=1e-5)
 
 
 def test_gradient_std_changes_nothing_the_update_uses() -> None:
@@ -195,3 +209,24 @@ def test_a_run_records_the_diagnostics(tmp_path: Path) -> None:
     off = pd.read_csv(tmp_path / "off" / "train.csv")
     assert not set(columns) & set(off.columns)
     pd.testing.assert_frame_equal(off, train.drop(columns=columns))
+
+
+def test_a_resumed_run_records_the_same_diagnostics(tmp_path: Path) -> None:
+    """Interrupted in the middle of an epoch (step 50 of 40-60), then resumed: the epoch's
+    sums come back from the checkpoint, so every row matches the uninterrupted run."""
+    reference = Runner(_tiny_config(20), tmp_path / "ref", progress=False).run()
+    cfg = _tiny_config(20)
+    cfg.checkpoint_every = 1000  # on (checkpoints are written at the interruption)
+    runner = Runner(cfg, tmp_path / "run", progress=False)
+    original = runner._train_step
+
+    def step_then_stop() -> None:
+        original()
+        if runner.step + 1 == 50:
+            runner._stop_signal = signal.SIGTERM
+
+    runner._train_step = step_then_stop  # type: ignore[method-assign]
+    assert runner.run().summary["status"] == "interrupted"
+    assert runner.diagnostics.abs_grad_sum is not None  # a running epoch was saved
+    result = Runner(cfg, tmp_path / "run", resume=True, progress=False).run()
+    pd.testing.assert_frame_equal(result.train, reference.train, check_exact=True)

@@ -128,7 +128,7 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument(
         "--diagnostics-every",
         type=int,
-        help="steps between gradient-conflict and parameter-entropy rows (0: off; default 1000)",
+        help="steps between gradient-conflict and parameter-entropy rows (0: off; default 500)",
     )
     p.add_argument("--device", help="cpu | cuda | auto")
     p.add_argument("--threads", type=int, help="torch CPU threads")

@@ -142,7 +142,7 @@ class RunConfig:
     device: str = field(default="cpu", metadata=_choices(*DEVICES))
     log_every: int = field(default=100, metadata=_range(1))
     # Steps between gradient-conflict / parameter-entropy rows (0: off); see tacrl.diagnostics.
-    diagnostics_every: int = field(default=1000, metadata=_range(0))
+    diagnostics_every: int = field(default=500, metadata=_range(0))
     checkpoint_every: int = field(default=10_000, metadata=_range(0))
     torch_threads: int | None = field(default=None, metadata=_range(1))
     benchmark: BenchmarkConfig = field(default_factory=BenchmarkConfig)

@@ -40,6 +40,7 @@ from torch.func import grad, vmap
 
 from tacrl.agents.sac import ADAM_BETAS, SAC, functional_loss, loss_data
 from tacrl.batch import Batch
+from tacrl.models.networks import ModelSpec, build_actor_critic
 
 GRADIENT_COLUMNS = ("actor_grad_std", "critic_grad_std")
 ENTROPY_COLUMNS = ("actor_param_entropy", "critic_param_entropy")
@@ -60,8 +61,21 @@ def peek_update_noise(agent: SAC, n: int) -> tuple[Tensor, Tensor]:
     return draws
 
 
+def parameter_counts(
+    model: ModelSpec, obs_dim: int, act_dim: int, num_tasks: int
+) -> tuple[int, int]:
+    """Parameters of the actor and of the twin critic of ``model`` at its own widths (an agent
+    in a population of mixed widths is zero-padded beyond them)."""
+    with torch.device("meta"):  # no memory, no random draws
+        actor, critic = build_actor_critic(model, obs_dim, act_dim, num_tasks)
+    return sum(p.numel() for p in actor.parameters()), sum(p.numel() for p in critic.parameters())
+
+
 def gradient_std(
-    agent: SAC, batch: Batch, noise: tuple[Tensor, Tensor] | None = None
+    agent: SAC,
+    batch: Batch,
+    noise: tuple[Tensor, Tensor] | None = None,
+    counts: tuple[int, int] | None = None,
 ) -> dict[str, Tensor]:
     """Gradient conflict of ``agent`` on ``batch``: ``actor_grad_std`` and ``critic_grad_std``
     (0-d tensors, not synchronised).
@@ -72,7 +86,10 @@ def gradient_std(
     ``ddof = 1``, so NaN for a batch of one). ``noise``: the Gaussian draws of the loss; by
     default those the agent's next update will make (:func:`peek_update_noise`). The agent's
     parameters, its random generators and the global RNG are left as they were (transformer
-    dropout draws fresh masks per sample here, from a forked global RNG).
+    dropout draws fresh masks per sample here, from a forked global RNG). ``counts``: the
+    number of parameters of actor and critic to average over, :func:`parameter_counts` of the
+    agent's own model when it is zero-padded to a population's widths (the padding's gradients
+    are exactly zero, so only the divisor changes); by default all of the networks'.
     """
     n = len(batch)
     noise_next, noise_now = peek_update_noise(agent, n) if noise is None else noise
@@ -82,10 +99,15 @@ def gradient_std(
     target = layout.target_views(table.target[row].detach())
     hyper = {name: values[row] for name, values in table.hyper.items()}
     devices = [agent.device] if agent.device.type == "cuda" else []
+    sizes = (layout.actor_size, layout.critic_size) if counts is None else counts
     with torch.random.fork_rng(devices=devices):
         return {
-            column: _mean_std(*_per_sample_gradients(agent, part, params, target, hyper), data, n)
-            for column, part in zip(GRADIENT_COLUMNS, ("actor", "critic"), strict=True)
+            column: _mean_std(
+                *_per_sample_gradients(agent, part, params, target, hyper), data, n, count
+            )
+            for column, part, count in zip(
+                GRADIENT_COLUMNS, ("actor", "critic"), sizes, strict=True
+            )
         }
 
 
@@ -117,9 +139,10 @@ def _mean_std(
     trained: dict[str, Tensor],
     data: dict[str, Tensor],
     n: int,
+    count: int,
 ) -> Tensor:
-    """``mean_j std_i`` of the per-sample gradients ``per_sample(trained, data)``, computed in
-    chunks of samples from float64 sums of ``g`` and ``g**2`` per parameter."""
+    """``sum_j std_i / count`` of the per-sample gradients ``per_sample(trained, data)``,
+    computed in chunks of samples from float64 sums of ``g`` and ``g**2`` per parameter."""
     size = sum(p.numel() for p in trained.values())
     chunk = max(1, PER_SAMPLE_FLOATS // size)
     total = torch.zeros(size, dtype=torch.float64, device=next(iter(data.values())).device)
@@ -131,7 +154,7 @@ def _mean_std(
         total += flat.sum(0)
         squares += flat.square().sum(0)
     variance = ((squares - total.square() / n) / (n - 1)).clamp(min=0.0)
-    return variance.sqrt().mean().float()
+    return (variance.sqrt().sum() / count).float()
 
 
 def movement_entropy(abs_grad_sum: Tensor) -> Tensor:
@@ -151,7 +174,8 @@ def applied_gradient(moment_before: Tensor, moment_after: Tensor) -> Tensor:
 
 
 class TrainingDiagnostics:
-    """What one run keeps to record its diagnostics, every ``every`` steps (0: never).
+    """What one run keeps to record its diagnostics, every ``every`` steps (0: never);
+    ``counts``: see :func:`gradient_std`.
 
     The runner calls :meth:`before_update` with each update's batch before the update and
     :meth:`after_update` after it. Before: at a diagnostics step, the gradient conflict on the
@@ -162,8 +186,9 @@ class TrainingDiagnostics:
     The epoch sums start afresh when the training agent changes (Independent's next task).
     """
 
-    def __init__(self, every: int) -> None:
+    def __init__(self, every: int, counts: tuple[int, int] | None = None) -> None:
         self.every = every
+        self.counts = counts  # see gradient_std
         self.abs_grad_sum: Tensor | None = None
         self._agent: SAC | None = None
         self._moment: Tensor | None = None
@@ -178,7 +203,7 @@ class TrainingDiagnostics:
         self._agent = agent
         self._moment = agent.table.adam_m[agent.row].clone()
         if step % self.every == 0:
-            self._pending = gradient_std(agent, batch)
+            self._pending = gradient_std(agent, batch, counts=self.counts)
 
     def after_update(self, agent: SAC) -> dict[str, Tensor]:
         """Called after the update: the diagnostics columns of this step's ``train.csv`` row

@@ -36,7 +36,7 @@ from tacrl.batch import Batch
 from tacrl.buffers import Transition
 from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tacrl.config import RunConfig
-from tacrl.diagnostics import TrainingDiagnostics, summarise_training
+from tacrl.diagnostics import TrainingDiagnostics, parameter_counts, summarise_training
 from tacrl.envs.base import Benchmark, env_rng_state, set_env_rng_state
 from tacrl.envs.factory import make_benchmark
 from tacrl.errors import CheckpointError, ConfigError, DivergenceError, RunDirectoryError
@@ -180,7 +180,10 @@ class Runner:
         self.metrics_rows: list[dict[str, Any]] = []
         self.train_rows: list[dict[str, Any]] = []
         self.episode_rows: list[dict[str, Any]] = []
-        self.diagnostics = TrainingDiagnostics(cfg.diagnostics_every)
+        own_counts = parameter_counts(
+            self.model_spec, bench.obs_dim, bench.act_dim, bench.num_tasks
+        )
+        self.diagnostics = TrainingDiagnostics(cfg.diagnostics_every, own_counts)
         self._stop_signal: int | None = None
 
         if self.out_dir is not None and cfg.checkpoint_every:
