@@ -141,6 +141,8 @@ class RunConfig:
     steps_per_task: int | None = field(default=None, metadata=_range(1))
     device: str = field(default="cpu", metadata=_choices(*DEVICES))
     log_every: int = field(default=100, metadata=_range(1))
+    # Steps between gradient-conflict / parameter-entropy rows (0: off); see tacrl.diagnostics.
+    diagnostics_every: int = field(default=500, metadata=_range(0))
     checkpoint_every: int = field(default=10_000, metadata=_range(0))
     snapshot_every: int = field(default=0, metadata=_range(0))  # actor snapshots (0: none)
     torch_threads: int | None = field(default=None, metadata=_range(1))
