@@ -127,6 +127,19 @@ def test_the_batched_quadratic_env_gives_the_single_runs_numbers() -> None:
         _assert_same(result.train, train, atol=1e-6)
 
 
+def test_members_record_the_training_diagnostics_of_their_single_runs() -> None:
+    """Gradient conflict and parameter-movement entropy of a member (computed through the
+    same runner phases) equal its single run's."""
+    configs = [_config("3rl", s) for s in range(2)]
+    for cfg in configs:
+        cfg.diagnostics_every = 60
+    results = run_population(configs, progress=False)
+    for cfg, result in zip(configs, results, strict=True):
+        _, train = _solo(cfg)
+        assert {"actor_grad_std", "critic_param_entropy"} <= set(train.columns)
+        _assert_same(result.train, train)
+
+
 def test_changing_one_member_changes_only_that_member() -> None:
     base = run_population([_config("er", s) for s in (0, 1, 2)], progress=False)
     changed = run_population(
