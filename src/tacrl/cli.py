@@ -63,6 +63,7 @@ _FLAG_PATHS = {
     "diagnostics_every": "diagnostics_every",
     "checkpoint_every": "checkpoint_every",
     "snapshot_every": "snapshot_every",
+    "loggers": "loggers",
 }
 
 
@@ -318,7 +319,15 @@ def _report_population(out: Path, names: list[str], results: list[Any]) -> int:
     return 0
 
 
-_RESUME_FLAGS = ("device", "threads", "checkpoint_every", "no_progress", "resume", "batched_env")
+_RESUME_FLAGS = (
+    "device",
+    "threads",
+    "checkpoint_every",
+    "no_progress",
+    "resume",
+    "batched_env",
+    "loggers",
+)
 
 
 def _resume_config(args: argparse.Namespace) -> RunConfig:
@@ -343,6 +352,8 @@ def _resume_config(args: argparse.Namespace) -> RunConfig:
         config.torch_threads = args.threads
     if args.checkpoint_every is not None:
         config.checkpoint_every = args.checkpoint_every
+    if args.loggers:
+        config.loggers = list(args.loggers)
     return config
 
 
@@ -472,6 +483,14 @@ def make_parser() -> argparse.ArgumentParser:
         "--seeds",
         help="train a population, one member per seed, in lockstep in one process: 0-31 or "
         "0,3,7 (members in OUT/seed_<s>/)",
+    )
+    run.add_argument(
+        "--logger",
+        action="append",
+        dest="loggers",
+        choices=["tensorboard", "wandb"],
+        help="also stream scalars to TensorBoard (RUN/tensorboard) or Weights & Biases "
+        "(offline, RUN/wandb); repeatable; the CSV files are written either way",
     )
     run.add_argument(
         "--batched-env",

@@ -145,6 +145,7 @@ class RunConfig:
     diagnostics_every: int = field(default=500, metadata=_range(0))
     checkpoint_every: int = field(default=10_000, metadata=_range(0))
     snapshot_every: int = field(default=0, metadata=_range(0))  # actor snapshots (0: none)
+    loggers: list[str] = field(default_factory=list)  # also stream to: tensorboard, wandb
     torch_threads: int | None = field(default=None, metadata=_range(1))
     benchmark: BenchmarkConfig = field(default_factory=BenchmarkConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -43,6 +43,7 @@ from tacrl.errors import CheckpointError, ConfigError, DivergenceError, RunDirec
 from tacrl.evaluation import Evaluator, aggregate
 from tacrl.health import training_health
 from tacrl.io import atomic_write_text, prepare_run_dir, write_csv, write_json
+from tacrl.loggers import Loggers, check_loggers
 from tacrl.models.history import RollingHistory
 from tacrl.models.networks import ModelSpec
 from tacrl.plotting import plot_run
@@ -52,7 +53,7 @@ from tacrl.strategies import STRATEGIES
 
 # Config fields that may differ between a checkpoint and the run resuming it: they do not change
 # what is computed on CPU.
-RESUMABLE_CHANGES = ("device", "torch_threads", "checkpoint_every")
+RESUMABLE_CHANGES = ("device", "torch_threads", "checkpoint_every", "loggers")
 SNAPSHOT_DIR = "snapshots"
 
 
@@ -114,6 +115,7 @@ class Runner:
     ) -> None:
         self.config = cfg = resolve(config)
         self.pad_hidden_to = pad_hidden_to  # set by a population of mixed widths
+        check_loggers(cfg.loggers)  # a missing package is refused before anything is written
         self.device = select_device(cfg.device)
         self.benchmark = benchmark if benchmark is not None else make_benchmark(cfg.benchmark)
         if resume:
@@ -193,6 +195,7 @@ class Runner:
 
         if self.out_dir is not None and cfg.checkpoint_every:
             self._check_disk_space()
+        self.loggers = Loggers(cfg.loggers, self.out_dir, cfg.to_dict())
         if resume and self.out_dir is not None and (self.out_dir / CHECKPOINT_NAME).is_file():
             self._restore(load_checkpoint(self.out_dir / CHECKPOINT_NAME))
 
@@ -350,6 +353,7 @@ class Runner:
             self.train_rows.append(
                 {"step": self.step + 1, **{k: float(v) for k, v in values.items()}}
             )
+            self.loggers.log("train", self.train_rows[-1])
 
     def end_step(self, stop_requested: bool) -> bool:
         """Count the step; evaluate and checkpoint when due. With ``stop_requested`` (a
@@ -421,6 +425,7 @@ class Runner:
         )
         row = {"step": self.step, "current_task": current, **aggregate(results, current)}
         self.metrics_rows.append(row)
+        self.loggers.log("eval", row)
         self._write_tables()
         return row
 
@@ -647,6 +652,7 @@ class Runner:
         if self.out_dir is not None:
             self._write_tables()
             write_json(self.out_dir / "summary.json", summary)
+        self.loggers.close()
         return RunResult(summary, pd.DataFrame(self.metrics_rows), pd.DataFrame(self.train_rows))
 
     def finish(self, elapsed: float, start_step: int) -> RunResult:
@@ -671,6 +677,7 @@ class Runner:
             plot_run(metrics, self.scenario.boundaries, self.out_dir / "curves.png", title)
             write_json(self.out_dir / "summary.json", summary)
             (self.out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)
+        self.loggers.close()
         return RunResult(summary=summary, metrics=metrics, train=pd.DataFrame(self.train_rows))
 
 
