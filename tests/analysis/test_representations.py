@@ -27,6 +27,11 @@ def test_snapshots_are_kept_and_analysed(tmp_path: Path, capsys: pytest.CaptureF
     # one 20-step episode per task and snapshot, its first step included
     assert len(table) == 3 * 2 * 20 and set(table["t"]) == set(range(20))
     assert {"pc1", "pc2", "explained"} <= set(table.columns)
+    # ... and tacrl report shows them
+    assert main(["report", str(run), "--out", str(tmp_path / "report")]) == 0
+    index = (tmp_path / "report" / "index.html").read_text()
+    assert 'src="representations_0.png"' in index or "representations_0.png" in index
+    assert (tmp_path / "report" / "representations_0.png").is_file()
 
 
 def test_runs_without_snapshots_or_contexts_are_refused(

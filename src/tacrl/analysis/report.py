@@ -42,6 +42,11 @@ import pandas as pd
 from tacrl.analysis import figures
 from tacrl.analysis.correlation import spearman_matrix
 from tacrl.analysis.loading import ATTRIBUTES, load_curves, load_runs, load_training, strata
+from tacrl.analysis.representations import (
+    collect_contexts,
+    plot_representations,
+    principal_components,
+)
 from tacrl.analysis.stats import (
     STATISTICS,
     performance_profile,
@@ -49,12 +54,15 @@ from tacrl.analysis.stats import (
     standardise,
     stratified_bootstrap_ci,
 )
+from tacrl.config import RunConfig
 from tacrl.errors import ConfigError, RunDirectoryError
 from tacrl.io import atomic_write_text
 from tacrl.metrics import continual_world_metrics
+from tacrl.runner import SNAPSHOT_DIR
 
 MANIFEST = "report.json"
 MAX_CURVE_SETTINGS = 8
+MAX_REPRESENTATION_RUNS = 3  # runs whose snapshots the report analyses (each replays episodes)
 SYNTHETIC_VARIABLES = (("total_steps", "timesteps"), ("dims", "dims"), ("num_tasks", "tasks"))
 GRADIENT_COLUMNS = ("train_tail.actor_grad_std", "train_tail.critic_grad_std")
 ENTROPY_COLUMNS = ("actor_param_entropy", "critic_param_entropy")
@@ -609,6 +617,51 @@ class _Builder:
                 "switches.",
             )
 
+    def representations_section(self) -> None:
+        section = self.section("RNN representations")
+        candidates = [
+            Path(run_dir)
+            for run_dir in self.runs["run_dir"]
+            if (Path(run_dir) / SNAPSHOT_DIR).is_dir()
+            and any((Path(run_dir) / SNAPSHOT_DIR).glob("step_*.pt"))
+        ]
+        usable = []
+        for run_dir in candidates:
+            encoder = RunConfig.from_yaml(run_dir / "config.yaml").model.encoder
+            if encoder in ("rnn", "tx"):
+                usable.append(run_dir)
+        if not usable:
+            self.skip(
+                "RNN representations",
+                "no run with a history encoder kept actor snapshots (tacrl run --snapshot-every)",
+            )
+            return
+        for k, run_dir in enumerate(usable[:MAX_REPRESENTATION_RUNS]):
+            projected = principal_components(collect_contexts(run_dir))
+            name = f"representations_{k}.png"
+            self.table(
+                section,
+                f"representations_{k}.csv",
+                projected,
+                f"{run_dir.name}: the contexts' projections (snapshot, task, step, PC 1, PC 2).",
+            )
+            cfg = RunConfig.from_yaml(run_dir / "config.yaml")
+            plot_representations(projected, self.out_dir / name, f"{cfg.method} seed {cfg.seed}")
+            self.figure(
+                section,
+                name,
+                f"{run_dir.name}: the actor's context on one deterministic episode per task, at "
+                "each kept snapshot, on that snapshot's first two principal components (the "
+                "paper's Figure 1); a star marks each episode's first step. Separate tracks "
+                "mean the context tells the tasks apart.",
+            )
+        if len(usable) > MAX_REPRESENTATION_RUNS:
+            self.skip(
+                "RNN representations",
+                f"shown for the first {MAX_REPRESENTATION_RUNS} of {len(usable)} runs with "
+                "snapshots (tacrl analyze representations RUN for any other)",
+            )
+
     def continual_world_section(self) -> None:
         section = self.section("Continual World metrics")
         continual = self.runs[self.runs["task_boundaries"].fillna("").astype(str) != ""]
@@ -736,6 +789,7 @@ def write_report(
         builder.conflict_section()
         builder.entropy_section()
         builder.continual_world_section()
+        builder.representations_section()
     report = Report(out_dir, [s for s in builder.sections if s.items], builder.skipped, len(runs))
     atomic_write_text(out_dir / "index.html", render_html(report, [str(p) for p in paths]))
     for name in set(earlier) - set(report.files) - {"index.html", MANIFEST}:
