@@ -236,10 +236,13 @@ def sample_paper_configs(n: int, seed: int) -> list[dict[str, Any]]:
     return out
 
 
-def group_into_populations(configs: list[dict[str, Any]], max_size: int) -> list[list[dict]]:
+def group_into_populations(
+    configs: list[dict[str, Any]], max_size: int, by_width: bool = True
+) -> list[list[dict]]:
     """Shape-compatible groups (model type, dims, history and TX sizes, tasks for per-task
-    models, total steps), each cut into populations of at most ``max_size``, sorted by width
-    and batch first so that padding stays small."""
+    models, total steps; and the hidden width when ``by_width``, which trades population size
+    for padding), each cut into populations of at most ``max_size``, sorted by width and batch
+    first so that padding stays small."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for c in configs:
         history = c["encoder"] in ("rnn", "tx")
@@ -251,6 +254,7 @@ def group_into_populations(configs: list[dict[str, Any]], max_size: int) -> list
             c["history"] if history else None,
             (c["tx_hidden"], c["tx_heads"]) if c["encoder"] == "tx" else None,
             c["tasks"] if c["encoder"] == "taskid" or c["head"] != "single" else None,
+            c["hidden"] if by_width else None,
         )
         groups[key].append(c)
     populations = []
@@ -261,9 +265,14 @@ def group_into_populations(configs: list[dict[str, Any]], max_size: int) -> list
 
 
 def project_study(
-    measured: dict[tuple[str, int], dict[int, float]], runs: int, max_size: int, seed: int
+    measured: dict[tuple[str, int], dict[int, float]],
+    runs: int,
+    max_size: int,
+    seed: int,
+    by_width: bool = True,
 ) -> dict[str, Any]:
-    """Days of this machine for ``runs`` paper runs, from sampled populations.
+    """Days of this machine for ``runs`` paper runs: all of them sampled, grouped into
+    populations of at most ``max_size`` (:func:`group_into_populations`), each costed.
 
     Cost model, from the measurements of this invocation: a lockstep step of a population of
     K costs ``a + b * K * w`` seconds, with ``a`` and ``b`` fitted on the K sweep of the same
@@ -272,8 +281,7 @@ def project_study(
     population's largest). Stated as an estimate: the FLOPs ratio stands in for all of a
     member's cost, and member bookkeeping (env steps, replay) is folded into ``b``.
     """
-    sample = sample_paper_configs(min(runs, 3000), seed)
-    scale = runs / len(sample)
+    sample = sample_paper_configs(runs, seed)  # the whole study: populations fill as they would
     reference_flops = {"mlp": update_flops("er", 8), "history": update_flops("3rl", 8)}
     fits = {}
     for family, method in (("mlp", "er"), ("history", "3rl")):
@@ -283,7 +291,7 @@ def project_study(
         fits[family] = (max(a, 0.0), b)
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful = 0.0, 0.0, 0.0
-    populations = group_into_populations(sample, max_size)
+    populations = group_into_populations(sample, max_size, by_width)
     for pop in populations:
         first = pop[0]
         family = "history" if first["encoder"] in ("rnn", "tx") else "mlp"
@@ -311,15 +319,15 @@ def project_study(
     sizes = [len(p) for p in populations]
     return {
         "runs": runs,
-        "sampled_configs": len(sample),
-        "populations_per_sample": len(populations),
+        "populations": len(populations),
         "mean_population_size": float(np.mean(sizes)),
         "share_of_runs_in_populations_of_8_or_more": float(
             sum(s for s in sizes if s >= 8) / sum(sizes)
         ),
         "padding_waste_hidden_x_batch": 1.0 - useful / padded,
-        "projected_days": total_seconds * scale / 86400,
+        "projected_days": total_seconds / 86400,
         "paper_days": 10260,
+        "grouped_by_width": by_width,
         "cost_model": "lockstep step = a + b*K*(padded FLOPs / measured FLOPs), fitted here",
     }
 
@@ -328,14 +336,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    parser.add_argument(
+        "--study-from",
+        type=Path,
+        help="only project the study, from the measurements of an earlier --out JSON",
+    )
     args = parser.parse_args()
+    if args.study_from:
+        saved = json.loads(args.study_from.read_text())
+        measured: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+        for row in saved["rows"]:
+            if isinstance(row["K"], int):
+                measured[(row["method"], row["dims"])][row["K"]] = row["member_steps_per_s"]
+        for by_width in (True, False):
+            print(json.dumps(project_study(measured, 82_160, 32, 0, by_width), indent=2))
+        return
     sizes = (1, 8) if args.quick else (1, 8, 32, 128)
     steps = BURNIN + (40 if args.quick else 300)
     dims_list = (8,) if args.quick else (8, 32)
 
     peak = matmul_peak()
     rows: list[dict[str, Any]] = []
-    measured: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+    measured = defaultdict(dict)
     for dims in dims_list:
         sb3 = time_sb3(dims, steps)
         for method in ("er", "3rl"):
@@ -382,7 +404,9 @@ def main() -> None:
         f"{method} dims 32 buffer 1e5": member_bytes(method, 32, 100_000)
         for method in ("finetuning", "er")
     }
-    study = None if args.quick else project_study(measured, 82_160, 32, seed=0)
+    study = (
+        None if args.quick else [project_study(measured, 82_160, 32, 0, w) for w in (True, False)]
+    )
 
     print(f"sgemm peak (1 thread, 1024^3): {peak / 1e9:.1f} GFLOP/s")
     header = (
