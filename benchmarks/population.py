@@ -297,7 +297,15 @@ def project_study(
         family = "history" if first["encoder"] in ("rnn", "tx") else "mlp"
         hidden = max(c["hidden"] for c in pop)
         batch = max(c["batch"] for c in pop)
-        key = (first["method"], first["dims"], hidden, batch, first["history"])
+        # An update's matmul FLOPs are linear in the batch: count them once at batch 128.
+        key = (
+            first["method"],
+            first["dims"],
+            hidden,
+            first["history"],
+            first["tx_hidden"],
+            first["tx_heads"],
+        )
         if key not in flops_cache:
             extra = (
                 {
@@ -309,9 +317,9 @@ def project_study(
                 else {}
             )
             flops_cache[key] = update_flops(
-                first["method"], first["dims"], (hidden, hidden), batch, first["history"], **extra
+                first["method"], first["dims"], (hidden, hidden), 128, first["history"], **extra
             )
-        w = flops_cache[key] / reference_flops[family]
+        w = flops_cache[key] * batch / 128 / reference_flops[family]
         a, b = fits[family]
         total_seconds += first["steps"] * (a + b * len(pop) * w)
         padded += len(pop) * hidden * batch
