@@ -46,6 +46,11 @@ def _reference(tmp_path: Path, method: str) -> Path:
     return out
 
 
+def _training_time(run_dir: Path) -> float:
+    """Seconds the run's training loop took (summary.json), to scale kill delays to it."""
+    return float(json.loads((run_dir / "summary.json").read_text())["wall_time_s"])
+
+
 def _kill_after_checkpoints(out: Path, proc: subprocess.Popen[bytes], delay: float) -> None:
     """SIGKILL ``proc`` ``delay`` seconds after its first checkpoint appears."""
     deadline = time.monotonic() + 120
@@ -62,12 +67,15 @@ def test_sigkill_at_random_points_then_resume_gives_identical_outputs(
     method: str, tmp_path: Path
 ) -> None:
     reference = _reference(tmp_path, method)
+    # Kill points anywhere in the first half of the training time left after the first
+    # checkpoint (step 25 of 300), measured on this machine: random, but never after the end.
+    longest = 0.5 * _training_time(reference)
     rng = random.Random(method)
     out = tmp_path / "killed"
     proc = _run_cli([*ARGS, "--method", method, "--out", str(out)])
     kills = 0
     for _ in range(3):  # kill, resume, kill the resumed run, ...
-        _kill_after_checkpoints(out, proc, delay=rng.uniform(0.0, 1.5))
+        _kill_after_checkpoints(out, proc, delay=rng.uniform(0.0, longest))
         if proc.returncode != -signal.SIGKILL:
             break  # finished before the kill landed
         kills += 1

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import copy
 import json
-import signal
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -72,7 +71,7 @@ from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
 from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
 from tacrl.registry import resolve
-from tacrl.runner import ActRequest, Runner, RunResult
+from tacrl.runner import ActRequest, Runner, RunResult, install_stop_handlers, restore_handlers
 
 # Config fields every member of a population must share (the network shapes and how an update
 # is computed), and when each matters; the check names the first that differs.
@@ -166,7 +165,6 @@ class PopulationLearner:
             agent.move_to(self.table, k)
         self.template = first.nets
         self.sequential = first.config.update_order == "sequential"
-        self._critic_names = [n for n in self.layout.names if n.startswith("critic.")]
         # Transformer dropout draws inside the loss: vmap must allow (and batch) random ops.
         randomness = "different" if first.model.encoder == "tx" else "error"
         self._grads = {
@@ -218,14 +216,8 @@ class PopulationLearner:
         merged: dict[str, Tensor] = {}
         parts = ("critic", "actor") if self.sequential else ("joint",)
         for i, part in enumerate(parts):
-            frozen = None
-            if part == "actor":  # the updated critic, for the actor loss
-                frozen = {
-                    name[len("critic.") :]: view
-                    for name, view in self.layout.views(
-                        self.table.params, self._critic_names
-                    ).items()
-                }
+            # In the actor part, the actor loss sees the critic as just updated.
+            frozen = self.layout.critic_views(self.table.params) if part == "actor" else None
             params = self.layout.views(self.table.params)
             grads, aux = self._grads[part](params, target, data, hyper, frozen)
             flat = self.layout.flatten(grads, K)
@@ -353,7 +345,7 @@ class Population:
             return self._results(members)
         total = sum(m.runner.config.total_steps - m.runner.step for m in running)
         bar = tqdm(total=total, disable=not self.progress, unit="member-step", dynamic_ncols=True)
-        previous = self._install_signal_handlers()
+        previous = install_stop_handlers(self._request_stop)
         learner = self._learner(running)
         envs, envs_tasks = self._batched_env(running)
         try:
@@ -424,7 +416,7 @@ class Population:
         finally:
             bar.close()
             learner.release()
-            self._restore_signal_handlers(previous)
+            restore_handlers(previous)
         return self._results(members)
 
     def _results(self, members: dict[int, _Member]) -> list[RunResult]:
@@ -459,22 +451,8 @@ class Population:
     def _learner(self, running: list[_Member]) -> PopulationLearner:
         return PopulationLearner([m.runner.strategy.agent for m in running], self.batch_size)
 
-    def _install_signal_handlers(self) -> dict[int, Any]:
-        def request_stop(signum: int, frame: Any) -> None:
-            self._stop_signal = signum
-
-        previous = {}
-        try:
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                previous[sig] = signal.signal(sig, request_stop)
-        except ValueError:  # not the main thread: leave signals alone
-            return {}
-        return previous
-
-    @staticmethod
-    def _restore_signal_handlers(previous: dict[int, Any]) -> None:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    def _request_stop(self, signum: int) -> None:
+        self._stop_signal = signum
 
 
 def _status(run_dir: Path) -> str | None:

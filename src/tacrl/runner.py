@@ -21,6 +21,7 @@ import random
 import shutil
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -247,7 +248,7 @@ class Runner:
             raise
         finally:
             bar.close()
-            self._restore_signal_handlers(previous_handlers)
+            restore_handlers(previous_handlers)
         return self.finish(time.perf_counter() - started, start_step)
 
     def _train_step(self) -> None:
@@ -584,21 +585,10 @@ class Runner:
         if self.out_dir is None:
             return {}
 
-        def request_stop(signum: int, frame: Any) -> None:
+        def request_stop(signum: int) -> None:
             self._stop_signal = signum
 
-        previous = {}
-        try:
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                previous[sig] = signal.signal(sig, request_stop)
-        except ValueError:  # not the main thread: leave signals alone
-            return {}
-        return previous
-
-    @staticmethod
-    def _restore_signal_handlers(previous: dict[int, Any]) -> None:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        return install_stop_handlers(request_stop)
 
     # --- outputs -----------------------------------------------------------------------------
 
@@ -679,6 +669,25 @@ class Runner:
             (self.out_dir / CHECKPOINT_NAME).unlink(missing_ok=True)
         self.loggers.close()
         return RunResult(summary=summary, metrics=metrics, train=pd.DataFrame(self.train_rows))
+
+
+def install_stop_handlers(request_stop: Callable[[int], None]) -> dict[int, Any]:
+    """Call ``request_stop(signum)`` on SIGTERM/SIGINT instead of dying, so that the loop can
+    checkpoint and stop; returns the previous handlers (none when not on the main thread,
+    where signals cannot be set: they are then left alone)."""
+    previous = {}
+    try:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            previous[sig] = signal.signal(sig, lambda signum, frame: request_stop(signum))
+    except ValueError:
+        return {}
+    return previous
+
+
+def restore_handlers(previous: dict[int, Any]) -> None:
+    """Put back the handlers :func:`install_stop_handlers` replaced."""
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
 
 
 def _timing(steps: int, elapsed: float) -> dict[str, float]:

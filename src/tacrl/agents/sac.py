@@ -230,6 +230,12 @@ class Layout:
             if name in wanted
         }
 
+    def critic_views(self, flat: Tensor) -> dict[str, Tensor]:
+        """The critic's parameters in ``flat: [*lead, size]`` named as the critic module's own
+        (without the ``critic.`` prefix): what the actor loss's frozen critic is called with."""
+        names = [name for name in self.names if name.startswith("critic.")]
+        return {name[len("critic.") :]: view for name, view in self.views(flat, names).items()}
+
     def target_views(self, flat: Tensor) -> dict[str, Tensor]:
         """Named views of a target row ``[*lead, critic_size]`` as ``critic_target.*``."""
         base = self.critic_slice.start
@@ -591,13 +597,8 @@ class SAC:
         parts = ("joint",) if self.config.update_order == "joint" else ("critic", "actor")
         diagnostics: dict[str, Tensor] = {}
         for i, part in enumerate(parts):
-            frozen = None
-            if part == "actor":  # the updated critic, for the actor loss
-                critic_names = [name for name in layout.names if name.startswith("critic.")]
-                frozen = {
-                    name[len("critic.") :]: view
-                    for name, view in layout.views(table.params[0], critic_names).items()
-                }
+            # In the actor part, the actor loss sees the critic as just updated.
+            frozen = layout.critic_views(table.params[0]) if part == "actor" else None
             grads, aux = sac_gradients(self.nets, self._trained, data, hyper, part, frozen)
             flat = layout.flatten({k: g.unsqueeze(0) for k, g in grads.items()}, 1)
             # Divergence guard (one host sync): a non-finite step is refused, not applied.
