@@ -44,21 +44,9 @@ from tacrl.models.networks import ModelSpec
 from tacrl.population import Population
 from tacrl.registry import resolve
 from tacrl.runner import Runner
+from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100
-
-
-class StepClock(gym.Wrapper):
-    """Records ``time.perf_counter()`` after every ``step``."""
-
-    def __init__(self, env: gym.Env, times: list[float]) -> None:
-        super().__init__(env)
-        self.times = times
-
-    def step(self, action: Any) -> Any:
-        out = self.env.step(action)
-        self.times.append(time.perf_counter())
-        return out
 
 
 def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:

@@ -146,19 +146,7 @@ class Runner:
         self.policy_generator.manual_seed(policy_seed)
 
         bench = self.benchmark
-        self.model_spec = ModelSpec(
-            encoder=cfg.model.encoder,
-            head=cfg.model.head,
-            hidden_sizes=tuple(cfg.model.hidden_sizes),
-            context_size=cfg.model.context_size,
-            history_length=cfg.model.history_length,
-            num_heads=cfg.model.num_heads,
-            tx_hidden_size=cfg.model.tx_hidden_size,
-            tx_heads=cfg.model.tx_heads,
-            tx_positional=cfg.model.tx_positional,
-            tx_token_embedding=cfg.model.tx_token_embedding,
-            tx_dropout=cfg.model.tx_dropout,
-        )
+        self.model_spec = ModelSpec.from_config(cfg.model)
         self.scenario = make_scenario(cfg.strategy.name, bench, cfg.total_steps)
         self.strategy = STRATEGIES[cfg.strategy.name](
             cfg.strategy,

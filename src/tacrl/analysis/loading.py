@@ -232,20 +232,7 @@ def count_parameters(config: dict[str, Any]) -> float:
             bench = make_benchmark(cfg.benchmark)
             _BENCHMARK_SHAPES[key] = (bench.obs_dim, bench.act_dim, bench.num_tasks)
         obs_dim, act_dim, num_tasks = _BENCHMARK_SHAPES[key]
-        m = cfg.model
-        spec = ModelSpec(
-            encoder=m.encoder,
-            head=m.head,
-            hidden_sizes=tuple(m.hidden_sizes),
-            context_size=m.context_size,
-            history_length=m.history_length,
-            num_heads=m.num_heads,
-            tx_hidden_size=m.tx_hidden_size,
-            tx_heads=m.tx_heads,
-            tx_positional=m.tx_positional,
-            tx_token_embedding=m.tx_token_embedding,
-            tx_dropout=m.tx_dropout,
-        )
+        spec = ModelSpec.from_config(cfg.model)
         with torch.random.fork_rng():
             actor, critic = build_actor_critic(spec, obs_dim, act_dim, num_tasks)
     except (TacrlError, ValueError, TypeError, ImportError):

@@ -55,19 +55,7 @@ def collect_contexts(run_dir: Path, seed: int = 0) -> pd.DataFrame:
             f"representations: {run_dir} has no actor snapshots; train it with --snapshot-every N"
         )
     bench = make_benchmark(cfg.benchmark)
-    spec = ModelSpec(
-        encoder=cfg.model.encoder,
-        head=cfg.model.head,
-        hidden_sizes=tuple(cfg.model.hidden_sizes),
-        context_size=cfg.model.context_size,
-        history_length=cfg.model.history_length,
-        num_heads=cfg.model.num_heads,
-        tx_hidden_size=cfg.model.tx_hidden_size,
-        tx_heads=cfg.model.tx_heads,
-        tx_positional=cfg.model.tx_positional,
-        tx_token_embedding=cfg.model.tx_token_embedding,
-        tx_dropout=cfg.model.tx_dropout,
-    )
+    spec = ModelSpec.from_config(cfg.model)
     actor, _ = build_actor_critic(spec, bench.obs_dim, bench.act_dim, bench.num_tasks)
     actor.eval()
     rows: list[dict[str, float]] = []

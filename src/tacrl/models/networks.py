@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from tacrl.config import ModelConfig
 from tacrl.models.encoders import (
     ContextEncoder,
     GRUEncoder,
@@ -78,6 +79,24 @@ class ModelSpec:
     tx_dropout: float = 0.1
     tx_layers: int = 1
     num_heads: int | None = None
+
+    @staticmethod
+    def from_config(model: ModelConfig) -> ModelSpec:
+        """The spec of a (resolved) ``model`` config section: encoder and head set."""
+        assert model.encoder is not None and model.head is not None, "resolve the config first"
+        return ModelSpec(
+            encoder=model.encoder,
+            head=model.head,
+            hidden_sizes=tuple(model.hidden_sizes),
+            context_size=model.context_size,
+            history_length=model.history_length,
+            num_heads=model.num_heads,
+            tx_hidden_size=model.tx_hidden_size,
+            tx_heads=model.tx_heads,
+            tx_positional=model.tx_positional,
+            tx_token_embedding=model.tx_token_embedding,
+            tx_dropout=model.tx_dropout,
+        )
 
     @property
     def needs_history(self) -> bool:
