@@ -1,5 +1,5 @@
-"""The ``tacrl`` command line: ``run``, ``compare``, ``metrics``, ``report``, ``analyze`` and
-``list``.
+"""The ``tacrl`` command line: ``run``, ``compare``, ``sweep`` (and ``sweep status``),
+``metrics``, ``report``, ``analyze`` and ``list``.
 
 Errors a user can cause (bad flags, impossible configs, an existing run directory) are printed as
 one line without a traceback, and the command exits with status 2.
@@ -403,6 +403,64 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tacrl.sweep.execute import SweepOptions, plan_units, start_sweep
+
+    options = SweepOptions(
+        backend=args.backend,
+        workers=args.workers,
+        population_size=args.population_size,
+        memory_per_unit_gb=args.memory_per_unit,
+        by_width=not args.no_width_grouping,
+        retries=args.retries,
+        threads_per_unit=args.threads_per_unit,
+        address=args.address,
+        cpus_per_unit=args.cpus_per_unit,
+        gpus_per_unit=args.gpus_per_unit,
+        ray_num_cpus=args.ray_num_cpus,
+    )
+    if args.address and args.backend != "ray":
+        raise ConfigError("address: only with --backend ray")
+    manifest, outcome = start_sweep(
+        args.spec, args.samples, args.out, args.seed, args.max_steps, options, args.dry_run
+    )
+    if outcome is None:
+        units = plan_units(args.out, manifest, options)
+        sizes = [len(u.run_ids) for u in units]
+        print(f"manifest: {args.out / 'manifest.json'} ({manifest.samples} runs)")
+        print(
+            f"plan: {sum(sizes)} runs to train in {len(units)} populations "
+            f"(mean size {sum(sizes) / max(len(sizes), 1):.1f}, "
+            f"{sum(u.total_steps for u in units):,} member-steps)"
+        )
+        return 0
+    counts = outcome.counts
+    print(
+        f"sweep {manifest.name}: done {counts['done']} (diverged {counts['diverged']}), "
+        f"failed {counts['failed']}, left {counts['left']}; {outcome.elapsed_s:.0f} s"
+    )
+    print(f"results: {args.out / 'results.csv'} (report: tacrl report {args.out} --out REPORT)")
+    if outcome.interrupted:
+        print("tacrl: interrupted; run the same command again to continue", file=sys.stderr)
+        return 130
+    if counts["failed"]:
+        print("tacrl: some runs failed (tacrl sweep status DIR shows why)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_sweep_status(args: argparse.Namespace) -> int:
+    from tacrl.sweep.plan import Manifest
+    from tacrl.sweep.results import status_text, write_results
+
+    manifest = Manifest.read(args.dir)
+    print(status_text(args.dir, manifest))
+    if args.write_results:
+        for path in write_results(args.dir, manifest):
+            print(f"wrote {path}")
+    return 0
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     from tacrl.analysis.representations import analyze_representations
 
@@ -525,7 +583,10 @@ def make_parser() -> argparse.ArgumentParser:
         "report", help="figures, tables and an index.html from run directories (any number)"
     )
     rep.add_argument(
-        "runs", nargs="+", type=Path, help="run directories, or directories holding runs"
+        "runs",
+        nargs="+",
+        type=Path,
+        help="run directories, directories holding runs (a sweep), or a sweep's results table",
     )
     rep.add_argument("--out", type=Path, required=True, help="report directory")
     rep.add_argument(
@@ -533,6 +594,61 @@ def make_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     rep.set_defaults(func=cmd_report)
+
+    swp = sub.add_parser(
+        "sweep",
+        help="a random search of runs, trained as populations, locally or on Ray "
+        "(`tacrl sweep status DIR`: where it stands)",
+    )
+    swp.add_argument("spec", help="a sweep spec (YAML file) or a built-in one (tacrl list sweeps)")
+    swp.add_argument("--samples", type=int, required=True, help="configurations to sample")
+    swp.add_argument("--out", type=Path, required=True, help="sweep directory")
+    swp.add_argument("--seed", type=int, default=0, help="sampling seed (default: 0)")
+    swp.add_argument(
+        "--max-steps", type=int, help="cap every run's total steps (recorded in the manifest)"
+    )
+    swp.add_argument("--backend", choices=["local", "ray"], default="local", help="default: local")
+    swp.add_argument("--address", help="ray: address of a running cluster (default: start one)")
+    swp.add_argument("--workers", type=int, help="local: worker processes (default: cores)")
+    swp.add_argument(
+        "--population-size", type=int, default=32, help="most runs per population (default: 32)"
+    )
+    swp.add_argument(
+        "--memory-per-unit",
+        type=float,
+        help="GB of replay memory per population (default: 80%% of RAM / workers)",
+    )
+    swp.add_argument(
+        "--no-width-grouping",
+        action="store_true",
+        help="let runs of different hidden widths share a population (padded to the widest)",
+    )
+    swp.add_argument(
+        "--retries", type=int, default=2, help="further attempts of a failed run (default: 2)"
+    )
+    swp.add_argument("--threads-per-unit", type=int, default=1, help="torch threads per population")
+    swp.add_argument(
+        "--cpus-per-unit", type=float, default=1.0, help="ray: CPUs each population declares"
+    )
+    swp.add_argument(
+        "--gpus-per-unit", type=float, default=0.0, help="ray: GPUs each population declares"
+    )
+    swp.add_argument(
+        "--ray-num-cpus", type=int, help="ray without --address: CPUs of the local instance"
+    )
+    swp.add_argument(
+        "--dry-run", action="store_true", help="write the manifest and print the plan only"
+    )
+    swp.set_defaults(func=cmd_sweep)
+
+    sst = sub.add_parser("sweep-status", help=argparse.SUPPRESS)
+    sst.add_argument("dir", type=Path, help="a sweep directory")
+    sst.add_argument(
+        "--write-results",
+        action="store_true",
+        help="also (re)write DIR/results.csv|parquet and evals.csv|parquet",
+    )
+    sst.set_defaults(func=cmd_sweep_status)
 
     ana = sub.add_parser("analyze", help="analyses of one run (representations: RNN contexts)")
     ana.add_argument(
@@ -559,6 +675,9 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = make_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:2] == ["sweep", "status"]:  # `tacrl sweep status DIR`
+        argv = ["sweep-status", *argv[2:]]
     args = parser.parse_args(argv)
     try:
         if args.command == "compare" or (args.command == "run" and args.resume is None):

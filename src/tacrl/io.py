@@ -10,7 +10,8 @@ A run directory holds::
     metrics.csv     one row per evaluation: step, current task, global/current return, per task
     train.csv       training diagnostics every ``log_every`` steps (losses, alpha, Q statistics)
     episodes.csv    one row per training episode (step, task, return, length)
-    summary.json    status (running / completed / diverged), final numbers, timings
+    summary.json    status (running / completed / diverged / failed / interrupted), final
+                    numbers, timings; a failed run's error and traceback
     curves.png      global and current return over steps, task boundaries marked
 """
 

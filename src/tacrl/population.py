@@ -44,7 +44,7 @@ from __future__ import annotations
 import copy
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -94,7 +94,8 @@ SHARED_FIELDS: dict[str, str] = {
 }
 
 
-def _applies(condition: str, config: RunConfig) -> bool:
+def shared_field_applies(condition: str, config: RunConfig) -> bool:
+    """Whether a :data:`SHARED_FIELDS` condition holds for ``config`` (the field matters)."""
     return {
         "always": True,
         "quadratic": config.benchmark.name == "quadratic",
@@ -105,7 +106,8 @@ def _applies(condition: str, config: RunConfig) -> bool:
     }[condition]
 
 
-def _get(config: RunConfig, path: str) -> Any:
+def get_field(config: RunConfig, path: str) -> Any:
+    """The value of a dotted field (``"sac.lr"``) of ``config``."""
     value: Any = config
     for part in path.split("."):
         value = getattr(value, part)
@@ -120,10 +122,12 @@ def check_compatible(configs: Sequence[RunConfig]) -> None:
     first = configs[0]
     for index, cfg in enumerate(configs[1:], start=1):
         for path, condition in SHARED_FIELDS.items():
-            if _applies(condition, first) and _get(cfg, path) != _get(first, path):
+            if shared_field_applies(condition, first) and get_field(cfg, path) != get_field(
+                first, path
+            ):
                 raise ConfigError(
-                    f"population: member {index} has {path}={_get(cfg, path)!r}, member 0 "
-                    f"{_get(first, path)!r}; members must share {path} (run them in separate "
+                    f"population: member {index} has {path}={get_field(cfg, path)!r}, member 0 "
+                    f"{get_field(first, path)!r}; members must share {path} (run them in separate "
                     "populations)"
                 )
         if len(cfg.model.hidden_sizes) != len(first.model.hidden_sizes):
@@ -293,7 +297,7 @@ class Population:
         out_dirs: Sequence[str | Path | None] | None = None,
         *,
         overwrite: bool = False,
-        resume: bool = False,
+        resume: bool | Sequence[bool] = False,
         progress: bool = True,
         batched_env: bool = False,
     ) -> None:
@@ -306,18 +310,21 @@ class Population:
             raise ConfigError(
                 f"population: {len(resolved)} configs but {len(dirs)} run directories"
             )
+        resumes = [resume] * len(resolved) if isinstance(resume, bool) else list(resume)
+        if len(resumes) != len(resolved):
+            raise ConfigError(f"population: {len(resolved)} configs but {len(resumes)} resumes")
         widths = [c.model.hidden_sizes for c in resolved]
         pad = tuple(max(sizes) for sizes in zip(*widths, strict=True))
         self.progress = progress
         # A resumed population skips members that had completed (their checkpoint is gone).
         self.completed: dict[int, RunResult] = {}
         self.runners: dict[int, Runner] = {}
-        for index, (cfg, out) in enumerate(zip(resolved, dirs, strict=True)):
-            if resume and out is not None and _status(Path(out)) == "completed":
+        for index, (cfg, out, again) in enumerate(zip(resolved, dirs, resumes, strict=True)):
+            if again and out is not None and _status(Path(out)) == "completed":
                 self.completed[index] = _completed_result(Path(out))
                 continue
             self.runners[index] = Runner(
-                cfg, out, overwrite=overwrite, resume=resume, progress=False, pad_hidden_to=pad
+                cfg, out, overwrite=overwrite, resume=again, progress=False, pad_hidden_to=pad
             )
         self.size = len(resolved)
         self.batch_size = max(c.sac.batch_size for c in resolved)
@@ -329,18 +336,23 @@ class Population:
             )
         self.batched_env = batched_env
 
-    def run(self) -> list[RunResult]:
+    def run(self, on_steps: Callable[[int], None] | None = None) -> list[RunResult]:
         """Train every member to its ``total_steps``; write and return their results.
 
-        A member that diverges is stopped with status ``diverged`` (its outputs written) and
-        the others go on; on SIGTERM/SIGINT every member checkpoints and stops with status
-        ``interrupted``.
+        A member that diverges is stopped with status ``diverged``, one whose own steps raise
+        (its env, replay, evaluation or outputs) with status ``failed`` and the error in its
+        ``summary.json`` (:meth:`~tacrl.runner.Runner.crash`); either way its outputs are
+        written and the others go on. An error in the batched update itself concerns every
+        member and is raised. On SIGTERM/SIGINT every member checkpoints and stops with status
+        ``interrupted``. ``on_steps(n)`` is told of every ``n`` member-steps done.
         """
         now = time.perf_counter()
         members = {i: _Member(r, now, r.step) for i, r in self.runners.items()}
+        running: list[_Member] = []
         for m in members.values():
-            m.runner.write_start()
-        running = list(members.values())
+            self._guard(m, m.runner.write_start)
+            if m.result is None:
+                running.append(m)
         if not running:
             return self._results(members)
         total = sum(m.runner.config.total_steps - m.runner.step for m in running)
@@ -355,14 +367,15 @@ class Population:
                         learner.replace(k, m.runner.strategy.agent)  # Independent's switch
                 requests = {}
                 for k, m in enumerate(running):
-                    request = m.runner.begin_step()
+                    request = self._guard(m, m.runner.begin_step)
                     if request is not None:
                         requests[k] = request
                 actions = learner.act(requests)
                 chosen = [actions.get(k, m.runner.pending_action) for k, m in enumerate(running)]
                 if envs is None:
                     for action, m in zip(chosen, running, strict=True):
-                        m.runner.finish_step(action)
+                        if m.result is None:
+                            self._guard(m, m.runner.finish_step, action)
                 else:
                     for k, m in enumerate(running):
                         episode = m.runner.episode
@@ -376,39 +389,43 @@ class Population:
                             False,
                             bool(truncated[k]),
                         )
-                        m.runner.finish_step(action, outcome)
+                        if m.result is None:
+                            self._guard(m, m.runner.finish_step, action, outcome)
                 batches = {}
                 for k, m in enumerate(running):
-                    batch = m.runner.training_batch()
+                    batch = (
+                        None if m.result is not None else self._guard(m, m.runner.training_batch)
+                    )
                     if batch is not None:
                         batches[k] = batch
-                left: list[_Member] = []
                 for k, outcome in learner.update(batches).items():
                     m = running[k]
-                    try:
-                        if isinstance(outcome, DivergenceError):
-                            raise outcome
-                        m.runner.record_update(outcome)
-                    except DivergenceError as exc:
+                    if isinstance(outcome, DivergenceError):
                         elapsed = time.perf_counter() - m.started
-                        m.result = m.runner.fail(exc, elapsed, m.start_step)
-                        left.append(m)
+                        m.result = m.runner.fail(outcome, elapsed, m.start_step)
+                    else:
+                        self._guard(m, m.runner.record_update, outcome)
                 stop = self._stop_signal is not None
+                done = 0
                 for m in running:
-                    if m in left:
+                    if m.result is not None:
                         continue
-                    interrupted = m.runner.end_step(stop)
-                    bar.update(1)
+                    interrupted = self._guard(m, m.runner.end_step, stop)
+                    if m.result is not None:
+                        continue
+                    done += 1
                     if interrupted:
                         m.result = m.runner.stop(
                             "interrupted", time.perf_counter() - m.started, m.start_step
                         )
-                        left.append(m)
                     elif m.runner.step >= m.runner.config.total_steps:
-                        m.result = m.runner.finish(time.perf_counter() - m.started, m.start_step)
-                        left.append(m)
-                if left:  # finished and diverged members leave the batch
-                    running = [m for m in running if m not in left]
+                        self._guard(m, self._finish, m)
+                bar.update(done)
+                if on_steps is not None and done:
+                    on_steps(done)
+                if any(m.result is not None for m in running):
+                    # finished, diverged and failed members leave the batch
+                    running = [m for m in running if m.result is None]
                     learner.release()
                     if running:
                         learner = self._learner(running)
@@ -418,6 +435,20 @@ class Population:
             learner.release()
             restore_handlers(previous)
         return self._results(members)
+
+    @staticmethod
+    def _finish(m: _Member) -> None:
+        m.result = m.runner.finish(time.perf_counter() - m.started, m.start_step)
+
+    @staticmethod
+    def _guard(m: _Member, phase: Callable[..., Any], *args: Any) -> Any:
+        """``phase(*args)`` of member ``m``; if it raises, ``m`` stops with status ``failed``
+        (its error recorded) and None is returned."""
+        try:
+            return phase(*args)
+        except Exception as exc:
+            m.result = m.runner.crash(exc, time.perf_counter() - m.started, m.start_step)
+            return None
 
     def _results(self, members: dict[int, _Member]) -> list[RunResult]:
         """One result per member, in member order."""

@@ -12,7 +12,8 @@ running episode). ``Runner(..., resume=True)`` continues from it and produces ex
 of an uninterrupted run: the running episode is restored by resetting its env from the saved RNG
 state and replaying the episode's actions, which works for any deterministic env without
 serialising env internals. A non-finite loss, Q-value or parameter stops the run with status
-``diverged``; the last good checkpoint is kept.
+``diverged``; any other exception during training stops it with status ``failed``, its error
+and traceback in ``summary.json``. In both cases the last good checkpoint is kept.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import random
 import shutil
 import signal
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -203,12 +205,14 @@ class Runner:
 
     # --- the loop ----------------------------------------------------------------------------
 
-    def run(self) -> RunResult:
+    def run(self, on_steps: Callable[[int], None] | None = None) -> RunResult:
         """Train until ``total_steps``; write and return the results.
 
         Raises :class:`DivergenceError` (after writing the outputs, with status ``diverged``)
-        if training becomes non-finite. On SIGTERM/SIGINT it checkpoints and returns with
-        status ``interrupted``.
+        if training becomes non-finite; any other exception is re-raised after the outputs are
+        written with status ``failed`` (:meth:`crash`). On SIGTERM/SIGINT it checkpoints and
+        returns with status ``interrupted``. ``on_steps(n)`` is told of every ``n`` steps done
+        (a sweep's progress).
         """
         cfg = self.config
         self.write_start()
@@ -227,12 +231,17 @@ class Runner:
                 self._train_step()
                 interrupted = self.end_step(self._stop_signal is not None)
                 bar.update(1)
+                if on_steps is not None:
+                    on_steps(1)
                 if self.metrics_rows and self.metrics_rows[-1]["step"] == self.step:
                     bar.set_postfix(global_return=f"{self.metrics_rows[-1]['global_return']:.1f}")
                 if interrupted:
                     return self.stop("interrupted", time.perf_counter() - started, start_step)
         except DivergenceError as exc:
             self.fail(exc, time.perf_counter() - started, start_step)
+            raise
+        except Exception as exc:
+            self.crash(exc, time.perf_counter() - started, start_step)
             raise
         finally:
             bar.close()
@@ -368,6 +377,17 @@ class Runner:
         exc.step = self.step
         exc.args = (f"diverged: {exc.quantity} became non-finite at step {self.step}",)
         return self.stop("diverged", elapsed, start_step, divergence=exc)
+
+    def crash(self, exc: BaseException, elapsed: float, start_step: int) -> RunResult:
+        """Stop with status ``failed`` after an unexpected exception: its type, message, step
+        and traceback go to ``summary.json`` (the checkpoint stays, so a retry resumes)."""
+        error = {
+            "type": type(exc).__name__,
+            "message": str(exc),
+            "step": self.step,
+            "traceback": "".join(traceback.format_exception(exc)),
+        }
+        return self.stop("failed", elapsed, start_step, error=error)
 
     def _switch_task(self, task: int, step: int) -> None:
         """Task ``task`` starts at ``step``: cut the running episode, if one runs across the
@@ -622,11 +642,14 @@ class Runner:
         elapsed: float,
         start_step: int,
         divergence: DivergenceError | None = None,
+        error: dict[str, Any] | None = None,
     ) -> RunResult:
         summary = self._summary_base(status)
         summary.update(_timing(self.step - start_step, elapsed))
         if divergence is not None:
             summary["divergence"] = {"quantity": divergence.quantity, "step": divergence.step}
+        if error is not None:
+            summary["error"] = error
         if self.out_dir is not None:
             self._write_tables()
             write_json(self.out_dir / "summary.json", summary)

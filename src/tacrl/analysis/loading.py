@@ -79,10 +79,36 @@ def find_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
 
 
 def load_runs(paths: Iterable[str | Path]) -> pd.DataFrame:
-    """One row per run found at or under ``paths`` (columns: the module docstring)."""
-    run_dirs = find_run_dirs(paths)
-    parent = Path(os.path.commonpath(run_dirs)) if len(run_dirs) > 1 else run_dirs[0].parent
-    return pd.DataFrame([_run_row(d, parent) for d in run_dirs])
+    """One row per run found at or under ``paths`` (columns: the module docstring).
+
+    A path may also be a sweep's results table (``results.parquet`` or ``results.csv``,
+    :mod:`tacrl.sweep.results`): its runs with outputs are taken from it as they are, without
+    reading every run directory again.
+    """
+    paths = [Path(p) for p in paths]
+    tables = [p for p in paths if p.is_file() and p.suffix in (".parquet", ".csv")]
+    frames = [_results_table(p) for p in tables]
+    dirs = [p for p in paths if p not in tables]
+    if dirs:
+        run_dirs = find_run_dirs(dirs)
+        parent = Path(os.path.commonpath(run_dirs)) if len(run_dirs) > 1 else run_dirs[0].parent
+        frames.append(pd.DataFrame([run_row(d, parent) for d in run_dirs]))
+    runs = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+    return runs.drop_duplicates("run_dir", keep="last").reset_index(drop=True)
+
+
+def _results_table(path: Path) -> pd.DataFrame:
+    from tacrl.sweep.results import read_results
+
+    try:
+        table = read_results(path)
+    except (OSError, ValueError, ImportError) as exc:
+        raise RunDirectoryError(f"runs: cannot read the results table {path} ({exc})") from None
+    if "run_dir" not in table or "status" not in table:
+        raise RunDirectoryError(
+            f"runs: {path} is not a sweep's results table (no run_dir and status columns)"
+        )
+    return table[table["run_dir"].notna()].reset_index(drop=True)
 
 
 def load_curves(runs: pd.DataFrame) -> pd.DataFrame:
@@ -99,7 +125,7 @@ def load_training(runs: pd.DataFrame) -> pd.DataFrame:
 def _concat_files(runs: pd.DataFrame, name: str) -> pd.DataFrame:
     frames = []
     for _, row in runs.iterrows():
-        table = _read_csv(Path(row["run_dir"]) / name)
+        table = read_csv_or_none(Path(row["run_dir"]) / name)
         if table is None or table.empty:
             continue
         for position, column in enumerate(("run", "method", "setting")):
@@ -110,7 +136,7 @@ def _concat_files(runs: pd.DataFrame, name: str) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def _read_csv(path: Path) -> pd.DataFrame | None:
+def read_csv_or_none(path: Path) -> pd.DataFrame | None:
     """The table in ``path``, or None when it is missing or empty (a run that stopped early)."""
     try:
         return pd.read_csv(path)
@@ -152,7 +178,7 @@ def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def _run_row(run_dir: Path, parent: Path) -> dict[str, Any]:
+def run_row(run_dir: Path, parent: Path) -> dict[str, Any]:
     summary = _read_json(run_dir / "summary.json")
     config = _read_yaml(run_dir / "config.yaml")
     row: dict[str, Any] = {"run": str(run_dir.relative_to(parent)), "run_dir": str(run_dir)}
@@ -163,11 +189,11 @@ def _run_row(run_dir: Path, parent: Path) -> dict[str, Any]:
     row.pop("health.warnings", None)  # the text lives in summary.json; the count is the column
     row.update(flatten(config, prefix="config."))
 
-    metrics = _read_csv(run_dir / "metrics.csv")
+    metrics = read_csv_or_none(run_dir / "metrics.csv")
     if metrics is not None and not metrics.empty:
         last = metrics.sort_values("step", kind="stable").iloc[-1]
         row.update({f"final_eval.{k}": v for k, v in last.items()})
-    train = _read_csv(run_dir / "train.csv")
+    train = read_csv_or_none(run_dir / "train.csv")
     if train is not None and not train.empty:
         row.update(train_tail_means(train))
         if "q_mean_std_over_training" not in row and "q_mean" in train:

@@ -1,0 +1,8 @@
+"""Sweeps: the paper's random search, run as populations on this machine or on Ray.
+
+:mod:`tacrl.sweep.spec` parses sweep specs and samples configurations,
+:mod:`tacrl.sweep.plan` keeps a sweep's manifest and run states on disk and groups runs into
+populations, :mod:`tacrl.sweep.worker` trains one population, :mod:`tacrl.sweep.execute`
+drives a sweep (local processes; :mod:`tacrl.sweep.ray_backend` for Ray), and
+:mod:`tacrl.sweep.results` writes its results tables. ``docs/sweeps.md`` is the guide.
+"""

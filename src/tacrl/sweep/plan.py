@@ -1,0 +1,341 @@
+"""A sweep on disk: its manifest, the state of each of its runs, and their grouping into
+populations.
+
+Layout of a sweep directory ``DIR``::
+
+    manifest.json          the spec, seed, sample count, step cap and every sampled run, written
+                           (atomically) before anything runs
+    runs/<run_id>/         each run's directory, exactly as ``tacrl run`` writes it
+    ledger/<run_id>.json   the run's attempts: when, where, and how each ended
+    inflight/<unit>.json   the units being trained right now: host, pid, heartbeat
+    results.csv|.parquet   one row per run (:mod:`tacrl.sweep.results`)
+    evals.csv|.parquet     one row per evaluation of every run
+
+A run's state is read from its own files (``summary.json``, the ledger), never from a
+driver's memory, so any process (a re-run of the sweep, ``tacrl sweep status``, a Ray worker
+on another node) sees the same truth, and a killed driver loses nothing.
+
+Runs are grouped into *units* (populations, :mod:`tacrl.population`) of shape-compatible runs
+(:func:`population_key`); a unit is what one worker trains in lockstep.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tacrl import __version__
+from tacrl.config import RunConfig
+from tacrl.errors import ConfigError, RunDirectoryError
+from tacrl.io import write_json
+from tacrl.population import SHARED_FIELDS, get_field, shared_field_applies
+from tacrl.registry import resolve
+
+MANIFEST = "manifest.json"
+RUNS_DIR = "runs"
+LEDGER_DIR = "ledger"
+INFLIGHT_DIR = "inflight"
+# A unit whose heartbeat is older than this is taken for dead (its process was killed).
+HEARTBEAT_TIMEOUT_S = 120.0
+FINAL_STATUSES = ("completed", "diverged")
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One sampled run of a sweep: ``config`` (the sampled values, a nested mapping for
+    :meth:`RunConfig.from_dict`) and ``meta`` (the spec's sweep variables)."""
+
+    run_id: str
+    index: int
+    config: dict[str, Any]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def run_config(self) -> RunConfig:
+        return resolve(RunConfig.from_dict(self.config))
+
+
+@dataclass
+class Manifest:
+    """What a sweep is: enough to re-derive every run and to refuse mixing two sweeps."""
+
+    spec: dict[str, Any]
+    seed: int
+    samples: int
+    max_steps: int | None
+    runs: list[PlannedRun]
+    tacrl_version: str = __version__
+    created: float = field(default_factory=time.time)
+
+    @property
+    def name(self) -> str:
+        return str(self.spec.get("name", "sweep"))
+
+    def write(self, sweep_dir: Path) -> None:
+        data = asdict(self)
+        write_json(sweep_dir / MANIFEST, data)
+
+    @classmethod
+    def read(cls, sweep_dir: Path) -> Manifest:
+        path = sweep_dir / MANIFEST
+        try:
+            data = json.loads(path.read_text())
+            runs = [PlannedRun(**r) for r in data.pop("runs")]
+            return cls(runs=runs, **data)
+        except FileNotFoundError:
+            raise RunDirectoryError(
+                f"sweep: {sweep_dir} holds no sweep ({MANIFEST} is missing)"
+            ) from None
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise RunDirectoryError(f"sweep: cannot read {path} ({exc})") from None
+
+
+def run_id(index: int) -> str:
+    return f"r{index:06d}"
+
+
+def run_dir(sweep_dir: Path, rid: str) -> Path:
+    return sweep_dir / RUNS_DIR / rid
+
+
+def create_or_extend(
+    sweep_dir: Path,
+    spec: dict[str, Any],
+    samples: list[tuple[int, dict[str, Any], dict[str, Any]]],
+    seed: int,
+    max_steps: int | None,
+) -> Manifest:
+    """The manifest of the sweep in ``sweep_dir``: written now for a new sweep; for an existing
+    one, checked to be the same sweep (spec, seed, step cap) and extended when more samples are
+    asked for (sampling is prefix-stable, so the first runs are the ones already there).
+
+    ``samples``: ``(index, config, meta)`` of every sampled run, in order.
+    """
+    planned = [PlannedRun(run_id(i), i, config, meta) for i, config, meta in samples]
+    if (sweep_dir / MANIFEST).is_file():
+        manifest = Manifest.read(sweep_dir)
+        for name, ours, theirs in (
+            ("spec", spec, manifest.spec),
+            ("seed", seed, manifest.seed),
+            ("max-steps", max_steps, manifest.max_steps),
+        ):
+            if ours != theirs:
+                shown = theirs if name != "spec" else f"spec {manifest.name!r} as recorded"
+                raise ConfigError(
+                    f"{name}: {sweep_dir} holds a sweep with {name} {shown} ({MANIFEST}); "
+                    "re-run with the same spec, seed and max-steps to continue it, or choose "
+                    "another --out"
+                )
+        if len(planned) < manifest.samples:
+            raise ConfigError(
+                f"samples: {sweep_dir} holds a sweep of {manifest.samples} samples; ask for "
+                f"{manifest.samples} (to continue) or more (to extend it), not {len(planned)}"
+            )
+        for old, new in zip(manifest.runs, planned, strict=False):
+            if old.config != new.config or old.meta != new.meta:
+                raise ConfigError(
+                    f"spec: sample {old.index} of {sweep_dir} differs from the one sampled now "
+                    f"(was the spec's file changed?); choose another --out"
+                )
+        if len(planned) > manifest.samples:
+            manifest.runs = planned
+            manifest.samples = len(planned)
+            manifest.write(sweep_dir)
+        return manifest
+    if sweep_dir.exists() and (not sweep_dir.is_dir() or any(sweep_dir.iterdir())):
+        raise RunDirectoryError(
+            f"out: {sweep_dir} exists and holds no sweep ({MANIFEST}); choose a new or empty "
+            "directory"
+        )
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    for sub in (RUNS_DIR, LEDGER_DIR, INFLIGHT_DIR):
+        (sweep_dir / sub).mkdir(exist_ok=True)
+    manifest = Manifest(spec, seed, len(planned), max_steps, planned)
+    manifest.write(sweep_dir)
+    return manifest
+
+
+# --- the state of a run --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunState:
+    """Where one run stands: ``status`` from its ``summary.json`` (``None``: never started),
+    ``failures`` (attempts that ended in an error or a dead worker) and the last error."""
+
+    status: str | None
+    failures: int
+    last_error: str | None
+    steps_done: int
+
+
+def read_ledger(sweep_dir: Path, rid: str) -> list[dict[str, Any]]:
+    try:
+        return list(json.loads((sweep_dir / LEDGER_DIR / f"{rid}.json").read_text()))
+    except (OSError, ValueError):
+        return []
+
+
+def append_ledger(sweep_dir: Path, rid: str, entry: dict[str, Any]) -> None:
+    """Add one attempt record to a run's ledger (one writer per run at a time: its unit)."""
+    entries = read_ledger(sweep_dir, rid)
+    entries.append(entry)
+    write_json(sweep_dir / LEDGER_DIR / f"{rid}.json", entries)
+
+
+def run_state(sweep_dir: Path, rid: str) -> RunState:
+    try:
+        summary = json.loads((run_dir(sweep_dir, rid) / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = {}
+    failures = [e for e in read_ledger(sweep_dir, rid) if e.get("outcome") == "failed"]
+    last = failures[-1].get("error") if failures else None
+    return RunState(summary.get("status"), len(failures), last, int(summary.get("steps_done", 0)))
+
+
+# --- units: shape-compatible runs trained as one population ---------------------------------
+
+
+def population_key(config: RunConfig, by_width: bool = True) -> tuple[Any, ...]:
+    """Runs with equal keys can share a population (:func:`tacrl.population.check_compatible`
+    accepts them): the shared fields, the number of hidden layers, the number of tasks for
+    models with per-task parameters, and, to keep the lockstep full, the total steps. With
+    ``by_width`` the hidden widths too: padding narrower members to the widest costs compute,
+    and the paper's study projects cheaper grouped by width (``benchmarks/README.md``)."""
+    key: list[Any] = [
+        (path, repr(get_field(config, path)))
+        for path, condition in SHARED_FIELDS.items()
+        if shared_field_applies(condition, config)
+    ]
+    key.append(("layers", len(config.model.hidden_sizes)))
+    if config.model.encoder == "taskid" or config.model.head in ("multi", "tamh"):
+        key.append(("num_tasks", config.benchmark.num_tasks))
+    key.append(("total_steps", config.total_steps))
+    if by_width:
+        key.append(("hidden_sizes", tuple(config.model.hidden_sizes)))
+    return tuple(key)
+
+
+def replay_bytes(config: RunConfig) -> int:
+    """An upper estimate of a run's replay memory: its stores' capacity (experience replay keeps
+    a current and an old store) at ``4 * (O + A) + 25`` bytes a row (:mod:`tacrl.buffers`)."""
+    dims = config.benchmark.dims if config.benchmark.name == "quadratic" else 64
+    stores = 2 if config.strategy.name in ("er", "er-ta") else 1
+    return stores * config.strategy.buffer_size * (4 * 2 * dims + 25)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """Runs trained together as one population by one worker."""
+
+    unit_id: str
+    run_ids: tuple[str, ...]
+    total_steps: int  # member-steps of the whole unit, for progress and scheduling
+
+
+def group_units(
+    runs: Sequence[PlannedRun],
+    configs: Sequence[RunConfig],
+    max_size: int,
+    memory_bytes: float = float("inf"),
+    by_width: bool = True,
+) -> list[Unit]:
+    """Shape-compatible runs (:func:`population_key`) cut into units of at most ``max_size``
+    members and ``memory_bytes`` of replay (:func:`replay_bytes`; a single run over the
+    budget is a unit of its own), members sorted by width and batch so that padding stays
+    small; the largest units first, so the longest work starts first."""
+    if max_size < 1:
+        raise ConfigError(f"population-size: must be >= 1, got {max_size}")
+    groups: dict[tuple, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
+    for run, config in zip(runs, configs, strict=True):
+        groups[population_key(config, by_width)].append((run, config))
+    units: list[Unit] = []
+    for members in groups.values():
+        members.sort(key=lambda m: (m[1].model.hidden_sizes, m[1].sac.batch_size, m[0].index))
+        current: list[tuple[PlannedRun, RunConfig]] = []
+        used = 0
+        for member in members:
+            cost = replay_bytes(member[1])
+            if current and (len(current) >= max_size or used + cost > memory_bytes):
+                units.append(_unit(current))
+                current, used = [], 0
+            current.append(member)
+            used += cost
+        if current:
+            units.append(_unit(current))
+    units.sort(key=lambda u: (-u.total_steps, u.unit_id))
+    return units
+
+
+def _unit(members: list[tuple[PlannedRun, RunConfig]]) -> Unit:
+    ids = tuple(run.run_id for run, _ in members)
+    steps = sum(config.total_steps for _, config in members)
+    return Unit(f"u{ids[0][1:]}-{len(ids)}", ids, steps)
+
+
+# --- units in flight -------------------------------------------------------------------------
+
+
+def mark_inflight(sweep_dir: Path, unit: Unit) -> Path:
+    path = sweep_dir / INFLIGHT_DIR / f"{unit.unit_id}.json"
+    write_json(
+        path,
+        {
+            "unit": unit.unit_id,
+            "runs": list(unit.run_ids),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "started": time.time(),
+            "heartbeat": time.time(),
+        },
+    )
+    return path
+
+
+def beat(path: Path) -> None:
+    """Refresh a unit's heartbeat (its worker is alive)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    data["heartbeat"] = time.time()
+    write_json(path, data)
+
+
+def live_inflight_runs(sweep_dir: Path) -> set[str]:
+    """Runs of units whose worker is alive: a fresh heartbeat, and on this host a live pid."""
+    alive: set[str] = set()
+    host = socket.gethostname()
+    for path in (sweep_dir / INFLIGHT_DIR).glob("*.json"):
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if time.time() - float(data.get("heartbeat", 0)) > HEARTBEAT_TIMEOUT_S:
+            continue
+        if data.get("host") == host and not _pid_alive(int(data.get("pid", -1))):
+            continue
+        alive.update(data.get("runs", []))
+    return alive
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def ids(runs: Iterable[PlannedRun]) -> list[str]:
+    return [r.run_id for r in runs]
