@@ -515,6 +515,14 @@ def cmd_list(args: argparse.Namespace) -> int:
                 )
             )
         print("(quadratic: 4 tasks unless --tasks; --steps / --steps-per-task override the budget)")
+    if args.what in ("all", "sweeps"):
+        from tacrl.sweep.spec import builtin_specs
+
+        if args.what == "all":
+            print()
+        print(f"{'sweep spec':<24} about (tacrl sweep SPEC --samples N --out DIR)")
+        for name, description in builtin_specs().items():
+            print(f"{name:<24} {description}")
     return 0
 
 
@@ -661,13 +669,13 @@ def make_parser() -> argparse.ArgumentParser:
     ana.add_argument("--out", type=Path, help="output directory (default: RUN/representations)")
     ana.set_defaults(func=cmd_analyze)
 
-    lst = sub.add_parser("list", help="list the methods and the benchmarks")
+    lst = sub.add_parser("list", help="list the methods, the benchmarks and the sweep specs")
     lst.add_argument(
         "what",
         nargs="?",
         default="all",
-        choices=["all", "methods", "benchmarks"],
-        help="what to list (default: both)",
+        choices=["all", "methods", "benchmarks", "sweeps"],
+        help="what to list (default: all)",
     )
     lst.set_defaults(func=cmd_list)
     return parser

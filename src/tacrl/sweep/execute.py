@@ -30,6 +30,7 @@ from typing import Any, Protocol
 
 from tqdm.auto import tqdm
 
+from tacrl.config import RunConfig
 from tacrl.errors import ConfigError
 from tacrl.runner import install_stop_handlers, restore_handlers
 from tacrl.sweep.plan import (
@@ -170,8 +171,7 @@ def run_sweep(
                 if interrupted:
                     continue
                 retry_alone, retry_together = _retries(sweep_dir, unit, options.retries)
-                for rid in retry_alone + retry_together:
-                    bar.total += configs[rid].total_steps - run_state(sweep_dir, rid).steps_done
+                bar.total += _steps_to_redo(sweep_dir, unit, retry_alone + retry_together, configs)
                 pending.extend(units_of(retry_alone, alone=True))
                 pending.extend(units_of(retry_together, alone=False))
                 counts = count_states(sweep_dir, manifest, options.retries)
@@ -210,6 +210,24 @@ def _retries(sweep_dir: Path, unit: Unit, retries: int) -> tuple[list[str], list
             continue  # interrupted or never ended: left for a later invocation
         (alone if last.get("scope") in ("unit", "worker") else together).append(rid)
     return alone, together
+
+
+def _steps_to_redo(
+    sweep_dir: Path, unit: Unit, retried: list[str], configs: dict[str, RunConfig]
+) -> int:
+    """How the remaining steps change once ``unit`` ended: a retried run repeats the steps since
+    its last checkpoint, a run that is given up on will not do the rest of its steps."""
+    change = 0
+    for rid in unit.run_ids:
+        state = run_state(sweep_dir, rid)
+        config = configs[rid]
+        if rid in retried:
+            every = config.checkpoint_every
+            resume_step = (state.steps_done // every) * every if every else 0
+            change += state.steps_done - resume_step
+        elif state.status not in FINAL_STATUSES:
+            change -= config.total_steps - state.steps_done
+    return change
 
 
 def _record_death(sweep_dir: Path, unit: Unit, error: str) -> None:
@@ -290,8 +308,11 @@ class LocalExecutor:
     memory) is reported with its exit signal and the other workers go on."""
 
     def __init__(self, sweep_dir: Path, workers: int, threads: int = 1) -> None:
+        from tacrl.sweep.worker import injected_failures
+
         self.sweep_dir = str(sweep_dir)
         self.capacity = workers
+        self.inject = injected_failures()
         self.threads = threads
         self._context = multiprocessing.get_context("forkserver")
         self._context.set_forkserver_preload(["tacrl.sweep.worker"])
@@ -301,7 +322,7 @@ class LocalExecutor:
     def submit(self, unit: Unit, runs: Sequence[PlannedRun]) -> None:
         process = self._context.Process(
             target=_child,
-            args=(self.sweep_dir, unit, list(runs), self.threads, self._queue),
+            args=(self.sweep_dir, unit, list(runs), self.threads, self.inject, self._queue),
             name=f"tacrl-sweep-{unit.unit_id}",
         )
         process.start()

@@ -26,6 +26,7 @@ from typing import Any
 from tacrl.errors import ConfigError
 from tacrl.sweep.execute import Event, SweepOptions
 from tacrl.sweep.plan import PlannedRun, Unit
+from tacrl.sweep.worker import injected_failures
 
 
 def _import_ray() -> Any:
@@ -69,6 +70,7 @@ class RayExecutor:
         ray = self.ray = _import_ray()
         self.sweep_dir = str(Path(sweep_dir).resolve())
         self.threads = options.threads_per_unit
+        self.inject = injected_failures()
         if not ray.is_initialized():
             if options.address:
                 ray.init(address=options.address, log_to_driver=False)
@@ -94,7 +96,9 @@ class RayExecutor:
         self._refs: dict[Any, str] = {}
 
     def submit(self, unit: Unit, runs: Sequence[PlannedRun]) -> None:
-        ref = self._task.remote(self.sweep_dir, unit, list(runs), self.threads, self._sink)
+        ref = self._task.remote(
+            self.sweep_dir, unit, list(runs), self.threads, self.inject, self._sink
+        )
         self._refs[ref] = unit.unit_id
 
     def events(self, timeout: float) -> list[Event]:

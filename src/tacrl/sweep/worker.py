@@ -14,10 +14,13 @@ failure of its runs:
 Runs that had started resume from their checkpoints (``resume``), so a killed worker loses at
 most the steps since each run's last checkpoint.
 
-Fault injection (for testing a deployment's fault tolerance, and this module's tests): the
-environment variable ``TACRL_SWEEP_INJECT_FAILURE`` lists ``run_id@step`` entries (comma
-separated; ``@step`` defaults to 1); the named runs raise ``RuntimeError`` at that step of
-every attempt.
+A local worker whose driver died (SIGKILL, a lost terminal) notices within a second that its
+parent is gone and stops its runs as on SIGTERM: checkpointed, status ``interrupted``.
+
+Fault injection (for testing a deployment's fault tolerance, and this package's tests): the
+environment variable ``TACRL_SWEEP_INJECT_FAILURE`` of the *driver* lists ``run_id@step``
+entries (comma separated; ``@step`` defaults to 1); the named runs raise ``RuntimeError`` at
+that step of every attempt (:func:`injected_failures`, handed to :func:`run_unit`).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import socket
 import time
 import traceback
@@ -62,6 +66,8 @@ class _Throttle:
         self.inflight = inflight
         self.pending = 0
         self.last = time.monotonic()
+        self.parent = os.getppid()
+        self.orphaned = False
 
     def __call__(self, steps: int) -> None:
         self.pending += steps
@@ -69,6 +75,9 @@ class _Throttle:
         if now - self.last >= PROGRESS_EVERY_S:
             self.flush()
             self.last = now
+            if not self.orphaned and os.getppid() != self.parent:  # the driver is gone
+                self.orphaned = True
+                os.kill(os.getpid(), signal.SIGTERM)  # checkpoint and stop, as on SIGTERM
 
     def flush(self) -> None:
         beat(self.inflight)
@@ -83,9 +92,11 @@ def run_unit(
     runs: Sequence[PlannedRun],
     on_steps: Callable[[int], None] | None = None,
     threads: int = 1,
+    inject: dict[str, int] | None = None,
 ) -> dict[str, str | None]:
     """Train ``runs`` (the unit's, in its order) as one population; returns each run's status
-    afterwards (``None``: it never started). ``on_steps(n)``: progress, every second or so."""
+    afterwards (``None``: it never started). ``on_steps(n)``: progress, every second or so;
+    ``inject``: run id -> step of an injected failure (:func:`injected_failures`)."""
     sweep_dir = Path(sweep_dir)
     if not (sweep_dir / MANIFEST).is_file():
         raise FileNotFoundError(
@@ -97,8 +108,9 @@ def run_unit(
     started = time.time()
     progress = _Throttle(on_steps, inflight)
     error: str | None = None
+    start_steps: dict[str, int] = {}
     try:
-        _train(sweep_dir, runs, progress)
+        _train(sweep_dir, runs, progress, inject or {}, start_steps)
     except Exception as exc:  # the unit as a whole: recorded below, retried run by run
         error = "".join(traceback.format_exception(exc))
     finally:
@@ -114,6 +126,7 @@ def run_unit(
             "started": started,
             "ended": time.time(),
             "outcome": state.status,
+            "start_step": start_steps.get(planned.run_id),
             "steps_done": state.steps_done,
         }
         if state.status == "failed":
@@ -126,15 +139,22 @@ def run_unit(
     return statuses
 
 
-def _train(sweep_dir: Path, runs: Sequence[PlannedRun], progress: _Throttle) -> None:
+def _train(
+    sweep_dir: Path,
+    runs: Sequence[PlannedRun],
+    progress: _Throttle,
+    injected: dict[str, int],
+    start_steps: dict[str, int],
+) -> None:
+    """Train ``runs``; ``start_steps`` gets the step each run resumed from (0: from scratch)."""
     configs = [planned.run_config() for planned in runs]
     dirs = [run_dir(sweep_dir, planned.run_id) for planned in runs]
     resume = [(d / "config.yaml").is_file() for d in dirs]
-    injected = _injected_failures()
     if len(runs) == 1:  # a population of one costs more than the single-run loop
         if run_state(sweep_dir, runs[0].run_id).status == "completed":
             return
         runner = Runner(configs[0], dirs[0], overwrite=True, resume=resume[0], progress=False)
+        start_steps[runs[0].run_id] = runner.step
         _inject(runner, injected.get(runs[0].run_id))
         # A divergence or failure is written to its summary.json: nothing more to do here.
         with contextlib.suppress(Exception):
@@ -142,6 +162,7 @@ def _train(sweep_dir: Path, runs: Sequence[PlannedRun], progress: _Throttle) -> 
         return
     population = Population(configs, dirs, overwrite=True, resume=resume, progress=False)
     for index, runner in population.runners.items():
+        start_steps[runs[index].run_id] = runner.step
         _inject(runner, injected.get(runs[index].run_id))
     population.run(on_steps=progress)
 
@@ -155,7 +176,8 @@ def _summary_error(sweep_dir: Path, rid: str) -> str:
         return "failed"
 
 
-def _injected_failures() -> dict[str, int]:
+def injected_failures() -> dict[str, int]:
+    """Run id -> step, from ``TACRL_SWEEP_INJECT_FAILURE`` (see the module docstring)."""
     found: dict[str, int] = {}
     for entry in os.environ.get(INJECT_ENV, "").split(","):
         entry = entry.strip()

@@ -1,0 +1,273 @@
+"""Sweeps end to end: grouping into populations, a local sweep with an injected failure,
+resume after a killed sweep and a killed worker, the Ray backend, status and results."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from tacrl.cli import main
+from tacrl.config import RunConfig
+from tacrl.errors import ConfigError
+from tacrl.population import check_compatible
+from tacrl.registry import resolve
+from tacrl.sweep.plan import Manifest, PlannedRun, group_units, read_ledger, run_state
+
+SPEC = """
+name: tiny
+fixed:
+  benchmark.name: quadratic
+  benchmark.dims: 2
+  benchmark.num_tasks: 2
+  total_steps: 240
+  checkpoint_every: 60
+  eval.episodes: 1
+  sac.warmup_steps: 20
+  sac.burnin_steps: 20
+grid:
+  method: [er, 3rl]
+search:
+  sac.lr: {log_uniform: [1.0e-4, 1.0e-2]}
+  sac.batch_size: {int_uniform: [8, 32]}
+  model.hidden_sizes: {choice: [[16, 16]]}
+  eval.every: {fraction_of: total_steps, fraction: 0.5, min: 10}
+"""
+
+
+@pytest.fixture
+def spec_file(tmp_path: Path) -> Path:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(SPEC)
+    return path
+
+
+def _config(method: str, **fields: object) -> RunConfig:
+    config = RunConfig(method=method, total_steps=1000)
+    config.benchmark.dims = 4
+    for path, value in fields.items():
+        group, name = path.split("__")
+        setattr(getattr(config, group), name, value)
+    return resolve(config)
+
+
+def _runs(configs: list[RunConfig]) -> list[PlannedRun]:
+    return [PlannedRun(f"r{i:06d}", i, {}) for i in range(len(configs))]
+
+
+def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
+    configs = [
+        _config("er"),
+        _config("finetuning", sac__batch_size=64),
+        _config("3rl"),
+        _config("3rl", model__history_length=4),
+        _config("er-tx", model__tx_heads=2),
+        _config("er-taskid", benchmark__num_tasks=4),
+        _config("er-taskid", benchmark__num_tasks=8),
+        _config("er", model__hidden_sizes=[32, 32]),
+        _config("mtl"),
+    ]
+    by_width = group_units(_runs(configs), configs, max_size=32)
+    members = {u.unit_id: [configs[int(r[1:])] for r in u.run_ids] for u in by_width}
+    for unit_configs in members.values():
+        check_compatible(unit_configs)  # raises for an incompatible pair
+    sizes = sorted(len(u.run_ids) for u in by_width)
+    # er + finetuning + mtl share one (MLP, width 64); everything else alone.
+    assert sizes == [1, 1, 1, 1, 1, 1, 3]
+    merged = group_units(_runs(configs), configs, max_size=32, by_width=False)
+    assert sorted(len(u.run_ids) for u in merged) == [1, 1, 1, 1, 1, 4]
+    capped = group_units(_runs(configs), configs, max_size=2, by_width=False)
+    assert max(len(u.run_ids) for u in capped) == 2
+    assert sum(len(u.run_ids) for u in capped) == len(configs)
+    # A replay budget below two members' buffers keeps every member alone.
+    tight = group_units(_runs(configs), configs, max_size=32, memory_bytes=1.0)
+    assert all(len(u.run_ids) == 1 for u in tight)
+    with pytest.raises(ConfigError, match="population-size"):
+        group_units(_runs(configs), configs, max_size=0)
+
+
+def _sweep(args: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``tacrl sweep ...`` in a subprocess, as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "tacrl.cli", "sweep", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+        timeout=600,
+    )
+
+
+def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
+    spec_file: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "sweep"
+    done = _sweep(
+        [str(spec_file), "--samples", "4", "--out", str(out), "--workers", "2", "--retries", "1"],
+        env={"TACRL_SWEEP_INJECT_FAILURE": "r000001@100"},
+    )
+    assert done.returncode == 1, done.stderr  # some runs failed
+    manifest = Manifest.read(out)
+    states = {r.run_id: run_state(out, r.run_id) for r in manifest.runs}
+    assert states["r000001"].status == "failed"
+    assert states["r000001"].failures == 2  # the first attempt and one retry
+    assert "injected failure" in (states["r000001"].last_error or "")
+    assert all(s.status == "completed" for rid, s in states.items() if rid != "r000001")
+    summary = json.loads((out / "runs" / "r000001" / "summary.json").read_text())
+    assert summary["error"]["type"] == "RuntimeError" and "Traceback" in summary["error"]["traceback"]
+    # r000001 (3rl) shared a population with r000003 (3rl): that one finished unharmed.
+    first = read_ledger(out, "r000001")[0]
+    assert first["unit"] == read_ledger(out, "r000003")[0]["unit"]
+
+    results = pd.read_csv(out / "results.csv")
+    assert list(results["run_id"]) == [r.run_id for r in manifest.runs]
+    assert dict(zip(results["run_id"], results["status"], strict=True))["r000001"] == "failed"
+    assert results.loc[results["status"] == "completed", "final_global_return"].notna().all()
+    evals = pd.read_csv(out / "evals.csv")
+    assert set(evals["run_id"]) == set(results["run_id"])  # failed runs evaluated before too
+
+    status = _sweep(["status", str(out)])
+    assert "done 3" in status.stdout and "failed 1" in status.stdout, status.stdout
+    assert "r000001: 2 failed attempt(s)" in status.stdout
+
+
+def test_killed_sweep_resumes_without_rerunning_finished_runs(
+    spec_file: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "sweep"
+    args = [str(spec_file), "--samples", "6", "--out", str(out), "--workers", "1"]
+    args += ["--population-size", "1"]  # six units, one after the other
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tacrl.cli", "sweep", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its own process group: driver and workers die together
+    )
+    deadline = time.monotonic() + 300
+    finished: list[str] = []
+    while time.monotonic() < deadline and len(finished) < 2:
+        time.sleep(0.2)
+        if (out / "manifest.json").is_file():
+            runs = Manifest.read(out).runs
+            finished = [r.run_id for r in runs if run_state(out, r.run_id).status == "completed"]
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert 2 <= len(finished) < 6, "the sweep ended before it could be killed"
+    before = {
+        rid: (out / "runs" / rid / "summary.json").stat().st_mtime_ns for rid in finished
+    }
+    again = _sweep(args)
+    assert again.returncode == 0, again.stderr
+    manifest = Manifest.read(out)
+    assert all(run_state(out, r.run_id).status == "completed" for r in manifest.runs)
+    for rid, mtime in before.items():
+        assert (out / "runs" / rid / "summary.json").stat().st_mtime_ns == mtime
+        assert len(read_ledger(out, rid)) == 1  # trained once
+    # A changed sweep in the same directory is refused, naming what differs.
+    changed = _sweep([*args[:-4], "--seed", "1"])
+    assert changed.returncode == 2 and "seed" in changed.stderr
+
+
+def test_a_killed_worker_costs_only_the_steps_since_its_checkpoint(
+    spec_file: Path, tmp_path: Path
+) -> None:
+    spec = spec_file.read_text().replace("total_steps: 240", "total_steps: 3000")
+    spec = spec.replace("checkpoint_every: 60", "checkpoint_every: 300")
+    spec_file.write_text(spec)
+    out = tmp_path / "sweep"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tacrl.cli", "sweep", str(spec_file), "--samples", "1"]
+        + ["--out", str(out), "--workers", "1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    checkpoint = out / "runs" / "r000000" / "checkpoint.pt"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not checkpoint.is_file():
+        time.sleep(0.1)
+    inflight = next((out / "inflight").glob("*.json"))
+    os.kill(json.loads(inflight.read_text())["pid"], signal.SIGKILL)
+    _, stderr = process.communicate(timeout=600)
+    assert process.returncode == 0, stderr
+    first, second = read_ledger(out, "r000000")
+    assert first["outcome"] == "failed" and "SIGKILL" in first["error"]
+    assert second["outcome"] == "completed"
+    assert second["start_step"] >= 300 and second["start_step"] % 300 == 0
+
+
+def test_dry_run_lists_the_manifest_and_trains_nothing(spec_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    code = main(["sweep", str(spec_file), "--samples", "5", "--out", str(out), "--dry-run"])
+    assert code == 0
+    manifest = Manifest.read(out)
+    assert manifest.samples == 5 and len(manifest.runs) == 5
+    assert not any((out / "runs").iterdir())
+    # The same command samples the same configurations; more samples extend the sweep.
+    assert main(["sweep", str(spec_file), "--samples", "5", "--out", str(out), "--dry-run"]) == 0
+    assert Manifest.read(out).runs == manifest.runs
+    assert main(["sweep", str(spec_file), "--samples", "7", "--out", str(out), "--dry-run"]) == 0
+    assert Manifest.read(out).runs[:5] == manifest.runs
+    assert main(["sweep", str(spec_file), "--samples", "3", "--out", str(out), "--dry-run"]) == 2
+
+
+def test_max_steps_caps_runs_and_keeps_a_capped_sweep_apart(
+    spec_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "sweep"
+    args = ["sweep", str(spec_file), "--samples", "2", "--out", str(out), "--dry-run"]
+    assert main([*args, "--max-steps", "100"]) == 0
+    manifest = Manifest.read(out)
+    assert manifest.max_steps == 100
+    assert all(r.run_config().total_steps == 100 for r in manifest.runs)
+    assert main(args) == 2  # the uncapped sweep does not continue the capped one
+    assert "max-steps" in capsys.readouterr().err
+
+
+def test_bad_sweep_input_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    assert main(["sweep", "no-such-spec", "--samples", "2", "--out", str(out)]) == 2
+    assert main(["sweep", "paper-synthetic", "--samples", "0", "--out", str(out)]) == 2
+    assert main(["sweep", "paper-synthetic", "--samples", "2", "--out", str(out), "--retries", "-1"]) == 2
+    assert not out.exists()
+    assert main(["sweep", "status", str(tmp_path / "nothing")]) == 2
+
+
+def test_ray_backend_runs_a_sweep_on_a_local_instance(spec_file: Path, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "sweep"
+    done = _sweep(
+        [str(spec_file), "--samples", "4", "--out", str(out), "--backend", "ray"]
+        + ["--ray-num-cpus", "2", "--max-steps", "120"],
+        env={"TACRL_SWEEP_INJECT_FAILURE": "r000002@50"},
+    )
+    assert done.returncode == 1, done.stderr
+    manifest = Manifest.read(out)
+    states = {r.run_id: run_state(out, r.run_id).status for r in manifest.runs}
+    assert states == {
+        "r000000": "completed",
+        "r000001": "completed",
+        "r000002": "failed",
+        "r000003": "completed",
+    }
+    hosts = {e["pid"] for r in manifest.runs for e in read_ledger(out, r.run_id) if "pid" in e}
+    assert os.getpid() not in hosts  # trained by Ray workers, not the driver
+    assert (out / "results.parquet").is_file()
+    table = pd.read_parquet(out / "results.parquet")
+    assert (table["status"] == "completed").sum() == 3
+
+
+def test_report_reads_a_sweep_results_table(spec_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    assert _sweep([str(spec_file), "--samples", "4", "--out", str(out), "--workers", "2"]).returncode == 0
+    report = tmp_path / "report"
+    assert main(["report", str(out / "results.csv"), "--out", str(report)]) == 0
+    assert (report / "index.html").is_file()
+    html = (report / "index.html").read_text()
+    assert "4 runs" in html or "4</" in html
