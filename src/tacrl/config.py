@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,9 +188,16 @@ def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
     return data
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    """``get_type_hints(cls)``, computed once per dataclass: evaluating the string annotations
+    dominated ``RunConfig.from_dict`` (a sweep validates tens of thousands of configs)."""
+    return get_type_hints(cls)
+
+
 def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
     """Build dataclass ``cls`` from a mapping, refusing unknown keys with a suggestion."""
-    hints = get_type_hints(cls)
+    hints = _type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
