@@ -120,7 +120,8 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
     assert "injected failure" in (states["r000001"].last_error or "")
     assert all(s.status == "completed" for rid, s in states.items() if rid != "r000001")
     summary = json.loads((out / "runs" / "r000001" / "summary.json").read_text())
-    assert summary["error"]["type"] == "RuntimeError" and "Traceback" in summary["error"]["traceback"]
+    assert summary["error"]["type"] == "RuntimeError"
+    assert "Traceback" in summary["error"]["traceback"]
     # r000001 (3rl) shared a population with r000003 (3rl): that one finished unharmed.
     first = read_ledger(out, "r000001")[0]
     assert first["unit"] == read_ledger(out, "r000003")[0]["unit"]
@@ -130,7 +131,8 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
     assert dict(zip(results["run_id"], results["status"], strict=True))["r000001"] == "failed"
     assert results.loc[results["status"] == "completed", "final_global_return"].notna().all()
     evals = pd.read_csv(out / "evals.csv")
-    assert set(evals["run_id"]) == set(results["run_id"])  # failed runs evaluated before too
+    completed = set(results.loc[results["status"] == "completed", "run_id"])
+    assert set(evals["run_id"]) == completed  # r000001 failed before its first evaluation
 
     status = _sweep(["status", str(out)])
     assert "done 3" in status.stdout and "failed 1" in status.stdout, status.stdout
@@ -159,9 +161,7 @@ def test_killed_sweep_resumes_without_rerunning_finished_runs(
     os.killpg(process.pid, signal.SIGKILL)
     process.wait()
     assert 2 <= len(finished) < 6, "the sweep ended before it could be killed"
-    before = {
-        rid: (out / "runs" / rid / "summary.json").stat().st_mtime_ns for rid in finished
-    }
+    before = {rid: (out / "runs" / rid / "summary.json").stat().st_mtime_ns for rid in finished}
     again = _sweep(args)
     assert again.returncode == 0, again.stderr
     manifest = Manifest.read(out)
@@ -181,9 +181,9 @@ def test_a_killed_worker_costs_only_the_steps_since_its_checkpoint(
     spec = spec.replace("checkpoint_every: 60", "checkpoint_every: 300")
     spec_file.write_text(spec)
     out = tmp_path / "sweep"
+    out_flags = ["--out", str(out), "--workers", "1"]
     process = subprocess.Popen(
-        [sys.executable, "-m", "tacrl.cli", "sweep", str(spec_file), "--samples", "1"]
-        + ["--out", str(out), "--workers", "1"],
+        [sys.executable, "-m", "tacrl.cli", "sweep", str(spec_file), "--samples", "1", *out_flags],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -234,7 +234,8 @@ def test_bad_sweep_input_is_refused_before_anything_is_written(tmp_path: Path) -
     out = tmp_path / "sweep"
     assert main(["sweep", "no-such-spec", "--samples", "2", "--out", str(out)]) == 2
     assert main(["sweep", "paper-synthetic", "--samples", "0", "--out", str(out)]) == 2
-    assert main(["sweep", "paper-synthetic", "--samples", "2", "--out", str(out), "--retries", "-1"]) == 2
+    bad_retries = ["--samples", "2", "--out", str(out), "--retries", "-1"]
+    assert main(["sweep", "paper-synthetic", *bad_retries]) == 2
     assert not out.exists()
     assert main(["sweep", "status", str(tmp_path / "nothing")]) == 2
 
@@ -242,9 +243,9 @@ def test_bad_sweep_input_is_refused_before_anything_is_written(tmp_path: Path) -
 def test_ray_backend_runs_a_sweep_on_a_local_instance(spec_file: Path, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     out = tmp_path / "sweep"
+    ray_flags = ["--ray-num-cpus", "2", "--max-steps", "120"]
     done = _sweep(
-        [str(spec_file), "--samples", "4", "--out", str(out), "--backend", "ray"]
-        + ["--ray-num-cpus", "2", "--max-steps", "120"],
+        [str(spec_file), "--samples", "4", "--out", str(out), "--backend", "ray", *ray_flags],
         env={"TACRL_SWEEP_INJECT_FAILURE": "r000002@50"},
     )
     assert done.returncode == 1, done.stderr
@@ -265,7 +266,8 @@ def test_ray_backend_runs_a_sweep_on_a_local_instance(spec_file: Path, tmp_path:
 
 def test_report_reads_a_sweep_results_table(spec_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "sweep"
-    assert _sweep([str(spec_file), "--samples", "4", "--out", str(out), "--workers", "2"]).returncode == 0
+    done = _sweep([str(spec_file), "--samples", "4", "--out", str(out), "--workers", "2"])
+    assert done.returncode == 0, done.stderr
     report = tmp_path / "report"
     assert main(["report", str(out / "results.csv"), "--out", str(report)]) == 0
     assert (report / "index.html").is_file()

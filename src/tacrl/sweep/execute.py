@@ -293,13 +293,21 @@ def make_executor(options: SweepOptions, sweep_dir: Path) -> Executor:
 # --- the local backend ---------------------------------------------------------------------
 
 
-def _child(sweep_dir: str, unit: Unit, runs: list[PlannedRun], threads: int, events: Any) -> None:
+def _child(
+    sweep_dir: str,
+    unit: Unit,
+    runs: list[PlannedRun],
+    threads: int,
+    inject: dict[str, int],
+    events: Any,
+) -> None:
+    """A local worker process: train ``unit``, progress to the driver through ``events``."""
     from tacrl.sweep.worker import run_unit
 
     def report(steps: int) -> None:
         events.put(Event(unit.unit_id, steps=steps))
 
-    run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads)
+    run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads, inject=inject)
 
 
 class LocalExecutor:

@@ -39,13 +39,21 @@ def _import_ray() -> Any:
     return ray
 
 
-def _unit_task(sweep_dir: str, unit: Unit, runs: list[PlannedRun], threads: int, sink: Any) -> None:
+def _unit_task(
+    sweep_dir: str,
+    unit: Unit,
+    runs: list[PlannedRun],
+    threads: int,
+    inject: dict[str, int],
+    sink: Any,
+) -> None:
+    """A Ray task: train ``unit``, progress to the driver through the ``sink`` actor."""
     from tacrl.sweep.worker import run_unit
 
     def report(steps: int) -> None:
         sink.add.remote(unit.unit_id, steps)
 
-    run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads)
+    run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads, inject=inject)
 
 
 class _ProgressSink:
