@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -44,6 +45,9 @@ from tacrl.models.networks import ModelSpec
 from tacrl.population import Population
 from tacrl.registry import resolve
 from tacrl.runner import Runner
+from tacrl.sweep.execute import SweepOptions, memory_budget
+from tacrl.sweep.plan import PlannedRun, group_units, run_id
+from tacrl.sweep.spec import load_spec
 from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100
@@ -180,77 +184,6 @@ def member_bytes(method: str, dims: int, buffer_size: int) -> dict[str, int]:
 
 # --- the paper's synthetic study, grouped into populations ----------------------------------
 
-PAPER_METHODS = (
-    "er",
-    "er-taskid",
-    "er-mh",
-    "er-tamh",
-    "er-tx",
-    "3rl",
-    "3rl-mh",
-    "mtl",
-    "mtl-taskid",
-    "mtl-mh",
-    "mtl-rnn",
-    "mtl-tx",
-    "finetuning",
-    "finetuning-mh",
-)
-
-
-def sample_paper_configs(n: int, seed: int) -> list[dict[str, Any]]:
-    """Settings and hyperparameters as the paper's search (REFERENCE.md section 6): total
-    steps 2k..1.024M, dims 2..32, tasks 2..256 (powers of two), a method, and its draws."""
-    rng = np.random.default_rng(seed)
-    models = {m: resolve(RunConfig(method=m)).model for m in PAPER_METHODS}
-    out = []
-    for _ in range(n):
-        method = str(rng.choice(PAPER_METHODS))
-        out.append(
-            {
-                "method": method,
-                "encoder": models[method].encoder,
-                "head": models[method].head,
-                "steps": int(2000 * 2 ** rng.integers(0, 10)),
-                "dims": int(2 ** rng.integers(1, 6)),
-                "tasks": int(2 ** rng.integers(1, 9)),
-                "hidden": int(rng.choice([8, 16, 32, 64, 128])),
-                "batch": int(rng.integers(2, 257)),
-                "history": int(rng.choice([2, 4, 8, 16])),
-                "tx_hidden": int(rng.choice([8, 16])),
-                "tx_heads": int(rng.choice([1, 2])),
-            }
-        )
-    return out
-
-
-def group_into_populations(
-    configs: list[dict[str, Any]], max_size: int, by_width: bool = True
-) -> list[list[dict]]:
-    """Shape-compatible groups (model type, dims, history and TX sizes, tasks for per-task
-    models, total steps; and the hidden width when ``by_width``, which trades population size
-    for padding), each cut into populations of at most ``max_size``, sorted by width and batch
-    first so that padding stays small."""
-    groups: dict[tuple, list[dict]] = defaultdict(list)
-    for c in configs:
-        history = c["encoder"] in ("rnn", "tx")
-        key = (
-            c["encoder"],
-            c["head"],
-            c["dims"],
-            c["steps"],
-            c["history"] if history else None,
-            (c["tx_hidden"], c["tx_heads"]) if c["encoder"] == "tx" else None,
-            c["tasks"] if c["encoder"] == "taskid" or c["head"] != "single" else None,
-            c["hidden"] if by_width else None,
-        )
-        groups[key].append(c)
-    populations = []
-    for members in groups.values():
-        members.sort(key=lambda c: (c["hidden"], c["batch"]))
-        populations += [members[i : i + max_size] for i in range(0, len(members), max_size)]
-    return populations
-
 
 def project_study(
     measured: dict[tuple[str, int], dict[int, float]],
@@ -259,17 +192,23 @@ def project_study(
     seed: int,
     by_width: bool = True,
 ) -> dict[str, Any]:
-    """Days of this machine for ``runs`` paper runs: all of them sampled, grouped into
-    populations of at most ``max_size`` (:func:`group_into_populations`), each costed.
+    """Days of this machine for ``runs`` paper runs: all of them sampled from the built-in
+    ``paper-synthetic`` sweep spec and grouped into populations as ``tacrl sweep`` groups them
+    (:func:`tacrl.sweep.plan.group_units`: at most ``max_size`` members, the replay memory
+    budget of a sweep with one worker per core of this machine), each costed.
 
     Cost model, from the measurements of this invocation: a lockstep step of a population of
     K costs ``a + b * K * w`` seconds, with ``a`` and ``b`` fitted on the K sweep of the same
     encoder family (MLP or history model) at dims 8, and ``w`` the padded member's update
     FLOPs relative to the measured configuration's (its width and batch padded to the
     population's largest). Stated as an estimate: the FLOPs ratio stands in for all of a
-    member's cost, and member bookkeeping (env steps, replay) is folded into ``b``.
+    member's cost, and member bookkeeping (env steps, replay, evaluation) is folded into ``b``.
     """
-    sample = sample_paper_configs(runs, seed)  # the whole study: populations fill as they would
+    sampled = load_spec("paper-synthetic").sample(runs, seed)  # the whole study
+    planned = [PlannedRun(run_id(s.index), s.index, s.config, s.meta) for s in sampled]
+    configs = {p.run_id: p.run_config() for p in planned}
+    memory = memory_budget(SweepOptions(), os.cpu_count() or 1)
+    units = group_units(planned, list(configs.values()), max_size, memory, by_width)
     reference_flops = {"mlp": update_flops("er", 8), "history": update_flops("3rl", 8)}
     fits = {}
     for family, method in (("mlp", "er"), ("history", "3rl")):
@@ -279,43 +218,43 @@ def project_study(
         fits[family] = (max(a, 0.0), b)
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful = 0.0, 0.0, 0.0
-    populations = group_into_populations(sample, max_size, by_width)
-    for pop in populations:
-        first = pop[0]
-        family = "history" if first["encoder"] in ("rnn", "tx") else "mlp"
-        hidden = max(c["hidden"] for c in pop)
-        batch = max(c["batch"] for c in pop)
+    for unit in units:
+        members = [configs[rid] for rid in unit.run_ids]
+        first = members[0]
+        family = "history" if first.model.encoder in ("rnn", "tx") else "mlp"
+        hidden = max(c.model.hidden_sizes[0] for c in members)
+        batch = max(c.sac.batch_size for c in members)
+        model = first.model
         # An update's matmul FLOPs are linear in the batch: count them once at batch 128.
-        key = (
-            first["method"],
-            first["dims"],
-            hidden,
-            first["history"],
-            first["tx_hidden"],
-            first["tx_heads"],
-        )
+        key = (first.method, first.benchmark.dims, hidden, model.history_length)
+        key += (model.tx_hidden_size, model.tx_heads)
         if key not in flops_cache:
             extra = (
                 {
-                    "tx_hidden_size": first["tx_hidden"],
-                    "tx_heads": first["tx_heads"],
+                    "tx_hidden_size": model.tx_hidden_size,
+                    "tx_heads": model.tx_heads,
                     "tx_dropout": 0.0,
                 }
-                if first["encoder"] == "tx"
+                if model.encoder == "tx"
                 else {}
             )
             flops_cache[key] = update_flops(
-                first["method"], first["dims"], (hidden, hidden), 128, first["history"], **extra
+                first.method,
+                first.benchmark.dims,
+                (hidden, hidden),
+                128,
+                model.history_length,
+                **extra,
             )
         w = flops_cache[key] * batch / 128 / reference_flops[family]
         a, b = fits[family]
-        total_seconds += first["steps"] * (a + b * len(pop) * w)
-        padded += len(pop) * hidden * batch
-        useful += sum(c["hidden"] * c["batch"] for c in pop)
-    sizes = [len(p) for p in populations]
+        total_seconds += first.total_steps * (a + b * len(members) * w)
+        padded += len(members) * hidden * batch
+        useful += sum(c.model.hidden_sizes[0] * c.sac.batch_size for c in members)
+    sizes = [len(u.run_ids) for u in units]
     return {
         "runs": runs,
-        "populations": len(populations),
+        "populations": len(units),
         "mean_population_size": float(np.mean(sizes)),
         "share_of_runs_in_populations_of_8_or_more": float(
             sum(s for s in sizes if s >= 8) / sum(sizes)

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import queue
 import signal
 import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -127,7 +127,9 @@ def run_sweep(
     configs = {rid: r.run_config() for rid, r in planned.items()}
     todo = [rid for rid in planned if _needs_work(sweep_dir, rid, options.retries)]
     executor = executor if executor is not None else make_executor(options, sweep_dir)
-    memory = _memory_budget(options, executor.capacity)
+    # Ray: nodes are taken to be like this one (``--memory-per-unit`` says otherwise).
+    sharing = executor.capacity if options.backend == "local" else (os.cpu_count() or 1)
+    memory = memory_budget(options, sharing)
 
     def units_of(run_ids: list[str], alone: bool) -> list[Unit]:
         runs = [planned[rid] for rid in run_ids]
@@ -270,7 +272,9 @@ def count_states(sweep_dir: Path, manifest: Manifest, retries: int | None = None
     return counts
 
 
-def _memory_budget(options: SweepOptions, capacity: int) -> float:
+def memory_budget(options: SweepOptions, capacity: int) -> float:
+    """Bytes of replay one unit may hold: ``memory_per_unit_gb``, else 80 % of this machine's
+    RAM shared by ``capacity`` units at once."""
     if options.memory_per_unit_gb is not None:
         return options.memory_per_unit_gb * 2**30
     try:
@@ -299,21 +303,23 @@ def _child(
     runs: list[PlannedRun],
     threads: int,
     inject: dict[str, int],
-    events: Any,
+    events: Connection,
 ) -> None:
     """A local worker process: train ``unit``, progress to the driver through ``events``."""
     from tacrl.sweep.worker import run_unit
 
     def report(steps: int) -> None:
-        events.put(Event(unit.unit_id, steps=steps))
+        events.send(Event(unit.unit_id, steps=steps))
 
     run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads, inject=inject)
+    events.close()
 
 
 class LocalExecutor:
     """Each unit in its own worker process (forked from a server that has tacrl imported, so a
     start costs milliseconds), ``workers`` at a time; a worker that dies (SIGKILL, out of
-    memory) is reported with its exit signal and the other workers go on."""
+    memory) is reported with its exit signal and the other workers go on. The driver wakes as
+    soon as a worker reports or ends (it waits on their pipes and process sentinels)."""
 
     def __init__(self, sweep_dir: Path, workers: int, threads: int = 1) -> None:
         from tacrl.sweep.worker import injected_failures
@@ -324,58 +330,65 @@ class LocalExecutor:
         self.threads = threads
         self._context = multiprocessing.get_context("forkserver")
         self._context.set_forkserver_preload(["tacrl.sweep.worker"])
-        self._queue: Any = self._context.Queue()
-        self._processes: dict[str, Any] = {}
+        self._workers: dict[str, tuple[Any, Connection]] = {}
 
     def submit(self, unit: Unit, runs: Sequence[PlannedRun]) -> None:
+        reader, writer = self._context.Pipe(duplex=False)
         process = self._context.Process(
             target=_child,
-            args=(self.sweep_dir, unit, list(runs), self.threads, self.inject, self._queue),
+            args=(self.sweep_dir, unit, list(runs), self.threads, self.inject, writer),
             name=f"tacrl-sweep-{unit.unit_id}",
         )
         process.start()
-        self._processes[unit.unit_id] = process
+        writer.close()  # the child holds the only writing end: EOF when it ends
+        self._workers[unit.unit_id] = (process, reader)
 
     def events(self, timeout: float) -> list[Event]:
+        if not self._workers:
+            time.sleep(timeout)
+            return []
+        handles = [process.sentinel for process, _ in self._workers.values()]
+        handles += [reader for _, reader in self._workers.values() if not reader.closed]
+        wait(handles, timeout)
         events: list[Event] = []
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                events.append(self._queue.get(timeout=max(0.0, deadline - time.monotonic())))
-            except queue.Empty:
-                break
-            if time.monotonic() >= deadline:
-                break
-        for unit_id, process in list(self._processes.items()):
+        for unit_id, (process, reader) in list(self._workers.items()):
+            events.extend(_drain(reader))
             if process.is_alive():
                 continue
             process.join()
-            del self._processes[unit_id]
-            events.extend(self._drain())  # its last progress reports, before its end
+            events.extend(_drain(reader))  # its last progress reports, before its end
+            del self._workers[unit_id]
             code = process.exitcode
             error = None if code == 0 else _exit_reason(code)
             events.append(Event(unit_id, done=True, error=error))
         return events
 
-    def _drain(self) -> list[Event]:
-        events = []
-        while True:
-            try:
-                events.append(self._queue.get_nowait())
-            except queue.Empty:
-                return events
-
     def interrupt(self) -> None:
-        for process in self._processes.values():
+        for process, _ in self._workers.values():
             if process.is_alive() and process.pid is not None:
                 os.kill(process.pid, signal.SIGTERM)
 
     def close(self) -> None:
-        for process in self._processes.values():
+        for process, reader in self._workers.values():
             process.join(timeout=60)
             if process.is_alive():
                 process.kill()
-        self._queue.close()
+            if not reader.closed:
+                reader.close()
+
+
+def _drain(reader: Connection) -> list[Event]:
+    """Every event waiting in ``reader``; closes it at EOF (its worker is ending), so that the
+    driver does not wake for it again."""
+    events = []
+    if reader.closed:
+        return events
+    try:
+        while reader.poll():
+            events.append(reader.recv())
+    except (EOFError, OSError):
+        reader.close()
+    return events
 
 
 def _exit_reason(code: int | None) -> str:
@@ -396,7 +409,7 @@ def plan_units(sweep_dir: Path, manifest: Manifest, options: SweepOptions) -> li
         todo,
         [r.run_config() for r in todo],
         options.population_size,
-        _memory_budget(options, workers),
+        memory_budget(options, workers),
         options.by_width,
     )
 
