@@ -192,6 +192,35 @@ def test_a_diverging_member_stops_alone(tmp_path: Path) -> None:
         _assert_same(results[index].metrics, _solo(configs[index])[0])
 
 
+class _RaisingAfter(gym.Wrapper):
+    """Raises at step ``after`` (an env that breaks mid-run)."""
+
+    def __init__(self, env: gym.Env, after: int) -> None:
+        super().__init__(env)
+        self.steps, self.after = 0, after
+
+    def step(self, action: Any) -> Any:
+        self.steps += 1
+        if self.steps == self.after:
+            raise RuntimeError("the env broke")
+        return self.env.step(action)
+
+
+def test_a_member_whose_env_raises_fails_alone(tmp_path: Path) -> None:
+    configs = [_config("3rl", s) for s in range(3)]
+    population = Population(configs, [tmp_path / f"m{s}" for s in range(3)], progress=False)
+    runner = population.runners[1]
+    runner.train_envs[0] = _RaisingAfter(runner.benchmark.tasks[0].make_env(), after=60)
+    runner.train_envs[0].reset(seed=runner.env_seed)
+    results = population.run()
+    assert [r.summary["status"] for r in results] == ["completed", "failed", "completed"]
+    error = json.loads((tmp_path / "m1" / "summary.json").read_text())["error"]
+    assert error["type"] == "RuntimeError" and error["message"] == "the env broke"
+    assert error["step"] == 59 and "Traceback" in error["traceback"]
+    for index in (0, 2):  # the others are untouched by it
+        _assert_same(results[index].metrics, _solo(configs[index])[0])
+
+
 KILL_SCRIPT = """
 import os, signal, sys
 from tacrl.runner import Runner

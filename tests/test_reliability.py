@@ -267,6 +267,32 @@ def test_nan_in_a_loss_stops_the_run_as_diverged(tmp_path: Path) -> None:
     assert pd.read_csv(out / "metrics.csv")["step"].tolist() == [50, 100]
 
 
+def test_an_exception_in_training_is_recorded_as_failed(tmp_path: Path) -> None:
+    cfg = _tiny_config("er")
+    cfg.checkpoint_every = 40
+    out = tmp_path / "run"
+    runner = Runner(cfg, out, progress=False)
+    original = runner.strategy.sample_batch
+
+    def broken(batch_size: int):  # type: ignore[no-untyped-def]
+        if runner.step == 90:
+            raise MemoryError("replay exploded")
+        return original(batch_size)
+
+    runner.strategy.sample_batch = broken  # type: ignore[method-assign]
+    with pytest.raises(MemoryError):
+        runner.run()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["steps_done"] == 90
+    assert summary["error"]["type"] == "MemoryError"
+    assert summary["error"]["message"] == "replay exploded"
+    assert (
+        "sample_batch" in summary["error"]["traceback"] or "broken" in summary["error"]["traceback"]
+    )
+    assert load_checkpoint(out / CHECKPOINT_NAME)["step"] == 80  # kept for a retry
+    assert pd.read_csv(out / "metrics.csv")["step"].tolist() == [50]
+
+
 def test_unwritable_output_directory_is_reported_before_training(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
