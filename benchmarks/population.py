@@ -191,11 +191,12 @@ def project_study(
     max_size: int,
     seed: int,
     by_width: bool = True,
+    spec: str = "paper-synthetic",
 ) -> dict[str, Any]:
-    """Days of this machine for ``runs`` paper runs: all of them sampled from the built-in
-    ``paper-synthetic`` sweep spec and grouped into populations as ``tacrl sweep`` groups them
-    (:func:`tacrl.sweep.plan.group_units`: at most ``max_size`` members, the replay memory
-    budget of a sweep with one worker per core of this machine), each costed.
+    """Days of one core of this machine for ``runs`` runs of a sweep spec (the paper's study by
+    default): all of them sampled from the spec and grouped into populations as ``tacrl sweep``
+    groups them (:func:`tacrl.sweep.plan.group_units`: at most ``max_size`` members, the replay
+    memory budget of a sweep with one worker per core of this machine), each costed.
 
     Cost model, from the measurements of this invocation: a lockstep step of a population of
     K costs ``a + b * K * w`` seconds, with ``a`` and ``b`` fitted on the K sweep of the same
@@ -204,7 +205,7 @@ def project_study(
     population's largest). Stated as an estimate: the FLOPs ratio stands in for all of a
     member's cost, and member bookkeeping (env steps, replay, evaluation) is folded into ``b``.
     """
-    sampled = load_spec("paper-synthetic").sample(runs, seed)  # the whole study
+    sampled = load_spec(spec).sample(runs, seed)  # the whole study
     planned = [PlannedRun(run_id(s.index), s.index, s.config, s.meta) for s in sampled]
     configs = {p.run_id: p.run_config() for p in planned}
     memory = memory_budget(SweepOptions(), os.cpu_count() or 1)
@@ -217,7 +218,7 @@ def project_study(
         b, a = np.polyfit(sizes, seconds, 1)
         fits[family] = (max(a, 0.0), b)
     flops_cache: dict[tuple, float] = {}
-    total_seconds, padded, useful = 0.0, 0.0, 0.0
+    total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     for unit in units:
         members = [configs[rid] for rid in unit.run_ids]
         first = members[0]
@@ -248,11 +249,14 @@ def project_study(
             )
         w = flops_cache[key] * batch / 128 / reference_flops[family]
         a, b = fits[family]
-        total_seconds += first.total_steps * (a + b * len(members) * w)
+        seconds = first.total_steps * (a + b * len(members) * w)
+        total_seconds += seconds
+        longest = max(longest, seconds)
         padded += len(members) * hidden * batch
         useful += sum(c.model.hidden_sizes[0] * c.sac.batch_size for c in members)
     sizes = [len(u.run_ids) for u in units]
     return {
+        "spec": spec,
         "runs": runs,
         "populations": len(units),
         "mean_population_size": float(np.mean(sizes)),
@@ -260,7 +264,9 @@ def project_study(
             sum(s for s in sizes if s >= 8) / sum(sizes)
         ),
         "padding_waste_hidden_x_batch": 1.0 - useful / padded,
-        "projected_days": total_seconds / 86400,
+        "projected_days": total_seconds / 86400,  # one core
+        # The makespan on a cluster with a core for every population: its longest population.
+        "longest_population_days": longest / 86400,
         "paper_days": 10260,
         "grouped_by_width": by_width,
         "cost_model": "lockstep step = a + b*K*(padded FLOPs / measured FLOPs), fitted here",
@@ -276,6 +282,12 @@ def main() -> None:
         type=Path,
         help="only project the study, from the measurements of an earlier --out JSON",
     )
+    parser.add_argument(
+        "--study-spec", default="paper-synthetic", help="the sweep spec to project (--study-from)"
+    )
+    parser.add_argument(
+        "--study-runs", type=int, default=82_160, help="runs to project (--study-from)"
+    )
     args = parser.parse_args()
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
@@ -284,7 +296,8 @@ def main() -> None:
             if isinstance(row["K"], int):
                 measured[(row["method"], row["dims"])][row["K"]] = row["member_steps_per_s"]
         for by_width in (True, False):
-            print(json.dumps(project_study(measured, 82_160, 32, 0, by_width), indent=2))
+            study = project_study(measured, args.study_runs, 32, 0, by_width, args.study_spec)
+            print(json.dumps(study, indent=2))
         return
     sizes = (1, 8) if args.quick else (1, 8, 32, 128)
     steps = BURNIN + (40 if args.quick else 300)

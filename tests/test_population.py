@@ -24,6 +24,7 @@ from tacrl.cli import main
 from tacrl.config import RunConfig
 from tacrl.errors import ConfigError
 from tacrl.population import Population, expand_members, parse_seeds, run_population
+from tacrl.registry import METHODS as METHOD_TABLE
 from tacrl.runner import Runner
 
 STEPS = 240
@@ -61,7 +62,18 @@ def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
         )
 
 
-METHODS = ["er", "3rl", "finetuning", "mtl", "independent", "er-mh", "er-tamh", "er-tx"]
+METHODS = [
+    "er",
+    "3rl",
+    "finetuning",
+    "mtl",
+    "independent",
+    "er-mh",
+    "er-tamh",
+    "er-tx",
+    "er-taskid",
+    "mtl-rnn",
+]
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -348,3 +360,15 @@ def test_configs_that_cannot_share_a_population_are_refused_by_name(
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         Population([_config("er", 0), _config("er", 1, **change)], [tmp_path / "a", tmp_path / "b"])
     assert not (tmp_path / "a").exists()  # refused before anything is written
+
+
+@pytest.mark.parametrize("method", sorted(METHOD_TABLE))
+def test_every_method_trains_as_a_population_of_mixed_members(method: str) -> None:
+    """A sweep groups any method into populations: each must run under vmap (a TaskID
+    encoder built on F.one_hot did not), with mixed batch sizes and widths."""
+    configs = [
+        _config(method, 0, model__hidden_sizes=[8, 8], sac__batch_size=8),
+        _config(method, 1, sac__batch_size=12),
+    ]
+    results = run_population(configs, progress=False)
+    assert [r.summary["status"] for r in results] == ["completed", "completed"]

@@ -273,3 +273,45 @@ def test_report_reads_a_sweep_results_table(spec_file: Path, tmp_path: Path) -> 
     assert (report / "index.html").is_file()
     html = (report / "index.html").read_text()
     assert "4 runs" in html or "4</" in html
+
+
+def test_sigterm_to_the_driver_checkpoints_every_run_and_a_rerun_finishes(
+    spec_file: Path, tmp_path: Path
+) -> None:
+    spec_file.write_text(spec_file.read_text().replace("total_steps: 240", "total_steps: 3000"))
+    out = tmp_path / "sweep"
+    args = [str(spec_file), "--samples", "2", "--out", str(out), "--workers", "2"]
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tacrl.cli", "sweep", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and len(list(out.glob("runs/*/checkpoint.pt"))) < 2:
+        time.sleep(0.1)
+    process.send_signal(signal.SIGTERM)  # the driver only: it stops its workers
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130, stderr
+    assert "run the same command again" in stderr
+    manifest = Manifest.read(out)
+    assert {run_state(out, r.run_id).status for r in manifest.runs} == {"interrupted"}
+    assert set(pd.read_csv(out / "results.csv")["status"]) == {"interrupted"}
+    again = _sweep(args)
+    assert again.returncode == 0, again.stderr
+    for run in manifest.runs:
+        assert run_state(out, run.run_id).status == "completed"
+        assert read_ledger(out, run.run_id)[-1]["start_step"] > 0  # resumed, not restarted
+
+
+def test_the_ray_backend_without_ray_installed_is_refused_in_one_line(
+    spec_file: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    out = tmp_path / "sweep"
+    code = main(["sweep", str(spec_file), "--samples", "2", "--out", str(out), "--backend", "ray"])
+    assert code == 2
+    assert "pip install 'tacrl[ray]'" in capsys.readouterr().err

@@ -51,7 +51,10 @@ class TaskIdEncoder(ContextEncoder):
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
         if task is None:
             raise ValueError("TaskIdEncoder needs the task ID")
-        return F.one_hot(task, self.num_tasks).float()
+        # A comparison, not F.one_hot: that checks its input's range with .item(), which vmap
+        # (populations) cannot batch; the values are the same.
+        slots = torch.arange(self.num_tasks, device=task.device)
+        return (task.unsqueeze(-1) == slots).float()
 
 
 class GRUEncoder(ContextEncoder):

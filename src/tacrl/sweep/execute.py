@@ -41,6 +41,7 @@ from tacrl.sweep.plan import (
     Unit,
     append_ledger,
     group_units,
+    live_inflight_runs,
     read_ledger,
     run_state,
 )
@@ -251,11 +252,9 @@ def _record_death(sweep_dir: Path, unit: Unit, error: str) -> None:
 
 
 def count_states(sweep_dir: Path, manifest: Manifest, retries: int | None = None) -> dict[str, int]:
-    """``done`` (completed or diverged), ``running``, ``failed`` (the last attempt failed; with
-    ``retries`` given, only runs with none left), ``left`` (everything else), and ``diverged``
-    (a part of done)."""
-    from tacrl.sweep.plan import live_inflight_runs
-
+    """``done`` (completed or diverged), ``running``, ``failed`` (the latest attempt failed;
+    with ``retries`` given, only runs with no retry left), ``left`` (everything else), and
+    ``diverged`` (a part of done)."""
     live = live_inflight_runs(sweep_dir)
     counts = {"done": 0, "running": 0, "failed": 0, "left": 0, "diverged": 0}
     for run in manifest.runs:
@@ -265,7 +264,7 @@ def count_states(sweep_dir: Path, manifest: Manifest, retries: int | None = None
             counts["diverged"] += state.status == "diverged"
         elif run.run_id in live:
             counts["running"] += 1
-        elif state.failures and (retries is None or state.failures > retries):
+        elif state.last_failed and (retries is None or state.failures > retries):
             counts["failed"] += 1
         else:
             counts["left"] += 1

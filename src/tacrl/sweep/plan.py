@@ -26,7 +26,7 @@ import os
 import socket
 import time
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -173,6 +173,7 @@ class RunState:
     failures: int
     last_error: str | None
     steps_done: int
+    last_failed: bool = False  # whether the latest attempt ended in a failure
 
 
 def read_ledger(sweep_dir: Path, rid: str) -> list[dict[str, Any]]:
@@ -194,9 +195,12 @@ def run_state(sweep_dir: Path, rid: str) -> RunState:
         summary = json.loads((run_dir(sweep_dir, rid) / "summary.json").read_text())
     except (OSError, ValueError):
         summary = {}
-    failures = [e for e in read_ledger(sweep_dir, rid) if e.get("outcome") == "failed"]
+    ledger = read_ledger(sweep_dir, rid)
+    failures = [e for e in ledger if e.get("outcome") == "failed"]
     last = failures[-1].get("error") if failures else None
-    return RunState(summary.get("status"), len(failures), last, int(summary.get("steps_done", 0)))
+    last_failed = bool(ledger) and ledger[-1].get("outcome") == "failed"
+    steps = int(summary.get("steps_done", 0))
+    return RunState(summary.get("status"), len(failures), last, steps, last_failed)
 
 
 # --- units: shape-compatible runs trained as one population ---------------------------------
@@ -335,7 +339,3 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
-
-
-def ids(runs: Iterable[PlannedRun]) -> list[str]:
-    return [r.run_id for r in runs]

@@ -32,6 +32,7 @@ import signal
 import socket
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,6 @@ from tacrl.population import Population
 from tacrl.runner import Runner
 from tacrl.sweep.plan import (
     FINAL_STATUSES,
-    INFLIGHT_DIR,
     MANIFEST,
     PlannedRun,
     Unit,
@@ -104,6 +104,8 @@ def run_unit(
             "workers write their runs there, so it must be on storage every node shares"
         )
     torch.set_num_threads(threads)
+    # Said once in docs/population.md rather than by every TX population's process.
+    warnings.filterwarnings("ignore", message="There is a performance drop because we have not")
     inflight = mark_inflight(sweep_dir, unit)
     started = time.time()
     progress = _Throttle(on_steps, inflight)
@@ -135,7 +137,7 @@ def run_unit(
         elif error is not None and state.status not in FINAL_STATUSES:
             entry.update(outcome="failed", error=error, scope="unit")
         append_ledger(sweep_dir, planned.run_id, entry)
-    (sweep_dir / INFLIGHT_DIR / inflight.name).unlink(missing_ok=True)
+    inflight.unlink(missing_ok=True)
     return statuses
 
 
