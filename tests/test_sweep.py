@@ -109,7 +109,7 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
 ) -> None:
     out = tmp_path / "sweep"
     done = _sweep(
-        [str(spec_file), "--samples", "4", "--out", str(out), "--workers", "2", "--retries", "1"],
+        [str(spec_file), "--samples", "6", "--out", str(out), "--workers", "2", "--retries", "1"],
         env={"TACRL_SWEEP_INJECT_FAILURE": "r000001@100"},
     )
     assert done.returncode == 1, done.stderr  # some runs failed
@@ -122,9 +122,14 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
     summary = json.loads((out / "runs" / "r000001" / "summary.json").read_text())
     assert summary["error"]["type"] == "RuntimeError"
     assert "Traceback" in summary["error"]["traceback"]
-    # r000001 (3rl) shared a population with r000003 (3rl): that one finished unharmed.
-    first = read_ledger(out, "r000001")[0]
-    assert first["unit"] == read_ledger(out, "r000003")[0]["unit"]
+    # r000001 failed inside a population (three runs of one method): the others of it
+    # completed in that same attempt, unharmed.
+    unit = read_ledger(out, "r000001")[0]["unit"]
+    partners = [
+        rid for rid in states if rid != "r000001" and read_ledger(out, rid)[0]["unit"] == unit
+    ]
+    assert len(partners) == 2
+    assert all(read_ledger(out, rid)[0]["outcome"] == "completed" for rid in partners)
 
     results = pd.read_csv(out / "results.csv")
     assert list(results["run_id"]) == [r.run_id for r in manifest.runs]
@@ -135,7 +140,7 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
     assert set(evals["run_id"]) == completed  # r000001 failed before its first evaluation
 
     status = _sweep(["status", str(out)])
-    assert "done 3" in status.stdout and "failed 1" in status.stdout, status.stdout
+    assert "done 5" in status.stdout and "failed 1" in status.stdout, status.stdout
     assert "r000001: 2 failed attempt(s)" in status.stdout
 
 

@@ -54,6 +54,10 @@ from tacrl.sweep.plan import (
 )
 
 INJECT_ENV = "TACRL_SWEEP_INJECT_FAILURE"
+# Fewer runs than this train one after another as single runs: a population of two is slower
+# than two single runs (0.6x for MLPs, 0.85x with a GRU), of three about as fast
+# (benchmarks/README.md, "Sweeps").
+MIN_POPULATION = 3
 PROGRESS_EVERY_S = 1.0
 
 
@@ -121,6 +125,8 @@ def run_unit(
     for planned in runs:
         state = run_state(sweep_dir, planned.run_id)
         statuses[planned.run_id] = state.status
+        if planned.run_id not in start_steps and error is None:
+            continue  # not started by this attempt (done before, or the unit was stopped)
         entry: dict[str, Any] = {
             "unit": unit.unit_id,
             "host": socket.gethostname(),
@@ -152,15 +158,18 @@ def _train(
     configs = [planned.run_config() for planned in runs]
     dirs = [run_dir(sweep_dir, planned.run_id) for planned in runs]
     resume = [(d / "config.yaml").is_file() for d in dirs]
-    if len(runs) == 1:  # a population of one costs more than the single-run loop
-        if run_state(sweep_dir, runs[0].run_id).status == "completed":
-            return
-        runner = Runner(configs[0], dirs[0], overwrite=True, resume=resume[0], progress=False)
-        start_steps[runs[0].run_id] = runner.step
-        _inject(runner, injected.get(runs[0].run_id))
-        # A divergence or failure is written to its summary.json: nothing more to do here.
-        with contextlib.suppress(Exception):
-            runner.run(on_steps=progress)
+    if len(runs) < MIN_POPULATION:
+        for planned, config, out, again in zip(runs, configs, dirs, resume, strict=True):
+            if run_state(sweep_dir, planned.run_id).status == "completed":
+                continue
+            runner = Runner(config, out, overwrite=True, resume=again, progress=False)
+            start_steps[planned.run_id] = runner.step
+            _inject(runner, injected.get(planned.run_id))
+            # A divergence or failure is written to its summary.json: nothing more to do here.
+            with contextlib.suppress(Exception):
+                result = runner.run(on_steps=progress)
+                if result.summary["status"] == "interrupted":
+                    return  # SIGTERM/SIGINT: the unit stops, the next runs wait for a re-run
         return
     population = Population(configs, dirs, overwrite=True, resume=resume, progress=False)
     for index, runner in population.runners.items():
