@@ -48,6 +48,7 @@ from tacrl.runner import Runner
 from tacrl.sweep.execute import SweepOptions, memory_budget
 from tacrl.sweep.plan import PlannedRun, group_units, run_id
 from tacrl.sweep.spec import load_spec
+from tacrl.sweep.worker import MIN_POPULATION
 from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100
@@ -186,7 +187,7 @@ def member_bytes(method: str, dims: int, buffer_size: int) -> dict[str, int]:
 
 
 def project_study(
-    measured: dict[tuple[str, int], dict[int, float]],
+    measured: dict[tuple[str, int], dict[int | str, float]],
     runs: int,
     max_size: int,
     seed: int,
@@ -199,8 +200,10 @@ def project_study(
     memory budget of a sweep with one worker per core of this machine), each costed.
 
     Cost model, from the measurements of this invocation: a lockstep step of a population of
-    K costs ``a + b * K * w`` seconds, with ``a`` and ``b`` fitted on the K sweep of the same
-    encoder family (MLP or history model) at dims 8, and ``w`` the padded member's update
+    K >= ``MIN_POPULATION`` costs ``a + b * K * w`` seconds (smaller units train their runs
+    one after another, each step ``w / single-run rate``), with ``a`` and ``b`` fitted on the
+    K sweep of the same encoder family (MLP or history model) at dims 8, and ``w`` the padded
+    member's update
     FLOPs relative to the measured configuration's (its width and batch padded to the
     population's largest). Stated as an estimate: the FLOPs ratio stands in for all of a
     member's cost, and member bookkeeping (env steps, replay, evaluation) is folded into ``b``.
@@ -213,7 +216,7 @@ def project_study(
     reference_flops = {"mlp": update_flops("er", 8), "history": update_flops("3rl", 8)}
     fits = {}
     for family, method in (("mlp", "er"), ("history", "3rl")):
-        sizes = sorted(measured[(method, 8)])
+        sizes = sorted(k for k in measured[(method, 8)] if isinstance(k, int))
         seconds = [s / measured[(method, 8)][s] for s in sizes]  # per lockstep step
         b, a = np.polyfit(sizes, seconds, 1)
         fits[family] = (max(a, 0.0), b)
@@ -249,7 +252,11 @@ def project_study(
             )
         w = flops_cache[key] * batch / 128 / reference_flops[family]
         a, b = fits[family]
-        seconds = first.total_steps * (a + b * len(members) * w)
+        if len(members) < MIN_POPULATION:  # trained one after another as single runs
+            single = measured[("er" if family == "mlp" else "3rl", 8)]["single"]
+            seconds = first.total_steps * len(members) * w / single
+        else:
+            seconds = first.total_steps * (a + b * len(members) * w)
         total_seconds += seconds
         longest = max(longest, seconds)
         padded += len(members) * hidden * batch
@@ -291,10 +298,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
-        measured: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+        measured: dict[tuple[str, int], dict[int | str, float]] = defaultdict(dict)
         for row in saved["rows"]:
-            if isinstance(row["K"], int):
-                measured[(row["method"], row["dims"])][row["K"]] = row["member_steps_per_s"]
+            if isinstance(row["K"], int) or row["K"] == "single run":
+                size = row["K"] if isinstance(row["K"], int) else "single"
+                measured[(row["method"], row["dims"])][size] = row["member_steps_per_s"]
         for by_width in (True, False):
             study = project_study(measured, args.study_runs, 32, 0, by_width, args.study_spec)
             print(json.dumps(study, indent=2))
@@ -310,6 +318,7 @@ def main() -> None:
         sb3 = time_sb3(dims, steps)
         for method in ("er", "3rl"):
             single = time_single(method, dims, steps)
+            measured[(method, dims)]["single"] = single
             flops = update_flops(method, dims)
             for size in sizes:
                 # Fewer lockstep steps for the largest populations: the rate is steady.
