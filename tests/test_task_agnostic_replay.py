@@ -157,8 +157,8 @@ def test_end_to_end_through_the_cli(method: str, tmp_path: Path) -> None:
     assert "recent_steps: 30" in (out / "config.yaml").read_text()
 
 
-class Killed(Exception):
-    pass
+class Killed(BaseException):
+    """Stands for a SIGKILL (a BaseException: a failed run's record does not catch it)."""
 
 
 @pytest.mark.parametrize("method", ["er-ta", "3rl-ta"])

@@ -198,8 +198,9 @@ def test_multitask_runs_never_signal_a_switch() -> None:
     assert not any(row["cut_by_task_switch"] for row in runner.episode_rows)
 
 
-class Killed(Exception):
-    """Stands for a SIGKILL right after a checkpoint: nothing else reaches the disk."""
+class Killed(BaseException):
+    """Stands for a SIGKILL right after a checkpoint: nothing else reaches the disk (a
+    BaseException, so that the runner's record of a failed run does not catch it)."""
 
 
 @pytest.mark.parametrize("alignment", ["aligned", "cut"])
