@@ -173,7 +173,9 @@ def test_killed_sweep_resumes_without_rerunning_finished_runs(
     assert all(run_state(out, r.run_id).status == "completed" for r in manifest.runs)
     for rid, mtime in before.items():
         assert (out / "runs" / rid / "summary.json").stat().st_mtime_ns == mtime
-        assert len(read_ledger(out, rid)) == 1  # trained once
+        # Trained once: no attempt after the kill (the kill may even have come between the
+        # run's completion and its worker's ledger entry).
+        assert len(read_ledger(out, rid)) <= 1
     # A changed sweep in the same directory is refused, naming what differs.
     changed = _sweep([*args[:-4], "--seed", "1"])
     assert changed.returncode == 2 and "seed" in changed.stderr
