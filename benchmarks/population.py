@@ -64,10 +64,10 @@ def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:
     return dataclasses.replace(benchmark, tasks=tasks)
 
 
-def config(method: str, dims: int, seed: int, steps: int) -> RunConfig:
+def config(method: str, dims: int, seed: int, steps: int, hidden: int = 64) -> RunConfig:
     cfg = RunConfig(method=method, total_steps=steps, seed=seed, torch_threads=1)
     cfg.benchmark.num_tasks, cfg.benchmark.dims = 2, dims
-    cfg.model.hidden_sizes = [64, 64]
+    cfg.model.hidden_sizes = [hidden, hidden]
     cfg.model.history_length = 8
     cfg.sac.batch_size = 128
     cfg.sac.warmup_steps = cfg.sac.burnin_steps = BURNIN
@@ -82,9 +82,9 @@ def _rate(times: list[float], steps: int, members: int = 1) -> float:
     return members * (len(window) - 1) / (window[-1] - window[0])
 
 
-def time_single(method: str, dims: int, steps: int) -> float:
+def time_single(method: str, dims: int, steps: int, hidden: int = 64) -> float:
     times: list[float] = []
-    runner = Runner(config(method, dims, 0, steps), progress=False)
+    runner = Runner(config(method, dims, 0, steps, hidden), progress=False)
     runner.benchmark = _clocked(runner.benchmark, times)
     runner.run()
     return _rate(times, steps)
@@ -188,38 +188,46 @@ def member_bytes(method: str, dims: int, buffer_size: int) -> dict[str, int]:
 
 def project_study(
     measured: dict[tuple[str, int], dict[int | str, float]],
+    by_width_rates: dict[str, dict[int, float]],
     runs: int,
     max_size: int,
     seed: int,
     by_width: bool = True,
     spec: str = "paper-synthetic",
+    max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Days of one core of this machine for ``runs`` runs of a sweep spec (the paper's study by
     default): all of them sampled from the spec and grouped into populations as ``tacrl sweep``
     groups them (:func:`tacrl.sweep.plan.group_units`: at most ``max_size`` members, the replay
     memory budget of a sweep with one worker per core of this machine), each costed.
 
-    Cost model, from the measurements of this invocation: a lockstep step of a population of
-    K >= ``MIN_POPULATION`` costs ``a + b * K * w`` seconds (smaller units train their runs
-    one after another, each step ``w / single-run rate``), with ``a`` and ``b`` fitted on the
-    K sweep of the same encoder family (MLP or history model) at dims 8, and ``w`` the padded
-    member's update
-    FLOPs relative to the measured configuration's (its width and batch padded to the
-    population's largest). Stated as an estimate: the FLOPs ratio stands in for all of a
-    member's cost, and member bookkeeping (env steps, replay, evaluation) is folded into ``b``.
+    Cost model, from measurements (``measured``: the K sweep at dims 8; ``by_width_rates``:
+    single-run rates at hidden widths 8 to 128, batch 128): a single run's step costs
+    ``c0 + c1 * f`` seconds, ``f`` its update's matmul FLOPs (``c0``, ``c1`` fitted per family,
+    MLP or history model, on the width measurements: small networks cost far more than their
+    FLOPs say); a population of K members costs ``K * (c0 + c1 * f_padded) / speedup(K)`` per
+    lockstep step, ``f_padded`` at its widest width and largest batch and ``speedup(K)`` the
+    measured population speed-up of the family (interpolated in log K); units under
+    ``MIN_POPULATION`` runs train one after another (speed-up 1). An estimate: it takes the
+    speed-up to be the same at every width, and leaves out evaluation (see docs/sweeps.md).
     """
-    sampled = load_spec(spec).sample(runs, seed)  # the whole study
+    sampled = load_spec(spec).sample(runs, seed, max_steps=max_steps)  # the whole study
     planned = [PlannedRun(run_id(s.index), s.index, s.config, s.meta) for s in sampled]
     configs = {p.run_id: p.run_config() for p in planned}
     memory = memory_budget(SweepOptions(), os.cpu_count() or 1)
     units = group_units(planned, list(configs.values()), max_size, memory, by_width)
-    reference_flops = {"mlp": update_flops("er", 8), "history": update_flops("3rl", 8)}
-    fits = {}
+    step_cost, speedup = {}, {}
     for family, method in (("mlp", "er"), ("history", "3rl")):
-        sizes = sorted(k for k in measured[(method, 8)] if isinstance(k, int))
-        seconds = [s / measured[(method, 8)][s] for s in sizes]  # per lockstep step
-        b, a = np.polyfit(sizes, seconds, 1)
-        fits[family] = (max(a, 0.0), b)
+        widths = sorted(by_width_rates[method])
+        flops = [update_flops(method, 8, (h, h), 128, 8) for h in widths]
+        c1, c0 = np.polyfit(flops, [1 / by_width_rates[method][h] for h in widths], 1)
+        step_cost[family] = (max(c0, 0.0), max(c1, 0.0))
+        rates = measured[(method, 8)]
+        sizes = sorted(k for k in rates if isinstance(k, int))
+        speedup[family] = (
+            np.log(sizes),
+            np.array([rates[k] / rates["single"] for k in sizes]),
+        )
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     for unit in units:
@@ -250,21 +258,23 @@ def project_study(
                 model.history_length,
                 **extra,
             )
-        w = flops_cache[key] * batch / 128 / reference_flops[family]
-        a, b = fits[family]
-        if len(members) < MIN_POPULATION:  # trained one after another as single runs
-            single = measured[("er" if family == "mlp" else "3rl", 8)]["single"]
-            seconds = first.total_steps * len(members) * w / single
-        else:
-            seconds = first.total_steps * (a + b * len(members) * w)
+        c0, c1 = step_cost[family]
+        member_step = c0 + c1 * flops_cache[key] * batch / 128
+        k = len(members)
+        gain = 1.0
+        if k >= MIN_POPULATION:
+            log_sizes, gains = speedup[family]
+            gain = float(np.interp(np.log(k), log_sizes, gains))
+        seconds = first.total_steps * k * member_step / gain
         total_seconds += seconds
         longest = max(longest, seconds)
-        padded += len(members) * hidden * batch
+        padded += k * hidden * batch
         useful += sum(c.model.hidden_sizes[0] * c.sac.batch_size for c in members)
     sizes = [len(u.run_ids) for u in units]
     return {
         "spec": spec,
         "runs": runs,
+        "max_steps": max_steps,
         "populations": len(units),
         "mean_population_size": float(np.mean(sizes)),
         "share_of_runs_in_populations_of_8_or_more": float(
@@ -276,7 +286,7 @@ def project_study(
         "longest_population_days": longest / 86400,
         "paper_days": 10260,
         "grouped_by_width": by_width,
-        "cost_model": "lockstep step = a + b*K*(padded FLOPs / measured FLOPs), fitted here",
+        "cost_model": "K * (c0 + c1 * padded FLOPs) / speedup(K) per lockstep step",
     }
 
 
@@ -295,6 +305,7 @@ def main() -> None:
     parser.add_argument(
         "--study-runs", type=int, default=82_160, help="runs to project (--study-from)"
     )
+    parser.add_argument("--study-max-steps", type=int, help="step cap, as tacrl sweep's")
     args = parser.parse_args()
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
@@ -303,8 +314,18 @@ def main() -> None:
             if isinstance(row["K"], int) or row["K"] == "single run":
                 size = row["K"] if isinstance(row["K"], int) else "single"
                 measured[(row["method"], row["dims"])][size] = row["member_steps_per_s"]
+        widths = {m: {int(h): r for h, r in v.items()} for m, v in saved["single_by_width"].items()}
         for by_width in (True, False):
-            study = project_study(measured, args.study_runs, 32, 0, by_width, args.study_spec)
+            study = project_study(
+                measured,
+                widths,
+                args.study_runs,
+                32,
+                0,
+                by_width,
+                args.study_spec,
+                args.study_max_steps,
+            )
             print(json.dumps(study, indent=2))
         return
     sizes = (1, 8) if args.quick else (1, 8, 32, 128)
@@ -361,8 +382,15 @@ def main() -> None:
         f"{method} dims 32 buffer 1e5": member_bytes(method, 32, 100_000)
         for method in ("finetuning", "er")
     }
+    # Single runs across widths: the per-step cost of small networks (the study's cost model).
+    widths = {
+        method: {h: time_single(method, 8, steps, h) for h in (8, 16, 64, 128)}
+        for method in ("er", "3rl")
+    }
     study = (
-        None if args.quick else [project_study(measured, 82_160, 32, 0, w) for w in (True, False)]
+        None
+        if args.quick
+        else [project_study(measured, widths, 82_160, 32, 0, w) for w in (True, False)]
     )
 
     print(f"sgemm peak (1 thread, 1024^3): {peak / 1e9:.1f} GFLOP/s")
@@ -391,7 +419,14 @@ def main() -> None:
     if args.out:
         args.out.write_text(
             json.dumps(
-                {"peak_flops": peak, "rows": rows, "memory": memory, "study": study}, indent=2
+                {
+                    "peak_flops": peak,
+                    "rows": rows,
+                    "memory": memory,
+                    "single_by_width": widths,
+                    "study": study,
+                },
+                indent=2,
             )
         )
 

@@ -162,3 +162,11 @@ def test_compare_writes_table_and_plot(tmp_path: Path, capsys: pytest.CaptureFix
     assert len(results) == 4
     assert (out / "comparison.png").is_file()
     assert "final global return" in capsys.readouterr().out
+
+
+def test_list_sweeps_shows_the_built_in_specs(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["list", "sweeps"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("sweep spec")
+    names = {line.split()[0] for line in lines[1:]}
+    assert {"paper-synthetic", "paper-synthetic-laptop"} <= names
