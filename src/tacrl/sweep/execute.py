@@ -21,8 +21,8 @@ import multiprocessing
 import os
 import signal
 import time
-from collections import deque
-from collections.abc import Sequence
+from collections import Counter, deque
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
@@ -38,6 +38,7 @@ from tacrl.sweep.plan import (
     INFLIGHT_DIR,
     Manifest,
     PlannedRun,
+    RunState,
     Unit,
     append_ledger,
     group_units,
@@ -126,7 +127,8 @@ def run_sweep(
     started = time.perf_counter()
     planned = {r.run_id: r for r in manifest.runs}
     configs = {rid: r.run_config() for rid, r in planned.items()}
-    todo = [rid for rid in planned if _needs_work(sweep_dir, rid, options.retries)]
+    states = {rid: run_state(sweep_dir, rid) for rid in planned}  # the sweep's files, read once
+    todo = [rid for rid in planned if _needs_work(states[rid], options.retries)]
     executor = executor if executor is not None else make_executor(options, sweep_dir)
     # Ray: nodes are taken to be like this one (``--memory-per-unit`` says otherwise).
     sharing = executor.capacity if options.backend == "local" else (os.cpu_count() or 1)
@@ -138,10 +140,13 @@ def run_sweep(
         return group_units(runs, [configs[r] for r in run_ids], size, memory, options.by_width)
 
     pending: deque[Unit] = deque(units_of(todo, alone=False))
+    # Every run's category, read once here and then kept up to date unit by unit (reading all
+    # runs' files after every unit would cost O(runs x units) in a large sweep).
+    categories = {rid: state_category(states[rid], False, options.retries) for rid in planned}
     if not pending:
         executor.close()
         return SweepOutcome(count_states(sweep_dir, manifest, options.retries), False, 0.0)
-    remaining = sum(configs[rid].total_steps - run_state(sweep_dir, rid).steps_done for rid in todo)
+    remaining = sum(configs[rid].total_steps - states[rid].steps_done for rid in todo)
     bar = tqdm(
         total=max(remaining, 0),
         disable=not options.progress,
@@ -177,7 +182,11 @@ def run_sweep(
                 bar.total += _steps_to_redo(sweep_dir, unit, retry_alone + retry_together, configs)
                 pending.extend(units_of(retry_alone, alone=True))
                 pending.extend(units_of(retry_together, alone=False))
-                counts = count_states(sweep_dir, manifest, options.retries)
+                for rid in unit.run_ids:  # only this unit's runs changed
+                    categories[rid] = state_category(
+                        run_state(sweep_dir, rid), False, options.retries
+                    )
+                counts = tally(categories.values())
                 bar.set_postfix_str(
                     ", ".join(f"{k} {v}" for k, v in counts.items() if k != "running")
                 )
@@ -192,8 +201,7 @@ def run_sweep(
     )
 
 
-def _needs_work(sweep_dir: Path, rid: str, retries: int) -> bool:
-    state = run_state(sweep_dir, rid)
+def _needs_work(state: RunState, retries: int) -> bool:
     if state.status in FINAL_STATUSES:
         return False
     return state.failures <= retries
@@ -256,19 +264,35 @@ def count_states(sweep_dir: Path, manifest: Manifest, retries: int | None = None
     with ``retries`` given, only runs with no retry left), ``left`` (everything else), and
     ``diverged`` (a part of done)."""
     live = live_inflight_runs(sweep_dir)
-    counts = {"done": 0, "running": 0, "failed": 0, "left": 0, "diverged": 0}
-    for run in manifest.runs:
-        state = run_state(sweep_dir, run.run_id)
-        if state.status in FINAL_STATUSES:
-            counts["done"] += 1
-            counts["diverged"] += state.status == "diverged"
-        elif run.run_id in live:
-            counts["running"] += 1
-        elif state.last_failed and (retries is None or state.failures > retries):
-            counts["failed"] += 1
-        else:
-            counts["left"] += 1
-    return counts
+    states = [
+        state_category(run_state(sweep_dir, r.run_id), r.run_id in live, retries)
+        for r in manifest.runs
+    ]
+    return tally(states)
+
+
+def state_category(state: RunState, live: bool, retries: int | None) -> str:
+    """Where a run stands for :func:`count_states`: ``completed``, ``diverged``, ``running``,
+    ``failed`` or ``left``."""
+    if state.status in FINAL_STATUSES:
+        return str(state.status)
+    if live:
+        return "running"
+    if state.last_failed and (retries is None or state.failures > retries):
+        return "failed"
+    return "left"
+
+
+def tally(categories: Iterable[str]) -> dict[str, int]:
+    """The counts of :func:`count_states` from runs' :func:`state_category`."""
+    found = Counter(categories)
+    return {
+        "done": found["completed"] + found["diverged"],
+        "running": found["running"],
+        "failed": found["failed"],
+        "left": found["left"],
+        "diverged": found["diverged"],
+    }
 
 
 def memory_budget(options: SweepOptions, capacity: int) -> float:
@@ -403,7 +427,9 @@ def _exit_reason(code: int | None) -> str:
 def plan_units(sweep_dir: Path, manifest: Manifest, options: SweepOptions) -> list[Unit]:
     """The units a run of the sweep would start with now (what ``--dry-run`` shows)."""
     workers = options.workers or os.cpu_count() or 1
-    todo = [r for r in manifest.runs if _needs_work(sweep_dir, r.run_id, options.retries)]
+    todo = [
+        r for r in manifest.runs if _needs_work(run_state(sweep_dir, r.run_id), options.retries)
+    ]
     return group_units(
         todo,
         [r.run_config() for r in todo],

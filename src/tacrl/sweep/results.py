@@ -67,20 +67,14 @@ def write_results(sweep_dir: Path, manifest: Manifest) -> list[Path]:
     results, evals = collect_results(sweep_dir, manifest)
     written = []
     for name, table in ((RESULTS, results), (EVALS, evals)):
-        written.append(_write_csv(table, sweep_dir / f"{name}.csv"))
+        atomic_write_text(sweep_dir / f"{name}.csv", table.to_csv(index=False))
+        written.append(sweep_dir / f"{name}.csv")
         if _has_pyarrow():
             buffer = io.BytesIO()
             table.to_parquet(buffer, index=False)
             atomic_write_bytes(sweep_dir / f"{name}.parquet", buffer.getvalue())
             written.append(sweep_dir / f"{name}.parquet")
     return written
-
-
-def _write_csv(table: pd.DataFrame, path: Path) -> Path:
-    buffer = io.StringIO()
-    table.to_csv(buffer, index=False)
-    atomic_write_text(path, buffer.getvalue())
-    return path
 
 
 def _has_pyarrow() -> bool:
