@@ -435,3 +435,13 @@ def test_sample_arguments_are_checked(kwargs: dict[str, Any], field: str) -> Non
     args = {"n": 1, "seed": 0, **kwargs}
     with pytest.raises(ConfigError, match=rf"^sweep spec t: {field} must be an integer"):
         _spec().sample(**args)
+
+
+def test_the_spec_example_of_the_docs_loads_and_samples(tmp_path: Path) -> None:
+    text = (Path(__file__).parents[1] / "docs" / "sweeps.md").read_text()
+    example = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "example.yaml"
+    path.write_text(example)
+    runs = load_spec(path).sample(24, 0)
+    assert {r.meta["regime"] for r in runs} == {"cl", "mtl"}
+    assert all(r.config["eval"]["every"] == r.config["total_steps"] // 10 for r in runs)
