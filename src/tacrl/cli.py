@@ -649,7 +649,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     swp.set_defaults(func=cmd_sweep)
 
-    sst = sub.add_parser("sweep-status", help=argparse.SUPPRESS)
+    sst = sub.add_parser("sweep-status", help=argparse.SUPPRESS, prog="tacrl sweep status")
     sst.add_argument("dir", type=Path, help="a sweep directory")
     sst.add_argument(
         "--write-results",
