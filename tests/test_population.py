@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ import torch
 
 from tacrl.cli import main
 from tacrl.config import RunConfig
-from tacrl.errors import ConfigError
+from tacrl.errors import ConfigError, DivergenceError
 from tacrl.population import Population, expand_members, parse_seeds, run_population
 from tacrl.registry import METHODS as METHOD_TABLE
 from tacrl.runner import Runner
@@ -190,18 +191,53 @@ class _NanRewardAfter(gym.Wrapper):
         return obs, float("nan") if self.steps > self.after else reward, terminated, truncated, info
 
 
-def test_a_diverging_member_stops_alone(tmp_path: Path) -> None:
-    configs = [_config("er", s) for s in range(3)]
+def _with_member_1_broken(
+    method: str, tmp_path: Path, break_it: Callable[[Runner], None]
+) -> tuple[list[RunConfig], list[Any]]:
+    """Three members of ``method``, member 1 broken by ``break_it``; their configs and
+    results."""
+    configs = [_config(method, s) for s in range(3)]
     population = Population(configs, [tmp_path / f"m{s}" for s in range(3)], progress=False)
-    runner = population.runners[1]
-    runner.train_envs[0] = _NanRewardAfter(runner.benchmark.tasks[0].make_env(), after=50)
-    runner.train_envs[0].reset(seed=runner.env_seed)
-    results = population.run()
+    break_it(population.runners[1])
+    return configs, population.run()
+
+
+def _env_wrapped(wrapper: Callable[[gym.Env], gym.Env]) -> Callable[[Runner], None]:
+    def break_it(runner: Runner) -> None:
+        runner.train_envs[0] = wrapper(runner.benchmark.tasks[0].make_env())
+        runner.train_envs[0].reset(seed=runner.env_seed)
+
+    return break_it
+
+
+def _assert_others_untouched(configs: list[RunConfig], results: list[Any]) -> None:
+    for index in (0, 2):
+        _assert_same(results[index].metrics, _solo(configs[index])[0])
+
+
+def test_a_diverging_member_stops_alone(tmp_path: Path) -> None:
+    configs, results = _with_member_1_broken(
+        "er", tmp_path, _env_wrapped(lambda env: _NanRewardAfter(env, after=50))
+    )
     assert [r.summary["status"] for r in results] == ["completed", "diverged", "completed"]
     summary = json.loads((tmp_path / "m1" / "summary.json").read_text())
     assert summary["status"] == "diverged" and summary["divergence"]["quantity"]
-    for index in (0, 2):  # the others are untouched by it
-        _assert_same(results[index].metrics, _solo(configs[index])[0])
+    _assert_others_untouched(configs, results)
+
+
+def test_a_member_whose_parameter_check_fails_stops_as_diverged(tmp_path: Path) -> None:
+    def break_it(runner: Runner) -> None:
+        def check() -> None:
+            if runner.step >= 100:
+                raise DivergenceError("actor parameters")
+
+        runner.strategy.agent.check_parameters = check  # type: ignore[method-assign]
+
+    configs, results = _with_member_1_broken("er", tmp_path, break_it)
+    assert [r.summary["status"] for r in results] == ["completed", "diverged", "completed"]
+    summary = json.loads((tmp_path / "m1" / "summary.json").read_text())
+    assert summary["divergence"]["quantity"] == "actor parameters"  # not a failure
+    _assert_others_untouched(configs, results)
 
 
 class _RaisingAfter(gym.Wrapper):
@@ -219,18 +255,14 @@ class _RaisingAfter(gym.Wrapper):
 
 
 def test_a_member_whose_env_raises_fails_alone(tmp_path: Path) -> None:
-    configs = [_config("3rl", s) for s in range(3)]
-    population = Population(configs, [tmp_path / f"m{s}" for s in range(3)], progress=False)
-    runner = population.runners[1]
-    runner.train_envs[0] = _RaisingAfter(runner.benchmark.tasks[0].make_env(), after=60)
-    runner.train_envs[0].reset(seed=runner.env_seed)
-    results = population.run()
+    configs, results = _with_member_1_broken(
+        "3rl", tmp_path, _env_wrapped(lambda env: _RaisingAfter(env, after=60))
+    )
     assert [r.summary["status"] for r in results] == ["completed", "failed", "completed"]
     error = json.loads((tmp_path / "m1" / "summary.json").read_text())["error"]
     assert error["type"] == "RuntimeError" and error["message"] == "the env broke"
     assert error["step"] == 59 and "Traceback" in error["traceback"]
-    for index in (0, 2):  # the others are untouched by it
-        _assert_same(results[index].metrics, _solo(configs[index])[0])
+    _assert_others_untouched(configs, results)
 
 
 KILL_SCRIPT = """

@@ -401,8 +401,9 @@ class Population:
                 for k, outcome in learner.update(batches).items():
                     m = running[k]
                     if isinstance(outcome, DivergenceError):
-                        elapsed = time.perf_counter() - m.started
-                        m.result = m.runner.fail(outcome, elapsed, m.start_step)
+                        m.result = m.runner.fail(
+                            outcome, time.perf_counter() - m.started, m.start_step
+                        )
                     else:
                         self._guard(m, m.runner.record_update, outcome)
                 stop = self._stop_signal is not None
@@ -442,13 +443,16 @@ class Population:
 
     @staticmethod
     def _guard(m: _Member, phase: Callable[..., Any], *args: Any) -> Any:
-        """``phase(*args)`` of member ``m``; if it raises, ``m`` stops with status ``failed``
-        (its error recorded) and None is returned."""
+        """``phase(*args)`` of member ``m``; if it raises, ``m`` stops (status ``diverged`` for
+        a :class:`DivergenceError`, e.g. the parameter check of ``record_update``, else
+        ``failed`` with its error recorded) and None is returned."""
         try:
             return phase(*args)
+        except DivergenceError as exc:
+            m.result = m.runner.fail(exc, time.perf_counter() - m.started, m.start_step)
         except Exception as exc:
             m.result = m.runner.crash(exc, time.perf_counter() - m.started, m.start_step)
-            return None
+        return None
 
     def _results(self, members: dict[int, _Member]) -> list[RunResult]:
         """One result per member, in member order."""
