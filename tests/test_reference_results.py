@@ -1,0 +1,126 @@
+"""Speed-ups must not change results: short fixed-seed runs against recorded numbers.
+
+Every case below is a whole run (``Runner``) of a small config; its evaluation and training
+tables are compared with ``tests/data/reference_results.json``, recorded before the single-run
+speed-ups of ``benchmarks/README.md`` were made. On the machine kind that recorded them (same
+CPU model, instruction set level and torch version) they must agree bit for bit. Elsewhere the
+matrix kernels may take other code paths and round differently, which a few hundred updates
+amplify; there the tables must agree to ``rtol=1e-3`` (a real change of the computation, such
+as a wrong gradient, moves them by far more).
+
+Re-record (only for a deliberate change of numerics, stated in the commit)::
+
+    TACRL_RECORD_REFERENCE=1 .venv/bin/python -m pytest tests/test_reference_results.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from tacrl.config import RunConfig
+from tacrl.runner import Runner
+
+REFERENCE = Path(__file__).parent / "data" / "reference_results.json"
+RECORD = os.environ.get("TACRL_RECORD_REFERENCE") == "1"
+
+# name: (method, config changes "section.field": value)
+CASES: dict[str, tuple[str, dict[str, Any]]] = {
+    "finetuning": ("finetuning", {}),
+    "er": ("er", {}),
+    "er-sequential-clipped": ("er", {"sac.update_order": "sequential", "sac.max_grad_norm": 1.0}),
+    "er-mh": ("er-mh", {}),
+    "er-tamh": ("er-tamh", {}),
+    "er-taskid": ("er-taskid", {}),
+    "3rl": ("3rl", {}),
+    "3rl-sequential": ("3rl", {"sac.update_order": "sequential"}),
+    "er-tx": ("er-tx", {}),
+    "mtl-rnn": ("mtl-rnn", {}),
+    "independent": ("independent", {}),
+}
+
+
+def _config(method: str, changes: dict[str, Any]) -> RunConfig:
+    cfg = RunConfig(method=method, total_steps=240, seed=3)
+    cfg.benchmark.num_tasks, cfg.benchmark.dims = 3, 2
+    cfg.benchmark.episode_length = 30
+    cfg.eval.every, cfg.eval.episodes = 80, 1
+    cfg.sac.warmup_steps, cfg.sac.burnin_steps = 30, 40
+    cfg.sac.batch_size = 32
+    cfg.model.hidden_sizes = [16, 16]
+    cfg.model.history_length = 3
+    cfg.log_every = 20
+    cfg.checkpoint_every = 0
+    for path, value in changes.items():
+        section, name = path.split(".")
+        setattr(getattr(cfg, section), name, value)
+    return cfg
+
+
+def _tables(name: str) -> dict[str, dict[str, list[float]]]:
+    method, changes = CASES[name]
+    result = Runner(_config(method, changes), progress=False).run()
+    out = {}
+    for table_name, table in (("metrics", result.metrics), ("train", result.train)):
+        numeric = table.select_dtypes("number")
+        out[table_name] = {col: [float(v) for v in numeric[col]] for col in numeric.columns}
+    return out
+
+
+def fingerprint() -> dict[str, str]:
+    """What decides the kernels' rounding: CPU model, instruction set level, torch build."""
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": model,
+        "capability": torch.backends.cpu.get_cpu_capability(),
+        "torch": torch.__version__,
+    }
+
+
+def _reference() -> dict[str, Any]:
+    return json.loads(REFERENCE.read_text())
+
+
+@pytest.fixture(scope="module")
+def recorded() -> dict[str, Any]:
+    if RECORD:
+        data = {"fingerprint": fingerprint(), "cases": {name: _tables(name) for name in CASES}}
+        REFERENCE.write_text(json.dumps(data, indent=1) + "\n")
+    return _reference()
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_short_runs_give_the_recorded_numbers(name: str, recorded: dict[str, Any]) -> None:
+    expected = recorded["cases"][name]
+    actual = _tables(name)
+    exact = recorded["fingerprint"] == fingerprint()
+    for table_name, columns in expected.items():
+        assert list(actual[table_name]) == list(columns), f"{table_name} columns changed"
+        for col, values in columns.items():
+            got = np.asarray(actual[table_name][col], dtype=float)
+            want = np.asarray(values, dtype=float)
+            where = f"{name}: {table_name}.{col}"
+            if exact:
+                np.testing.assert_array_equal(got, want, err_msg=where)
+            else:
+                np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-5, err_msg=where)
+
+
+def test_the_reference_covers_every_case() -> None:
+    assert set(_reference()["cases"]) == set(CASES)
+    assert pd.Series(list(CASES)).is_unique
