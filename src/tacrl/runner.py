@@ -259,7 +259,8 @@ class Runner:
         self.finish_step(action)
         batch = self.training_batch()
         if batch is not None:
-            self.record_update(self.strategy.agent.update(batch))
+            agent = self.strategy.agent
+            self.record_update(agent.update(batch, diagnostics=self.logs_update()))
 
     # --- the phases of a training step (called in this order) --------------------------------
 
@@ -340,6 +341,12 @@ class Runner:
         batch = self.strategy.sample_batch(self.config.sac.batch_size)
         self.diagnostics.before_update(self.strategy.agent, batch, self.step + 1)
         return batch
+
+    def logs_update(self) -> bool:
+        """Whether :meth:`record_update` writes this step's row (every ``log_every`` steps and
+        at the diagnostics steps): a single run computes an update's diagnostics only then."""
+        step, every = self.step + 1, self.diagnostics.every
+        return step % self.config.log_every == 0 or bool(every and step % every == 0)
 
     def record_update(self, diagnostics: dict[str, torch.Tensor]) -> None:
         """Log an update's diagnostics every ``log_every`` steps (and check the parameters),

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -74,6 +75,7 @@ class SACNetworks(nn.Module):
         hyper: dict[str, Tensor],
         part: str,
         frozen_critic: dict[str, Tensor] | None = None,
+        diagnostics: bool = True,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """The loss of ``part`` (``"joint"``, ``"critic"`` or ``"actor"``) and diagnostics.
 
@@ -87,6 +89,9 @@ class SACNetworks(nn.Module):
         The critic parameters never get a gradient from the actor loss (they are detached), and
         the actor never gets one from the critic loss (the target is computed without
         gradients), so one gradient of the ``joint`` sum gives each network exactly its own.
+
+        ``diagnostics=False``: only ``loss`` and ``alpha`` in the returned dict (a run builds
+        the rest only on the steps it logs; the losses and gradients are the same).
         """
         weight = data["weight"]
         count = weight.sum().clamp(min=1.0)  # an agent without data this step: no NaN
@@ -94,6 +99,7 @@ class SACNetworks(nn.Module):
         alpha = self.log_alpha.detach().exp()
         losses: dict[str, Tensor] = {}
         aux: dict[str, Tensor] = {"alpha": alpha}
+        critic_context: Tensor | None = None
 
         if part in ("joint", "critic"):
             # Critic: regress both Q-networks on the soft Bellman target of the target critic.
@@ -107,28 +113,39 @@ class SACNetworks(nn.Module):
                 target_q = data["reward"] + hyper["gamma"] * (1.0 - data["terminated"]) * (
                     next_q - alpha * next_log_prob
                 )
-            q = self.critic(data["obs"], data["action"], task, history)  # [2, B]
+            critic_context = self.critic.encoder(task, history)
+            q = self.critic(data["obs"], data["action"], task, history, critic_context)  # [2, B]
             critic_loss = 0.5 * ((q - target_q).pow(2) * weight).sum() / count
             losses["critic"] = critic_loss
-            q_mean = (q.detach() * weight).sum() / (2 * count)
-            q_var = ((q.detach() - q_mean).pow(2) * weight).sum() / (2 * count - 1)
-            aux.update(
-                critic_loss=critic_loss.detach(),
-                q_mean=q_mean,
-                q_std=q_var.sqrt(),
-                target_q_mean=(target_q * weight).sum() / count,
-                q_values=q.detach(),
-                target_q=target_q,
-            )
+            if diagnostics:
+                q_mean = (q.detach() * weight).sum() / (2 * count)
+                q_var = ((q.detach() - q_mean).pow(2) * weight).sum() / (2 * count - 1)
+                aux.update(
+                    critic_loss=critic_loss.detach(),
+                    q_mean=q_mean,
+                    q_std=q_var.sqrt(),
+                    target_q_mean=(target_q * weight).sum() / count,
+                    q_values=q.detach(),
+                    target_q=target_q,
+                )
 
         if part in ("joint", "actor"):
             # Actor: maximise the critic's soft value. The critic is frozen here, so the actor
             # loss sends gradients only through the action.
+            frozen_context = None
             if frozen_critic is None:
                 frozen_critic = {n: p.detach() for n, p in self.critic.named_parameters()}
+                # The frozen critic is then this call's own: on the same window its context is
+                # the critic loss's, detached (the same numbers without a second encoder pass),
+                # unless the encoder draws dropout.
+                if critic_context is not None and not self.critic.encoder.stochastic:
+                    frozen_context = critic_context.detach()
             action, log_prob = self.actor.sample(data["obs"], task, history, data["noise"])
             q_pi = functional_call(
-                self.critic, frozen_critic, (data["obs"], action, task, history), tie_weights=False
+                self.critic,
+                frozen_critic,
+                (data["obs"], action, task, history, frozen_context),
+                tie_weights=False,
             ).amin(0)
             actor_loss = ((alpha * log_prob - q_pi) * weight).sum() / count
             # Entropy coefficient: move the policy entropy towards the target (default -|A|).
@@ -140,12 +157,13 @@ class SACNetworks(nn.Module):
             )
             losses["actor"] = actor_loss
             losses["alpha"] = alpha_loss
-            aux.update(
-                actor_loss=actor_loss.detach(),
-                alpha_loss=alpha_loss.detach(),
-                entropy=-(log_prob.detach() * weight).sum() / count,
-                log_prob=log_prob.detach(),
-            )
+            if diagnostics:
+                aux.update(
+                    actor_loss=actor_loss.detach(),
+                    alpha_loss=alpha_loss.detach(),
+                    entropy=-(log_prob.detach() * weight).sum() / count,
+                    log_prob=log_prob.detach(),
+                )
         total = sum(losses.values())
         assert isinstance(total, Tensor)
         aux["loss"] = total.detach()
@@ -418,21 +436,22 @@ def sac_gradients(
     hyper: dict[str, Tensor],
     part: str,
     frozen_critic: dict[str, Tensor] | None = None,
+    diagnostics: bool = True,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    """One agent's gradients of the ``part`` loss with respect to its trained parameters
-    ``trained`` (the leaves its modules hold, by name) and the diagnostics, by autograd.
+    """One agent's gradients of the ``part`` loss with respect to the parameters ``trained``
+    (the leaves its modules hold, by name; a parameter the loss does not reach gets zeros)
+    and the diagnostics, by autograd.
 
     A population computes the same function with ``vmap(grad(...))`` over stacked parameters
     (:func:`functional_loss`); on CPU both give the same numbers (tested), and plain autograd
     is the faster of the two for one agent (torch.func's per-op wrapping roughly doubles the
     cost of a small network's backward pass).
     """
-    loss, aux = nets(data, hyper, part, frozen_critic)
-    names = list(trained)
-    grads = torch.autograd.grad(loss, [trained[n] for n in names], allow_unused=True)
+    loss, aux = nets(data, hyper, part, frozen_critic, diagnostics)
+    grads = torch.autograd.grad(loss, list(trained.values()), allow_unused=True)
     return {
-        n: torch.zeros_like(trained[n]) if g is None else g
-        for n, g in zip(names, grads, strict=True)
+        name: torch.zeros_like(p) if g is None else g
+        for (name, p), g in zip(trained.items(), grads, strict=True)
     }, aux
 
 
@@ -496,6 +515,7 @@ class SAC:
             for name, view in table.target_param_views().items():
                 view[0].copy_(self.nets.get_parameter(name))
             table.set_hyper(0, hyperparameters(config, act_dim))
+        self._ones: dict[int, Tensor] = {}  # sample weights of a full batch, by batch size
         self.own_table = table
         self.attach(table, 0)
 
@@ -518,6 +538,10 @@ class SAC:
                 view, requires_grad=not name.startswith("critic_target")
             )
         self._trained = {name: self.nets.get_parameter(name) for name in table.layout.names}
+        # Views of the row's hyperparameters (the table's step may change none of them; a
+        # population's set_hyper writes through).
+        self._hyper = {name: value[row] for name, value in table.hyper.items()}
+        self.__dict__.pop("_part_gradients", None)  # built for the old leaves
 
     @torch.no_grad()
     def move_to(self, table: AgentTable, row: int) -> None:
@@ -574,8 +598,10 @@ class SAC:
         """``[n, A]`` standard normal draws from the agent's generator."""
         return torch.randn(n, self.act_dim, generator=self.generator, device=self.device)
 
-    def update(self, batch: Batch) -> dict[str, Tensor]:
-        """One gradient step on critic, actor and entropy coefficient. Returns diagnostics.
+    def update(self, batch: Batch, diagnostics: bool = True) -> dict[str, Tensor]:
+        """One gradient step on critic, actor and entropy coefficient. Returns diagnostics
+        (``diagnostics=False``: an empty dict, and none are computed: a run asks for them only
+        on the steps it logs; the step itself is the same).
 
         ``update_order`` (see :class:`~tacrl.config.SACConfig`) decides when the critic moves:
 
@@ -589,25 +615,47 @@ class SAC:
                 "this agent trains in a population: update it through the population"
             )
         n = len(batch)
-        weight = torch.ones(n, device=self.device)
+        weight = self._ones.get(n)
+        if weight is None:
+            weight = self._ones[n] = torch.ones(n, device=self.device)
         noise_next, noise = self.draw_noise(n), self.draw_noise(n)
         data = loss_data(batch, weight, noise_next, noise)
         table, layout = self.table, self.layout
-        hyper = {name: value[0] for name, value in table.hyper.items()}
         parts = ("joint",) if self.config.update_order == "joint" else ("critic", "actor")
-        diagnostics: dict[str, Tensor] = {}
+        out: dict[str, Tensor] = {}
         for i, part in enumerate(parts):
             # In the actor part, the actor loss sees the critic as just updated.
             frozen = layout.critic_views(table.params[0]) if part == "actor" else None
-            grads, aux = sac_gradients(self.nets, self._trained, data, hyper, part, frozen)
-            flat = layout.flatten({k: g.unsqueeze(0) for k, g in grads.items()}, 1)
-            # Divergence guard (one host sync): a non-finite step is refused, not applied.
-            if not bool(torch.isfinite(flat).all() & torch.isfinite(aux["loss"])):
+            trained, flat, views = self._part_gradients[part]
+            grads, aux = sac_gradients(
+                self.nets, trained, data, self._hyper, part, frozen, diagnostics
+            )
+            torch._foreach_copy_(views, list(grads.values()))
+            # Divergence guard, one host sync: the sum is finite only if every gradient and the
+            # loss are (or it overflows, at gradients near 1e38). A non-finite step is refused.
+            if not math.isfinite(float(flat.sum() + aux["loss"])):
+                _, aux = self.nets(data, self._hyper, part, frozen)  # every quantity, to name it
                 raise DivergenceError(first_nonfinite(aux, flat[0], layout))
             norms = table.step(flat, part, None, first_part=i == 0)
-            aux.update({k: v[0] for k, v in own_norms(norms, part).items()})
-            diagnostics.update(aux)
-        return summarise(diagnostics, self.config.auto_entropy)
+            if diagnostics:
+                aux.update({k: v[0] for k, v in own_norms(norms, part).items()})
+                out.update(aux)
+        return summarise(out, self.config.auto_entropy) if diagnostics else {}
+
+    @functools.cached_property
+    def _part_gradients(self) -> dict[str, tuple[dict[str, Tensor], Tensor, list[Tensor]]]:
+        """Per update part: the leaves it trains (by name), a ``[1, size]`` gradient buffer
+        (zero outside the part's columns) and the views of it the gradients are copied into,
+        in the leaves' order. Copying into views replaces a ``cat`` of every gradient."""
+        layout = self.layout
+        prefixes = {"joint": ("",), "critic": ("critic.",), "actor": ("actor.", "log_alpha")}
+        out = {}
+        for part, starts in prefixes.items():
+            names = [n for n in layout.names if n.startswith(starts)]
+            flat = torch.zeros(1, layout.size, device=self.device)
+            views = layout.views(flat[0], names)
+            out[part] = ({n: self._trained[n] for n in names}, flat, [views[n] for n in names])
+        return out
 
     def check_parameters(self) -> None:
         """Raise :class:`DivergenceError` if any trained parameter is non-finite."""

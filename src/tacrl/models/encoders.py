@@ -26,6 +26,12 @@ class ContextEncoder(nn.Module):
     needs_task_id: bool = False
     needs_history: bool = False
 
+    @property
+    def stochastic(self) -> bool:
+        """Whether a training forward pass draws random numbers (dropout): then two passes
+        over the same input differ, and one context cannot stand in for another."""
+        return False
+
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor | None:
         """``task: [B]`` (long) and ``history: [B, h, D]`` to ``z: [B, output_dim]`` (or None)."""
         raise NotImplementedError
@@ -235,6 +241,10 @@ class TransformerEncoder(ContextEncoder):
         # No nested tensors: they only apply in inference mode and change nothing we read.
         self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.output = nn.Linear(self.d_model, context_size)
+
+    @property
+    def stochastic(self) -> bool:
+        return self.dropout > 0.0
 
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
         """``history: [B, L, D]`` (``L <= history_length``) to ``z: [B, context_size]``."""

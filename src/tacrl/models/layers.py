@@ -7,15 +7,39 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 
-def mlp(in_dim: int, hidden_sizes: Sequence[int]) -> nn.Sequential:
-    """``in_dim -> hidden_sizes[0] -> ... -> hidden_sizes[-1]``, ReLU after every layer."""
-    layers: list[nn.Module] = []
-    for size in hidden_sizes:
-        layers += [nn.Linear(in_dim, size), nn.ReLU()]
-        in_dim = size
-    return nn.Sequential(*layers)
+class MLP(nn.Module):
+    """``in_dim -> hidden_sizes[0] -> ... -> hidden_sizes[-1]``, ReLU after every layer.
+
+    One module whose ``forward`` loops over its own ``nn.Linear`` layers, rather than an
+    ``nn.Sequential`` of ``Linear`` and ``ReLU`` modules: on a CPU a small network is
+    dispatch-bound, and every module call costs a few microseconds of Python. The layers keep
+    ``nn.Sequential``'s names (``0``, ``2``, ...: the ReLUs were ``1``, ``3``, ...) and its
+    initialisation order, so parameters, layouts and checkpoints are unchanged.
+    """
+
+    def __init__(self, in_dim: int, hidden_sizes: Sequence[int]) -> None:
+        super().__init__()
+        for i, size in enumerate(hidden_sizes):
+            self.add_module(str(2 * i), nn.Linear(in_dim, size))
+            in_dim = size
+        self.layers = tuple(self._modules.values())
+
+    def forward(self, x: Tensor) -> Tensor:
+        for layer in self.layers:
+            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+        return x
+
+    def __getitem__(self, index: int) -> nn.Module:
+        """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
+        return self.get_submodule(str(index))
+
+
+def mlp(in_dim: int, hidden_sizes: Sequence[int]) -> MLP:
+    """The trunk of an actor: see :class:`MLP`."""
+    return MLP(in_dim, hidden_sizes)
 
 
 class EnsembleLinear(nn.Module):
@@ -38,13 +62,30 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
-def ensemble_mlp(ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int]) -> nn.Sequential:
-    """Ensemble version of :func:`mlp`: ``[E, B, in_dim] -> [E, B, hidden_sizes[-1]]``."""
-    layers: list[nn.Module] = []
-    for size in hidden_sizes:
-        layers += [EnsembleLinear(ensemble_size, in_dim, size), nn.ReLU()]
-        in_dim = size
-    return nn.Sequential(*layers)
+class EnsembleMLP(nn.Module):
+    """Ensemble version of :class:`MLP`: ``[E, B, in_dim] -> [E, B, hidden_sizes[-1]]``, one
+    ``baddbmm`` and one ReLU per layer, with ``nn.Sequential``'s parameter names."""
+
+    def __init__(self, ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int]) -> None:
+        super().__init__()
+        for i, size in enumerate(hidden_sizes):
+            self.add_module(str(2 * i), EnsembleLinear(ensemble_size, in_dim, size))
+            in_dim = size
+        self.layers = tuple(self._modules.values())
+
+    def forward(self, x: Tensor) -> Tensor:
+        for layer in self.layers:
+            x = torch.relu(torch.baddbmm(layer.bias, x, layer.weight))
+        return x
+
+    def __getitem__(self, index: int) -> nn.Module:
+        """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
+        return self.get_submodule(str(index))
+
+
+def ensemble_mlp(ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int]) -> EnsembleMLP:
+    """The twin critic's trunk: see :class:`EnsembleMLP`."""
+    return EnsembleMLP(ensemble_size, in_dim, hidden_sizes)
 
 
 # Up to this many heads, evaluating every head in one matmul and picking the wanted output is

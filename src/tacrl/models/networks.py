@@ -174,10 +174,17 @@ class TwinCritic(nn.Module):
         self.head = head
 
     def forward(
-        self, obs: Tensor, action: Tensor, task: Tensor | None, history: Tensor | None
+        self,
+        obs: Tensor,
+        action: Tensor,
+        task: Tensor | None,
+        history: Tensor | None,
+        context: Tensor | None = None,
     ) -> Tensor:
-        """Q-values ``[E, B]``."""
-        return self.q_values(obs, action, self.encoder(task, history), task)
+        """Q-values ``[E, B]``; ``context``: this critic's ``encoder(task, history)`` when the
+        caller already has it (then the encoder is not run again)."""
+        z = self.encoder(task, history) if context is None else context
+        return self.q_values(obs, action, z, task)
 
     def q_values(
         self, obs: Tensor, action: Tensor, z: Tensor | None, task: Tensor | None
