@@ -104,28 +104,37 @@ def _gru_layer(
 
     Written out rather than calling ``nn.GRU`` so that the same code runs for one agent and,
     under ``torch.func.vmap``, for a population of agents with identical numbers (``nn.GRU``'s
-    fused kernel has no batching rule and falls back to a different decomposition). The input
-    projections of all ``h`` steps are one matmul; the recurrence is a few ops per step, and
-    its first step (zero state) needs no hidden matmul. Agrees with ``nn.GRU`` to rounding
-    (tested to 1e-5).
+    fused kernel has no batching rule and falls back to a different decomposition).
+
+    On a CPU a window of 8 steps is a chain of small ops whose cost is mostly per-op overhead,
+    forward and in autograd's backward, so the recurrence uses as few ops as the equations
+    allow: the input projections of all ``h`` steps are one matmul with the hidden biases of
+    the r and z gates folded in (``b_hn`` stays inside ``r * (W_hn h + b_hn)``), each gate
+    group's hidden matmul adds its input term in the same ``addmm``, the candidate is one
+    ``addcmul``, the update ``(1 - z) * n + z * h`` one ``lerp``, and the first step (zero
+    state) needs no hidden matmul. Agrees with ``nn.GRU`` to rounding (tested to 1e-5; about
+    1e-7 relative, from the order of the bias additions).
     """
     hidden = w_hh.shape[1]
     sizes = [2 * hidden, hidden]
-    gates_x = F.linear(x, w_ih, b_ih)  # [B, h, 3H]
+    w_rz, w_n = w_hh.split(sizes)
+    bias_rz, bias_n = b_hh.split(sizes)
     # unbind / split rather than indexing: their backward passes are one stack / cat, where
     # each index's backward would fill and add a zero tensor of the whole input's size.
-    bias_rz, bias_n = b_hh.split(sizes)
+    gates_x = F.linear(x, w_ih, b_ih + F.pad(bias_rz, (0, hidden)))  # [B, h, 3H]
+    gx_rz, gx_n = gates_x.split(sizes, dim=-1)
+    w_rz_t, w_n_t = w_rz.t(), w_n.t()
     states = []
     h: Tensor | None = None
-    for gx in gates_x.unbind(1):
-        gx_rz, gx_n = gx.split(sizes, dim=-1)
+    for a_rz, a_n in zip(gx_rz.unbind(1), gx_n.unbind(1), strict=True):
         if h is None:
-            gh_rz, gh_n = bias_rz, bias_n
+            r, z = torch.sigmoid(a_rz).chunk(2, dim=-1)
+            n = torch.tanh(torch.addcmul(a_n, r, bias_n))
+            h = n - z * n  # (1 - z) * n + z * 0
         else:
-            gh_rz, gh_n = F.linear(h, w_hh, b_hh).split(sizes, dim=-1)
-        r, z = torch.sigmoid(gx_rz + gh_rz).chunk(2, dim=-1)
-        n = torch.tanh(gx_n + r * gh_n)
-        h = (1.0 - z) * n if h is None else n + z * (h - n)  # (1 - z) * n + z * h
+            r, z = torch.sigmoid(torch.addmm(a_rz, h, w_rz_t)).chunk(2, dim=-1)
+            n = torch.tanh(torch.addcmul(a_n, r, torch.addmm(bias_n, h, w_n_t)))
+            h = torch.lerp(n, h, z)  # n + z * (h - n)
         states.append(h)
     assert h is not None, "an empty history window"
     return torch.stack(states, dim=1) if keep_sequence else h
