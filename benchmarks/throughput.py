@@ -74,6 +74,7 @@ BUFFER_SIZE = 100_000  # tacrl's default buffer; stable-baselines3 gets the same
 SB3 = "sb3-sac"
 TACRL_SAC = "tacrl-sac"
 TACRL_3RL = "tacrl-3rl"
+METHODS = {TACRL_SAC: "finetuning", TACRL_3RL: "3rl"}  # tacrl method of each implementation
 
 SAMPLE_EVERY_S = 0.5  # CPU accounting interval
 ABORT_OTHER_CORES = 0.5  # stop a run when other processes use this many cores ...
@@ -223,7 +224,7 @@ def time_tacrl(method: str, hidden: int, s: Settings) -> RunTiming:
 def time_case(case: Case, s: Settings) -> RunTiming:
     if case.impl == SB3:
         return time_sb3(case.hidden, s)
-    return time_tacrl("finetuning" if case.impl == TACRL_SAC else "3rl", case.hidden, s)
+    return time_tacrl(METHODS[case.impl], case.hidden, s)
 
 
 def child_main(spec: str) -> None:
@@ -604,6 +605,55 @@ def format_table(table: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def update_flops(method: str, hidden: int, s: Settings) -> float:
+    """Matmul FLOPs (forward and backward) of one tacrl update of this configuration, counted
+    by ``torch.utils.flop_counter`` on a real batch after the warm-up."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from tacrl.runner import Runner
+
+    runner = Runner(tacrl_config(method, hidden, s), out_dir=None, progress=False)
+    while runner.step < s.warmup + 1:
+        runner._train_step()
+        runner.step += 1
+    batch = runner.strategy.sample_batch(s.batch_size)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        runner.strategy.agent.update(batch, diagnostics=False)
+    return float(counter.get_total_flops())
+
+
+def sgemm_peak(threads: int) -> float:
+    """FLOP/s of a 1024^3 float32 matmul with ``threads`` torch threads (best of 5)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    best = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(10):
+            a @ b
+        best = min(best, time.perf_counter() - start)
+    return 10 * 2 * 1024**3 / best
+
+
+def format_flops(table: list[dict], cases: list[Case], s: Settings) -> str:
+    """Achieved matmul GFLOP/s of each tacrl configuration at its median rate, against the
+    sgemm peak (one update per step, so FLOPs per update x steps/s; the step also holds the
+    env step and acting, so this is a lower bound of the update's own rate)."""
+    peak = sgemm_peak(s.threads)
+    lines = [f"sgemm peak ({s.threads} threads): {peak / 1e9:.1f} GFLOP/s"]
+    for case, entry in zip(cases, table, strict=True):
+        if case.impl == SB3 or entry["median"] is None:
+            continue
+        flops = update_flops(METHODS[case.impl], case.hidden, s)
+        achieved = flops * entry["median"]
+        lines.append(
+            f"{case.label:<22} {flops / 1e6:7.1f} MFLOP/update  {achieved / 1e9:6.1f} GFLOP/s"
+            f"  {achieved / peak:5.1%} of peak"
+        )
+    return "\n".join(lines)
+
+
 def profile_tacrl(method: str, hidden: int, s: Settings, top: int = 30) -> str:
     """cProfile of one tacrl run (after an untimed warm-up run), by internal and total time."""
     from tacrl.runner import Runner
@@ -734,7 +784,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     finally:
         shutil.rmtree(code, ignore_errors=True)
     print()
-    print(format_table(summarize(rows, cases, noise.min_clean)))
+    table = summarize(rows, cases, noise.min_clean)
+    print(format_table(table))
+    print()
+    print(format_flops(table, cases, s))
     print(
         "\nsteps/s: env steps/s with one update per step, after the warm-up, over quiet "
         "intervals, with the time after the last step (tail: tacrl's final evaluation) "
