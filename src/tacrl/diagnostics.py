@@ -165,12 +165,19 @@ def movement_entropy(abs_grad_sum: Tensor) -> Tensor:
     return -torch.special.xlogy(p, p).sum()
 
 
-def applied_gradient(moment_before: Tensor, moment_after: Tensor) -> Tensor:
+def applied_gradient(
+    moment_before: Tensor, moment_after: Tensor, out: Tensor | None = None
+) -> Tensor:
     """The gradient an Adam step took in, from the first moment before and after it:
     ``m' = beta1 m + (1 - beta1) g`` (after gradient-norm clipping, when that is on). Exact to
-    float32 rounding (relative error about 1e-6 of ``|m|``)."""
+    float32 rounding (relative error about 1e-6 of ``|m|``). ``out``: write it there (same
+    operations, no allocation)."""
     beta1 = ADAM_BETAS[0]
-    return (moment_after - beta1 * moment_before) / (1.0 - beta1)
+    if out is None:
+        return (moment_after - beta1 * moment_before) / (1.0 - beta1)
+    torch.mul(moment_before, beta1, out=out)
+    torch.sub(moment_after, out, out=out)
+    return out.div_(1.0 - beta1)
 
 
 class TrainingDiagnostics:
@@ -191,7 +198,12 @@ class TrainingDiagnostics:
         self.counts = counts  # see gradient_std
         self.abs_grad_sum: Tensor | None = None
         self._agent: SAC | None = None
+        # The moment before the update and a scratch tensor, allocated once and reused: the
+        # bookkeeping runs every step, and at [400, 400] fresh parameter-sized tensors cost
+        # more in allocation (page faults) than in arithmetic.
         self._moment: Tensor | None = None
+        self._scratch: Tensor | None = None
+        self._moment_saved = False
         self._pending: dict[str, Tensor] | None = None
 
     def before_update(self, agent: SAC, batch: Batch, step: int) -> None:
@@ -201,19 +213,25 @@ class TrainingDiagnostics:
         if self._agent is not None and agent is not self._agent:
             self.abs_grad_sum = None
         self._agent = agent
-        self._moment = agent.table.adam_m[agent.row].clone()
+        moment = agent.table.adam_m[agent.row]
+        if self._moment is None or self._moment.shape != moment.shape:
+            self._moment = torch.empty_like(moment)
+            self._scratch = torch.empty_like(moment)
+        self._moment.copy_(moment)
+        self._moment_saved = True
         if step % self.every == 0:
             self._pending = gradient_std(agent, batch, counts=self.counts)
 
     def after_update(self, agent: SAC) -> dict[str, Tensor]:
         """Called after the update: the diagnostics columns of this step's ``train.csv`` row
         (0-d tensors; empty but at diagnostics steps)."""
-        if self._moment is None:
+        if not self._moment_saved:
             return {}
-        moved = applied_gradient(self._moment, agent.table.adam_m[agent.row]).abs_()
-        self._moment = None
+        self._moment_saved = False
+        moved = applied_gradient(self._moment, agent.table.adam_m[agent.row], self._scratch)
+        moved.abs_()
         if self.abs_grad_sum is None:
-            self.abs_grad_sum = moved
+            self.abs_grad_sum = moved.clone()
         else:
             self.abs_grad_sum += moved
         if self._pending is None:
