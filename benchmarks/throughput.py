@@ -178,6 +178,10 @@ def tacrl_config(method: str, hidden: int, s: Settings) -> Any:
     cfg.sac.auto_entropy = True  # stable-baselines3's ent_coef="auto"
     cfg.eval.every = s.steps  # one evaluation, at the end (timed, counted against tacrl)
     cfg.eval.episodes = 1
+    # Like for like: stable-baselines3 computes none of the paper's training analyses (the
+    # gradient conflict every 500 steps, the parameter-movement bookkeeping every step);
+    # benchmarks/diagnostics_overhead.py measures what they cost.
+    cfg.diagnostics_every = 0
     return cfg
 
 
