@@ -81,8 +81,9 @@ class SACNetworks(nn.Module):
 
         ``data``: the batch fields (:class:`~tacrl.batch.Batch` names) plus ``weight: [B]``
         (1 for a real sample, 0 for padding: an agent with a smaller batch than its population's
-        is padded) and the Gaussian draws ``noise_next``, ``noise: [B, A]``. ``hyper``: this
-        agent's :data:`HYPER_FIELDS`, scalars. Every mean is over the real samples only.
+        is padded; absent: all real) and the Gaussian draws ``noise_next``, ``noise: [B, A]``.
+        ``hyper``: this agent's :data:`HYPER_FIELDS`, scalars. Every mean is over the real
+        samples only.
         ``frozen_critic``: the critic parameters the actor loss sees (the updated critic in
         ``sequential`` order); by default this call's own critic, detached.
 
@@ -93,8 +94,18 @@ class SACNetworks(nn.Module):
         ``diagnostics=False``: only ``loss`` and ``alpha`` in the returned dict (a run builds
         the rest only on the steps it logs; the losses and gradients are the same).
         """
-        weight = data["weight"]
-        count = weight.sum().clamp(min=1.0)  # an agent without data this step: no NaN
+        weight = data.get("weight")
+        if weight is None:  # every sample is real: sums need no weights (x * 1 is x exactly)
+            count: Tensor | float = float(data["reward"].shape[-1])
+
+            def total(x: Tensor) -> Tensor:
+                return x.sum()
+        else:
+            count = weight.sum().clamp(min=1.0)  # an agent without data this step: no NaN
+
+            def total(x: Tensor) -> Tensor:
+                return (x * weight).sum()
+
         task, history = data.get("task"), data.get("history")
         alpha = self.log_alpha.detach().exp()
         losses: dict[str, Tensor] = {}
@@ -115,16 +126,16 @@ class SACNetworks(nn.Module):
                 )
             critic_context = self.critic.encoder(task, history)
             q = self.critic(data["obs"], data["action"], task, history, critic_context)  # [2, B]
-            critic_loss = 0.5 * ((q - target_q).pow(2) * weight).sum() / count
+            critic_loss = 0.5 * total((q - target_q).pow(2)) / count
             losses["critic"] = critic_loss
             if diagnostics:
-                q_mean = (q.detach() * weight).sum() / (2 * count)
-                q_var = ((q.detach() - q_mean).pow(2) * weight).sum() / (2 * count - 1)
+                q_mean = total(q.detach()) / (2 * count)
+                q_var = total((q.detach() - q_mean).pow(2)) / (2 * count - 1)
                 aux.update(
                     critic_loss=critic_loss.detach(),
                     q_mean=q_mean,
                     q_std=q_var.sqrt(),
-                    target_q_mean=(target_q * weight).sum() / count,
+                    target_q_mean=total(target_q) / count,
                     q_values=q.detach(),
                     target_q=target_q,
                 )
@@ -147,21 +158,19 @@ class SACNetworks(nn.Module):
                 (data["obs"], action, task, history, frozen_context),
                 tie_weights=False,
             ).amin(0)
-            actor_loss = ((alpha * log_prob - q_pi) * weight).sum() / count
+            actor_loss = total(alpha * log_prob - q_pi) / count
             # Entropy coefficient: move the policy entropy towards the target (default -|A|).
             # An agent with a fixed coefficient has a zero loss here, hence a zero gradient and
             # no Adam movement; ``where`` keeps a fixed alpha of 0 (log -inf) from making a NaN.
             alpha_term = -(self.log_alpha * (log_prob.detach() + hyper["target_entropy"]))
-            alpha_loss = torch.where(
-                hyper["auto_entropy"] > 0, (alpha_term * weight).sum() / count, 0.0
-            )
+            alpha_loss = torch.where(hyper["auto_entropy"] > 0, total(alpha_term) / count, 0.0)
             losses["actor"] = actor_loss
             losses["alpha"] = alpha_loss
             if diagnostics:
                 aux.update(
                     actor_loss=actor_loss.detach(),
                     alpha_loss=alpha_loss.detach(),
-                    entropy=-(log_prob.detach() * weight).sum() / count,
+                    entropy=-total(log_prob.detach()) / count,
                     log_prob=log_prob.detach(),
                 )
         total = sum(losses.values())
@@ -409,8 +418,11 @@ def hyperparameters(config: SACConfig, act_dim: int) -> dict[str, float]:
     }
 
 
-def loss_data(batch: Batch, weight: Tensor, noise_next: Tensor, noise: Tensor) -> dict[str, Tensor]:
-    """The ``data`` argument of :meth:`SACNetworks.forward` (fields that are None left out)."""
+def loss_data(
+    batch: Batch, weight: Tensor | None, noise_next: Tensor, noise: Tensor
+) -> dict[str, Tensor]:
+    """The ``data`` argument of :meth:`SACNetworks.forward` (fields that are None left out;
+    ``weight`` None: every sample is real)."""
     data = {
         name: value
         for name in (
@@ -425,7 +437,9 @@ def loss_data(batch: Batch, weight: Tensor, noise_next: Tensor, noise: Tensor) -
         )
         if (value := getattr(batch, name)) is not None
     }
-    data.update(weight=weight, noise_next=noise_next, noise=noise)
+    data.update(noise_next=noise_next, noise=noise)
+    if weight is not None:
+        data["weight"] = weight
     return data
 
 
@@ -515,7 +529,6 @@ class SAC:
             for name, view in table.target_param_views().items():
                 view[0].copy_(self.nets.get_parameter(name))
             table.set_hyper(0, hyperparameters(config, act_dim))
-        self._ones: dict[int, Tensor] = {}  # sample weights of a full batch, by batch size
         self.own_table = table
         self.attach(table, 0)
 
@@ -615,11 +628,8 @@ class SAC:
                 "this agent trains in a population: update it through the population"
             )
         n = len(batch)
-        weight = self._ones.get(n)
-        if weight is None:
-            weight = self._ones[n] = torch.ones(n, device=self.device)
         noise_next, noise = self.draw_noise(n), self.draw_noise(n)
-        data = loss_data(batch, weight, noise_next, noise)
+        data = loss_data(batch, None, noise_next, noise)
         table, layout = self.table, self.layout
         parts = ("joint",) if self.config.update_order == "joint" else ("critic", "actor")
         out: dict[str, Tensor] = {}
