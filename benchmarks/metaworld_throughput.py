@@ -66,6 +66,25 @@ def training_steps_per_s(method: str, steps: int, device: str, threads: int) -> 
     return steps / (time.perf_counter() - start)
 
 
+def gradient_conflict_seconds(method: str, device: str, threads: int) -> float:
+    """Seconds of one gradient-conflict computation (per-sample gradients of a whole batch,
+    ``tacrl.diagnostics.gradient_std``), which a run does every ``diagnostics_every`` steps
+    (default 500); the first call of a process, which imports ``torch._dynamo``, is not timed."""
+    from tacrl.diagnostics import gradient_std
+
+    runner = Runner(_config(method, 10, device, threads), progress=False)
+    for _ in range(60):
+        runner._train_step()
+        runner.step += 1
+    agent = runner.strategy.agent
+    batch = runner.strategy.sample_batch(runner.config.sac.batch_size)
+    gradient_std(agent, batch)
+    start = time.perf_counter()
+    values = gradient_std(agent, batch)
+    float(values["critic_grad_std"])  # wait for the device
+    return time.perf_counter() - start
+
+
 def evaluation_seconds(
     device: str, threads: int, episodes: int, episode_length: int
 ) -> tuple[float, float, int]:
@@ -102,6 +121,16 @@ def main() -> None:
     for method in ("er", "er-mh", "3rl"):
         rates[method] = training_steps_per_s(method, args.steps, args.device, args.threads)
         print(f"{method:<6} training: {rates[method]:7.1f} steps/s  ({args.device})", flush=True)
+    every = RunConfig().diagnostics_every
+    conflict = {}
+    for method in rates:
+        conflict[method] = gradient_conflict_seconds(method, args.device, args.threads)
+        share = conflict[method] / (every / rates[method])
+        print(
+            f"{method:<6} gradient conflict: {conflict[method]:6.1f} s per computation, "
+            f"+{share:.0%} of training at one per {every} steps (--diagnostics-every 0: none)",
+            flush=True,
+        )
     t_lock, t_single, env_steps = evaluation_seconds(
         args.device, args.threads, args.eval_episodes, args.eval_episode_length
     )
@@ -110,13 +139,17 @@ def main() -> None:
         f"one env at a time {t_single:.1f} s, ratio {t_single / t_lock:.2f}x"
     )
     eval_per_step = t_lock / env_steps
-    print("\nexpected wall time of a full run (training + evaluation every 10k steps):")
+    print(
+        "\nexpected wall time of a full run (training + evaluation every 10k steps; "
+        f"with the default diagnostics every {every} steps / without):"
+    )
     for bench, (tasks, per_task, horizon) in FULL_RUNS.items():
         total = tasks * per_task
         eval_s = (total / 10_000) * tasks * args.eval_episodes * horizon * eval_per_step
         for method, rate in rates.items():
-            days = (total / rate + eval_s) / 86_400
-            print(f"  {bench:<5} {method:<6} {days:8.1f} days")
+            without = (total / rate + eval_s) / 86_400
+            with_diagnostics = without + total / every * conflict[method] / 86_400
+            print(f"  {bench:<5} {method:<6} {with_diagnostics:8.1f} / {without:6.1f} days")
     versions = f"numpy {np.__version__}, torch {torch.__version__}"
     print(f"\n(numbers from {args.steps} timed steps; {versions})")
 

@@ -1,8 +1,10 @@
 """Speed-ups must not change results: short fixed-seed runs against recorded numbers.
 
 Every case below is a whole run (``Runner``) of a small config; its evaluation and training
-tables are compared with ``tests/data/reference_results.json``, recorded before the single-run
-speed-ups of ``benchmarks/README.md`` were made. On the machine kind that recorded them (same
+tables are compared with ``tests/data/reference_results.json``, recorded with the code before
+the single-run speed-ups of ``benchmarks/README.md`` (git 7523f3c); the three GRU cases were
+re-recorded after the leaner GRU recurrence, a stated change of numerics (at most 2.1e-6
+relative on their logged quantities, 6e-9 on returns). On the machine kind that recorded them (same
 CPU model, instruction set level and torch version) they must agree bit for bit. Elsewhere the
 matrix kernels may take other code paths and round differently, which a few hundred updates
 amplify; there the tables must agree to ``rtol=1e-3`` (a real change of the computation, such
@@ -59,6 +61,7 @@ def _config(method: str, changes: dict[str, Any]) -> RunConfig:
     cfg.model.history_length = 3
     cfg.log_every = 20
     cfg.checkpoint_every = 0
+    cfg.torch_threads = 1  # the kernels' rounding depends on it; other tests change it
     for path, value in changes.items():
         section, name = path.split(".")
         setattr(getattr(cfg, section), name, value)
