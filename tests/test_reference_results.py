@@ -34,7 +34,7 @@ from tacrl.runner import Runner
 REFERENCE = Path(__file__).parent / "data" / "reference_results.json"
 RECORD = os.environ.get("TACRL_RECORD_REFERENCE") == "1"
 
-# name: (method, config changes "section.field": value)
+# name: (method, config changes "section.field" or "field": value)
 CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "finetuning": ("finetuning", {}),
     "er": ("er", {}),
@@ -47,6 +47,8 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "er-tx": ("er-tx", {}),
     "mtl-rnn": ("mtl-rnn", {}),
     "independent": ("independent", {}),
+    # the paper's training analyses every 40 steps: gradient conflict and movement entropy
+    "er-diagnostics": ("er", {"diagnostics_every": 40}),
 }
 
 
@@ -63,8 +65,8 @@ def _config(method: str, changes: dict[str, Any]) -> RunConfig:
     cfg.checkpoint_every = 0
     cfg.torch_threads = 1  # the kernels' rounding depends on it; other tests change it
     for path, value in changes.items():
-        section, name = path.split(".")
-        setattr(getattr(cfg, section), name, value)
+        *section, name = path.split(".")
+        setattr(getattr(cfg, section[0]) if section else cfg, name, value)
     return cfg
 
 
