@@ -45,6 +45,8 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "3rl": ("3rl", {}),
     "3rl-sequential": ("3rl", {"sac.update_order": "sequential"}),
     "er-tx": ("er-tx", {}),
+    # without dropout the actor loss reuses the critic's transformer context
+    "er-tx-no-dropout": ("er-tx", {"model.tx_dropout": 0.0}),
     "mtl-rnn": ("mtl-rnn", {}),
     "independent": ("independent", {}),
     # the paper's training analyses every 40 steps: gradient conflict and movement entropy

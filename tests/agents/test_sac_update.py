@@ -139,3 +139,28 @@ def test_joint_gradients_give_each_network_only_its_own_loss() -> None:
     for name, g in joint.items():
         alone = critic[name] if name.startswith("critic.") else actor[name]
         torch.testing.assert_close(g, alone, rtol=1e-6, atol=1e-7, msg=name)
+
+
+@pytest.mark.parametrize(
+    ("encoder", "order", "dropout", "passes"),
+    [
+        ("rnn", "joint", 0.1, 1),  # the actor loss reuses the critic loss's context
+        ("rnn", "sequential", 0.1, 2),  # the actor loss sees the updated critic
+        ("tx", "joint", 0.1, 2),  # dropout: two passes draw different masks
+        ("tx", "joint", 0.0, 1),
+    ],
+)
+def test_the_critic_encodes_the_window_once_when_its_context_can_be_shared(
+    encoder: str, order: str, dropout: float, passes: int
+) -> None:
+    torch.manual_seed(0)
+    cfg = SACConfig(update_order=order, max_grad_norm=0.0)
+    spec = ModelSpec(encoder, "single", (16, 16), history_length=3, tx_dropout=dropout)
+    agent = SAC(3, 2, spec, cfg, 1)
+    batch = _batch()
+    batch.history = torch.randn(32, 3, 6)
+    batch.next_history = torch.randn(32, 3, 6)
+    calls: list[int] = []
+    agent.critic.encoder.register_forward_hook(lambda *_: calls.append(1))
+    agent.update(batch)
+    assert len(calls) == passes
