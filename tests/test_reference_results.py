@@ -55,6 +55,7 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
 
 
 def _config(method: str, changes: dict[str, Any]) -> RunConfig:
+    # Not shared with the other tests' small configs: the recorded numbers depend on every value.
     cfg = RunConfig(method=method, total_steps=240, seed=3)
     cfg.benchmark.num_tasks, cfg.benchmark.dims = 3, 2
     cfg.benchmark.episode_length = 30

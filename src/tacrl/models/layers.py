@@ -37,11 +37,6 @@ class MLP(nn.Module):
         return self.get_submodule(str(index))
 
 
-def mlp(in_dim: int, hidden_sizes: Sequence[int]) -> MLP:
-    """The trunk of an actor: see :class:`MLP`."""
-    return MLP(in_dim, hidden_sizes)
-
-
 class EnsembleLinear(nn.Module):
     """``E`` independent linear layers applied at once: ``x: [E, B, in] -> [E, B, out]``.
 
@@ -81,11 +76,6 @@ class EnsembleMLP(nn.Module):
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
         return self.get_submodule(str(index))
-
-
-def ensemble_mlp(ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int]) -> EnsembleMLP:
-    """The twin critic's trunk: see :class:`EnsembleMLP`."""
-    return EnsembleMLP(ensemble_size, in_dim, hidden_sizes)
 
 
 # Up to this many heads, evaluating every head in one matmul and picking the wanted output is

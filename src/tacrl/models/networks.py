@@ -36,7 +36,7 @@ from tacrl.models.heads import (
     TAMHCriticHead,
 )
 from tacrl.models.history import tuple_dim
-from tacrl.models.layers import ensemble_mlp, mlp
+from tacrl.models.layers import MLP, EnsembleMLP
 
 __all__ = [
     "ENCODERS",
@@ -115,7 +115,7 @@ class Actor(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = encoder
-        self.trunk = mlp(obs_dim + encoder.output_dim, hidden_sizes)
+        self.trunk = MLP(obs_dim + encoder.output_dim, hidden_sizes)
         self.head = head
 
     def forward(
@@ -168,7 +168,7 @@ class TwinCritic(nn.Module):
         super().__init__()
         self.encoder = encoder
         self.ensemble_size = ensemble_size
-        self.trunk = ensemble_mlp(
+        self.trunk = EnsembleMLP(
             ensemble_size, obs_dim + act_dim + encoder.output_dim, hidden_sizes
         )
         self.head = head
