@@ -98,12 +98,12 @@ class SACNetworks(nn.Module):
         if weight is None:  # every sample is real: sums need no weights (x * 1 is x exactly)
             count: Tensor | float = float(data["reward"].shape[-1])
 
-            def total(x: Tensor) -> Tensor:
+            def weighted_sum(x: Tensor) -> Tensor:
                 return x.sum()
         else:
             count = weight.sum().clamp(min=1.0)  # an agent without data this step: no NaN
 
-            def total(x: Tensor) -> Tensor:
+            def weighted_sum(x: Tensor) -> Tensor:
                 return (x * weight).sum()
 
         task, history = data.get("task"), data.get("history")
@@ -126,16 +126,16 @@ class SACNetworks(nn.Module):
                 )
             critic_context = self.critic.encoder(task, history)
             q = self.critic(data["obs"], data["action"], task, history, critic_context)  # [2, B]
-            critic_loss = 0.5 * total((q - target_q).pow(2)) / count
+            critic_loss = 0.5 * weighted_sum((q - target_q).pow(2)) / count
             losses["critic"] = critic_loss
             if diagnostics:
-                q_mean = total(q.detach()) / (2 * count)
-                q_var = total((q.detach() - q_mean).pow(2)) / (2 * count - 1)
+                q_mean = weighted_sum(q.detach()) / (2 * count)
+                q_var = weighted_sum((q.detach() - q_mean).pow(2)) / (2 * count - 1)
                 aux.update(
                     critic_loss=critic_loss.detach(),
                     q_mean=q_mean,
                     q_std=q_var.sqrt(),
-                    target_q_mean=total(target_q) / count,
+                    target_q_mean=weighted_sum(target_q) / count,
                     q_values=q.detach(),
                     target_q=target_q,
                 )
@@ -158,19 +158,21 @@ class SACNetworks(nn.Module):
                 (data["obs"], action, task, history, frozen_context),
                 tie_weights=False,
             ).amin(0)
-            actor_loss = total(alpha * log_prob - q_pi) / count
+            actor_loss = weighted_sum(alpha * log_prob - q_pi) / count
             # Entropy coefficient: move the policy entropy towards the target (default -|A|).
             # An agent with a fixed coefficient has a zero loss here, hence a zero gradient and
             # no Adam movement; ``where`` keeps a fixed alpha of 0 (log -inf) from making a NaN.
             alpha_term = -(self.log_alpha * (log_prob.detach() + hyper["target_entropy"]))
-            alpha_loss = torch.where(hyper["auto_entropy"] > 0, total(alpha_term) / count, 0.0)
+            alpha_loss = torch.where(
+                hyper["auto_entropy"] > 0, weighted_sum(alpha_term) / count, 0.0
+            )
             losses["actor"] = actor_loss
             losses["alpha"] = alpha_loss
             if diagnostics:
                 aux.update(
                     actor_loss=actor_loss.detach(),
                     alpha_loss=alpha_loss.detach(),
-                    entropy=-total(log_prob.detach()) / count,
+                    entropy=-weighted_sum(log_prob.detach()) / count,
                     log_prob=log_prob.detach(),
                 )
         total = sum(losses.values())
