@@ -17,6 +17,7 @@ Re-record (only for a deliberate change of numerics, stated in the commit)::
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
@@ -84,17 +85,24 @@ def _tables(name: str) -> dict[str, dict[str, list[float]]]:
 
 
 def fingerprint() -> dict[str, str]:
-    """What decides the kernels' rounding: CPU model, instruction set level, torch build."""
-    model = platform.processor()
+    """What decides the kernels' rounding: the CPU (model name, family / model numbers and a
+    hash of its feature flags: a virtual machine may show one generic name for several
+    generations), torch's instruction set level and the torch build."""
+    cpu = {"model name": platform.processor(), "cpu family": "", "model": "", "flags": ""}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
+            key, _, value = line.partition(":")
+            if key.strip() in cpu and not cpu[key.strip()]:
+                cpu[key.strip()] = value.strip()
+            if not line.strip():
+                break  # the first processor is enough
     except OSError:
         pass
+    flags = hashlib.sha256(" ".join(sorted(cpu["flags"].split())).encode()).hexdigest()[:16]
     return {
-        "cpu": model,
+        "cpu": cpu["model name"],
+        "family_model": f"{cpu['cpu family']}/{cpu['model']}",
+        "flags_sha256": flags,
         "capability": torch.backends.cpu.get_cpu_capability(),
         "torch": torch.__version__,
     }
