@@ -74,7 +74,11 @@ BUFFER_SIZE = 100_000  # tacrl's default buffer; stable-baselines3 gets the same
 SB3 = "sb3-sac"
 TACRL_SAC = "tacrl-sac"
 TACRL_3RL = "tacrl-3rl"
-METHODS = {TACRL_SAC: "finetuning", TACRL_3RL: "3rl"}  # tacrl method of each implementation
+TACRL_3RL_PYTHON_GRU = "tacrl-3rl-python-gru"  # 3RL with the written-out recurrence
+# tacrl method of each implementation
+METHODS = {TACRL_SAC: "finetuning", TACRL_3RL: "3rl", TACRL_3RL_PYTHON_GRU: "3rl"}
+# model.gru_kernel of each implementation (fused: the C++ kernel; the A/B of its speed-up)
+GRU_KERNELS = {TACRL_3RL_PYTHON_GRU: "python", TACRL_3RL: "fused"}
 
 SAMPLE_EVERY_S = 0.5  # CPU accounting interval
 ABORT_OTHER_CORES = 0.5  # stop a run when other processes use this many cores ...
@@ -160,11 +164,12 @@ def time_sb3(hidden: int, s: Settings) -> RunTiming:
     return RunTiming(start, time.perf_counter(), times)
 
 
-def tacrl_config(method: str, hidden: int, s: Settings) -> Any:
+def tacrl_config(method: str, hidden: int, s: Settings, gru_kernel: str = "auto") -> Any:
     """The tacrl run config matching the stable-baselines3 one."""
     from tacrl.config import RunConfig
 
     cfg = RunConfig(method=method, total_steps=s.steps, seed=s.seed, torch_threads=s.threads)
+    cfg.model.gru_kernel = gru_kernel
     cfg.device = "cpu"
     cfg.benchmark.name = "gym"
     cfg.benchmark.env_ids = [ENV_ID]
@@ -196,7 +201,7 @@ class _ClockedFactory:
         return StepClock(env, self.times) if self.armed else env
 
 
-def time_tacrl(method: str, hidden: int, s: Settings) -> RunTiming:
+def time_tacrl(method: str, hidden: int, s: Settings, gru_kernel: str = "auto") -> RunTiming:
     """Time ``Runner.run()`` (construction excluded, final evaluation included).
 
     The evaluator's envs are made when the runner is built, the training env at the first step
@@ -207,7 +212,7 @@ def time_tacrl(method: str, hidden: int, s: Settings) -> RunTiming:
     from tacrl.runner import Runner
 
     torch.set_num_threads(s.threads)
-    cfg = tacrl_config(method, hidden, s)
+    cfg = tacrl_config(method, hidden, s, gru_kernel)
     bench = make_benchmark(resolve(cfg).benchmark)
     times: list[float] = []
     factories = [_ClockedFactory(task.make_env, times) for task in bench.tasks]
@@ -228,7 +233,7 @@ def time_tacrl(method: str, hidden: int, s: Settings) -> RunTiming:
 def time_case(case: Case, s: Settings) -> RunTiming:
     if case.impl == SB3:
         return time_sb3(case.hidden, s)
-    return time_tacrl(METHODS[case.impl], case.hidden, s)
+    return time_tacrl(METHODS[case.impl], case.hidden, s, GRU_KERNELS.get(case.impl, "auto"))
 
 
 def child_main(spec: str) -> None:
@@ -460,13 +465,30 @@ def run_isolated(
 # --- the benchmark --------------------------------------------------------------------------
 
 
+def fused_gru_status(code: Path) -> str:
+    """Build the snapshot's fused GRU kernel in a subprocess (its cache is keyed by content,
+    so the timed children load it); what it says about itself."""
+    probe = (
+        "from tacrl.models import fused_gru; ok, why = fused_gru.available(); "
+        "print('built' if ok else 'unavailable, 3RL runs fail: ' + why)"
+    )
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join(filter(None, [str(code), os.environ.get("PYTHONPATH")])),
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+    return (done.stdout.strip() or done.stderr.strip()[-300:]) or "?"
+
+
 def make_cases(sizes: Sequence[int], rl3_sizes: Sequence[int]) -> list[Case]:
     cases: list[Case] = []
     for h in sizes:
         cases += [Case(SB3, h), Case(TACRL_SAC, h)]
         if h in rl3_sizes:
-            cases.append(Case(TACRL_3RL, h))
-    cases += [Case(TACRL_3RL, h) for h in rl3_sizes if h not in sizes]
+            cases += [Case(TACRL_3RL, h), Case(TACRL_3RL_PYTHON_GRU, h)]
+    for h in rl3_sizes:
+        if h not in sizes:
+            cases += [Case(TACRL_3RL, h), Case(TACRL_3RL_PYTHON_GRU, h)]
     return cases
 
 
@@ -773,6 +795,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     cases = make_cases(args.sizes, args.rl3_sizes)
     noise = NoisePolicy(args.max_other_cpu, args.min_clean, args.retries, args.quiet_timeout)
     code, described = snapshot_tacrl()
+    if any(case.impl == TACRL_3RL for case in cases):
+        # Build (or find) the fused GRU kernel now: a compile inside a timed child would be
+        # counted as another process's load.
+        gru_kernel = fused_gru_status(code)
+    else:
+        gru_kernel = "not used"
     other = wait_until_quiet(noise.max_other, 0.0)
     print(
         f"{ENV_ID}: {s.steps} steps ({s.warmup} warm-up), batch {s.batch_size}, "
@@ -780,7 +808,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"{described}\n"
         f"torch {torch.__version__}, stable-baselines3 {stable_baselines3.__version__}, "
         f"python {platform.python_version()}, {_cpu_name()} ({os.cpu_count()} cores); "
-        f"other processes now use {'?' if other is None else f'{other:.2f}'} cores",
+        f"other processes now use {'?' if other is None else f'{other:.2f}'} cores\n"
+        f"fused GRU kernel: {gru_kernel}",
         flush=True,
     )
     try:

@@ -4,7 +4,9 @@ Every case below is a whole run (``Runner``) of a small config; its evaluation a
 tables are compared with ``tests/data/reference_results.json``, recorded with the code before
 the single-run speed-ups of ``benchmarks/README.md`` (git 7523f3c); the three GRU cases were
 re-recorded after the leaner GRU recurrence, a stated change of numerics (at most 2.1e-6
-relative on their logged quantities, 6e-9 on returns). On the machine kind that recorded them (same
+relative on their logged quantities, 6e-9 on returns), and again when the fused GRU kernel
+became the default (at most 1.6e-6 relative, 2.2e-9 on returns); ``3rl-python-gru`` keeps the
+written-out recurrence's numbers. On the machine kind that recorded them (same
 CPU model, instruction set level and torch version) they must agree bit for bit. Elsewhere the
 matrix kernels may take other code paths and round differently, which a few hundred updates
 amplify; there the tables must agree to ``rtol=1e-3`` (a real change of the computation, such
@@ -45,6 +47,8 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "er-taskid": ("er-taskid", {}),
     "3rl": ("3rl", {}),
     "3rl-sequential": ("3rl", {"sac.update_order": "sequential"}),
+    # the written-out recurrence (the default runs the fused GRU kernel)
+    "3rl-python-gru": ("3rl", {"model.gru_kernel": "python"}),
     "er-tx": ("er-tx", {}),
     # without dropout the actor loss reuses the critic's transformer context
     "er-tx-no-dropout": ("er-tx", {"model.tx_dropout": 0.0}),

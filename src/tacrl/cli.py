@@ -45,6 +45,7 @@ _FLAG_PATHS = {
     "tx_positional": "model.tx_positional",
     "tx_token_embedding": "model.tx_token_embedding",
     "tx_dropout": "model.tx_dropout",
+    "gru_kernel": "model.gru_kernel",
     "task_info": "task_info",
     "lr": "sac.lr",
     "batch_size": "sac.batch_size",
@@ -101,6 +102,9 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--tx-positional", help="transformer positions: learned | sinusoidal")
     p.add_argument("--tx-token-embedding", help="transformer token embedding: learned | none")
     p.add_argument("--tx-dropout", type=float, help="transformer dropout (off at evaluation)")
+    p.add_argument(
+        "--gru-kernel", help="RNN recurrence: auto | fused (C++ kernel) | python (torch ops)"
+    )
     p.add_argument(
         "--task-info",
         help="aware (task ID allowed) | agnostic (boundaries only) | none (neither): refuse "

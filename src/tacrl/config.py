@@ -62,7 +62,10 @@ class ModelConfig:
     """What the networks see: a context encoder, a trunk MLP and an output head.
 
     ``num_heads`` is the head count of ``multi``/``tamh`` heads (default: the number of tasks).
-    ``tx_*`` configure the transformer encoder.
+    ``tx_*`` configure the transformer encoder. ``gru_kernel`` picks how the RNN encoder's
+    recurrence runs (same equations, rounding apart): ``fused``, the C++ kernel of
+    :mod:`tacrl.models.fused_gru` (built on first use); ``python``, written-out torch ops;
+    ``auto``, fused where it builds, else python with a warning.
     """
 
     encoder: str | None = field(default=None, metadata=_choices(*ENCODERS))
@@ -76,6 +79,7 @@ class ModelConfig:
     tx_positional: str = field(default="learned", metadata=_choices("learned", "sinusoidal"))
     tx_token_embedding: str = field(default="learned", metadata=_choices("learned", "none"))
     tx_dropout: float = field(default=0.1, metadata=_range(0.0, 0.99))
+    gru_kernel: str = field(default="auto", metadata=_choices("auto", "fused", "python"))
 
 
 @dataclass

@@ -89,6 +89,7 @@ SHARED_FIELDS: dict[str, str] = {
     "model.tx_positional": "tx",
     "model.tx_token_embedding": "tx",
     "model.tx_dropout": "tx",
+    "model.gru_kernel": "rnn",
     "sac.update_order": "always",
     "device": "always",
 }
@@ -103,6 +104,7 @@ def shared_field_applies(condition: str, config: RunConfig) -> bool:
         "multi-head": config.model.head in ("multi", "tamh"),
         "history": config.model.encoder in ("rnn", "tx"),
         "tx": config.model.encoder == "tx",
+        "rnn": config.model.encoder == "rnn",
     }[condition]
 
 

@@ -1,4 +1,4 @@
-"""The written-out GRU encoder against torch's ``nn.GRU``: outputs and gradients."""
+"""The GRU encoder (written-out recurrence and fused kernel) against ``nn.GRU``."""
 
 from __future__ import annotations
 
@@ -6,13 +6,14 @@ import pytest
 import torch
 from torch.func import functional_call, grad, vmap
 
+from tacrl.models import fused_gru
 from tacrl.models.encoders import GRUEncoder
 
 
 @pytest.mark.parametrize("layers", [1, 2])
 def test_gru_encoder_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
     torch.manual_seed(0)
-    encoder = GRUEncoder(tuple_dim=7, context_size=12, num_layers=layers)
+    encoder = GRUEncoder(tuple_dim=7, context_size=12, num_layers=layers, kernel="python")
     window = torch.randn(16, 5, 7)
     window[:4, :2] = 0.0  # left padding before an episode start
     reference = encoder.gru(window)[1][-1]
@@ -29,7 +30,7 @@ def test_gru_encoder_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
 def test_gru_encoder_under_vmap_gives_each_members_numbers() -> None:
     """What a population computes for member k equals what member k computes alone."""
     torch.manual_seed(0)
-    members = [GRUEncoder(7, 12) for _ in range(3)]
+    members = [GRUEncoder(7, 12, kernel="python") for _ in range(3)]
     windows = torch.randn(3, 16, 5, 7)
     stacked = {
         name: torch.stack([dict(m.named_parameters())[name] for m in members])
@@ -46,3 +47,124 @@ def test_gru_encoder_under_vmap_gives_each_members_numbers() -> None:
         )
         for (name, _), g in zip(member.named_parameters(), alone, strict=True):
             assert torch.equal(batched[name][k], g), name
+
+
+# --- the fused kernel (tacrl.models.fused_gru) ------------------------------------------------
+
+
+def test_the_fused_kernel_builds_here() -> None:
+    """CI machines have a C++ compiler: the default ``auto`` must take the kernel there."""
+    ok, why = fused_gru.available()
+    assert ok, why
+    assert GRUEncoder(7, 12).kernel_used == "fused"
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_fused_kernel_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
+    torch.manual_seed(1)
+    encoder = GRUEncoder(tuple_dim=7, context_size=12, num_layers=layers, kernel="fused")
+    window = torch.randn(16, 5, 7) * 2.0  # pre-activations well into the saturated range
+    window[:4, :2] = 0.0
+    weights = torch.randn(16, 12)
+    params = list(encoder.parameters())
+    ours = encoder(None, window)
+    reference = encoder.gru(window)[1][-1]
+    torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-5)
+    ours_grads = torch.autograd.grad((ours * weights).sum(), params)
+    ref_grads = torch.autograd.grad((reference * weights).sum(), params)
+    for mine, theirs in zip(ours_grads, ref_grads, strict=True):
+        torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_kernel_gradient_of_the_input_and_of_every_state() -> None:
+    """``keep_sequence`` (lower layers of a stack) and the window's own gradient."""
+    torch.manual_seed(2)
+    gru = torch.nn.GRU(5, 9, batch_first=True)
+    params = [gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0]
+    x = torch.randn(6, 4, 5, requires_grad=True)
+    ours = fused_gru.gru_layer(x, *params, keep_sequence=True)
+    reference = gru(x)[0]
+    torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-5)
+    weights = torch.randn_like(reference)
+    mine = torch.autograd.grad((ours * weights).sum(), [x, *params])
+    theirs = torch.autograd.grad((reference * weights).sum(), [x, *params])
+    for a, b in zip(mine, theirs, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_kernel_acting_path_equals_the_training_path() -> None:
+    """Without autograd the kernel is called directly; the numbers are the same."""
+    torch.manual_seed(3)
+    encoder = GRUEncoder(7, 12, kernel="fused")
+    window = torch.randn(1, 8, 7)
+    with torch.no_grad():
+        acting = encoder(None, window)
+    assert torch.equal(acting, encoder(None, window).detach())
+
+
+def test_fused_kernel_under_vmap_gives_each_members_numbers() -> None:
+    """Population members (vmap over stacked weights) run the kernel with M = K and get
+    exactly what each computes alone with M = 1, gradients included."""
+    torch.manual_seed(4)
+    members = [GRUEncoder(7, 12, kernel="fused") for _ in range(3)]
+    windows = torch.randn(3, 16, 5, 7)
+    stacked = {
+        name: torch.stack([dict(m.named_parameters())[name] for m in members])
+        for name, _ in members[0].named_parameters()
+    }
+
+    def loss(params: dict[str, torch.Tensor], window: torch.Tensor) -> torch.Tensor:
+        return functional_call(members[0], params, (None, window)).square().sum()
+
+    batched = vmap(grad(loss))(stacked, windows)
+    for k, member in enumerate(members):
+        alone = torch.autograd.grad(
+            member(None, windows[k]).square().sum(), list(member.parameters())
+        )
+        for (name, _), g in zip(member.named_parameters(), alone, strict=True):
+            assert torch.equal(batched[name][k], g), name
+
+
+def test_fused_kernel_per_sample_gradients_inside_a_population() -> None:
+    """vmap over samples inside vmap over members (the gradient-conflict analysis of a
+    population): each sample's gradient equals its gradient computed alone."""
+    torch.manual_seed(5)
+    encoder = GRUEncoder(4, 6, kernel="fused")
+    params = {n: torch.stack([p, p * 0.5]) for n, p in encoder.named_parameters()}
+    windows = torch.randn(2, 3, 5, 4)
+
+    def sample_loss(p: dict[str, torch.Tensor], w: torch.Tensor) -> torch.Tensor:
+        return functional_call(encoder, p, (None, w[None])).sum()
+
+    per_sample = vmap(lambda p, w: vmap(grad(sample_loss), in_dims=(None, 0))(p, w))(
+        params, windows
+    )
+    for k in range(2):
+        member = {n: v[k] for n, v in params.items()}
+        for i in range(3):
+            alone = grad(sample_loss)(member, windows[k, i])
+            for name, g in alone.items():
+                torch.testing.assert_close(per_sample[name][k, i], g, rtol=1e-6, atol=1e-7)
+
+
+def test_fused_kernel_propagates_non_finite_values() -> None:
+    """The divergence guard relies on NaN reaching the loss (the kernel is built with
+    -ffast-math, which must not hide it)."""
+    encoder = GRUEncoder(3, 4, kernel="fused")
+    window = torch.randn(2, 4, 3)
+    window[0, 1, 0] = float("nan")
+    out = encoder(None, window)
+    assert torch.isnan(out[0]).all() and torch.isfinite(out[1]).all()
+    big = encoder(None, torch.full((1, 4, 3), 1e30))
+    assert torch.isfinite(big).all()  # saturated gates, not overflow
+
+
+def test_gru_kernel_choice_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert GRUEncoder(3, 4, kernel="python").kernel_used == "python"
+    with pytest.raises(ValueError, match=r"model\.gru_kernel"):
+        fused_gru.resolve("cuda")
+    monkeypatch.setattr(fused_gru, "_build", lambda: "CalledProcessError: no compiler (test)")
+    with pytest.warns(RuntimeWarning, match="no compiler"):
+        assert GRUEncoder(3, 4, kernel="auto").kernel_used == "python"
+    with pytest.raises(RuntimeError, match=r"model\.gru_kernel: fused"):
+        GRUEncoder(3, 4, kernel="fused")

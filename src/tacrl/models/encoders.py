@@ -18,6 +18,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from tacrl.models import fused_gru
+
 
 class ContextEncoder(nn.Module):
     """Base class. Subclasses set the three class attributes and implement ``forward``."""
@@ -70,21 +72,30 @@ class GRUEncoder(ContextEncoder):
     stored hidden states, no burn-in), so the context is a function of the window alone and
     acting and training compute it identically. Padded positions before an episode start are zero
     tuples; for t < h the context therefore also tells how far into the episode the agent is.
+
+    ``kernel`` (``model.gru_kernel``): ``fused`` runs each layer through the C++ kernel of
+    :mod:`tacrl.models.fused_gru`, ``python`` through :func:`_gru_layer`; ``auto`` takes the
+    kernel where it builds. Both compute ``nn.GRU``'s equations with its parameters (the
+    ``gru`` module holds them) and agree to rounding; which ran is ``kernel_used``.
     """
 
     needs_history = True
 
-    def __init__(self, tuple_dim: int, context_size: int = 30, num_layers: int = 1) -> None:
+    def __init__(
+        self, tuple_dim: int, context_size: int = 30, num_layers: int = 1, kernel: str = "auto"
+    ) -> None:
         super().__init__()
         self.output_dim = context_size
         self.gru = nn.GRU(tuple_dim, context_size, num_layers=num_layers, batch_first=True)
+        self.kernel_used = "fused" if fused_gru.resolve(kernel) else "python"
+        self._layer = fused_gru.gru_layer if self.kernel_used == "fused" else _gru_layer
 
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
         if history is None:
             raise ValueError("GRUEncoder needs the history window")
         x = history
         for layer in range(self.gru.num_layers):
-            x = _gru_layer(
+            x = self._layer(
                 x,
                 getattr(self.gru, f"weight_ih_l{layer}"),
                 getattr(self.gru, f"weight_hh_l{layer}"),

@@ -79,6 +79,7 @@ class ModelSpec:
     tx_dropout: float = 0.1
     tx_layers: int = 1
     num_heads: int | None = None
+    gru_kernel: str = "auto"
 
     @staticmethod
     def from_config(model: ModelConfig) -> ModelSpec:
@@ -96,6 +97,7 @@ class ModelSpec:
             tx_positional=model.tx_positional,
             tx_token_embedding=model.tx_token_embedding,
             tx_dropout=model.tx_dropout,
+            gru_kernel=model.gru_kernel,
         )
 
     @property
@@ -205,7 +207,7 @@ def _make_encoder(spec: ModelSpec, obs_dim: int, act_dim: int, num_tasks: int) -
     if spec.encoder == "taskid":
         return TaskIdEncoder(num_tasks)
     if spec.encoder == "rnn":
-        return GRUEncoder(tuple_dim(obs_dim, act_dim), spec.context_size)
+        return GRUEncoder(tuple_dim(obs_dim, act_dim), spec.context_size, kernel=spec.gru_kernel)
     if spec.encoder == "tx":
         return TransformerEncoder(
             tuple_dim(obs_dim, act_dim),

@@ -1,0 +1,287 @@
+"""The fused GRU layer: a C++ kernel for the GRU encoder's recurrence, built on first use.
+
+Why: an 8-step GRU over a batch of 128 windows is a chain of ~60 small ops forward and as many
+autograd nodes backward; on a CPU their per-op overhead, not their arithmetic, is the cost of a
+3RL update (``benchmarks/README.md``). The kernel runs one layer's forward as one batched
+matmul plus one vectorised pass of the gate arithmetic per time step, and its backward as one
+autograd node with the same structure, the weight gradients as single matmuls over all steps.
+
+What it computes: ``nn.GRU``'s equations (gates r, z, n; ``b_hn`` inside ``r * (W_hn h + b_hn)``)
+from a zero state, to rounding (about 1e-7; ``tanh`` is evaluated as ``1 - 2 / (1 + e^{2a})``
+and both exponentials by glibc's vector ``expf``; tested against ``nn.GRU`` to 1e-5). Results
+are deterministic: no atomics, members split over threads never share outputs.
+
+How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run calls
+it with ``M = 1``; under ``torch.func.vmap`` (populations, per-sample gradients) the
+``autograd.Function``'s ``vmap`` rule folds the vmapped dimension into ``M``, so a population
+member runs exactly the arithmetic it runs alone. The backward pass is itself a Function with
+a ``vmap`` rule, so ``vmap(grad(...))`` works.
+
+Building: ``torch.utils.cpp_extension.load`` compiles the two sources in ``kernels/`` with the
+system's C++ compiler and ``ninja`` (a dependency), about 25 s once per machine, into
+``~/.cache/tacrl/kernels`` (``TACRL_KERNEL_CACHE`` to move it), keyed by the sources, the flags
+(which follow the CPU's vector extension, so a cache shared between different machines does
+not load code a CPU cannot run), torch and Python. Where it cannot be built (no compiler, no
+glibc), :func:`available` says why and the encoder falls back to the written-out recurrence
+(``model.gru_kernel: auto``) or stops with that reason (``fused``).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.util
+import os
+import shutil
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import torch
+from torch import Tensor
+
+KERNELS = ("auto", "fused", "python")
+
+_SOURCES = Path(__file__).with_name("kernels")
+
+# Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).
+_ARCH_FLAGS = {
+    "AVX512": [
+        "-mavx512f",
+        "-mavx512dq",
+        "-mavx512vl",
+        "-mavx512bw",
+        "-mavx2",
+        "-mfma",
+        "-mprefer-vector-width=512",
+    ],
+    "AVX2": ["-mavx2", "-mfma"],
+}
+
+
+_MODULE = "tacrl_fused_gru"
+
+
+def _cache_root() -> Path:
+    """Where built kernels are kept: ``TACRL_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/tacrl``
+    (``~/.cache/tacrl``)."""
+    if "TACRL_KERNEL_CACHE" in os.environ:
+        return Path(os.environ["TACRL_KERNEL_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tacrl" / "kernels"
+
+
+def _build_flags() -> list[str]:
+    # -ffast-math lets gcc call libmvec's vector expf in the row loops; it is not passed to the
+    # link, so it does not switch the process to flush-to-zero.
+    capability = torch.backends.cpu.get_cpu_capability()
+    return ["-O3", "-ffast-math", "-fopenmp-simd", *_ARCH_FLAGS.get(capability, [])]
+
+
+def _build_key(flags: list[str]) -> str:
+    """What the binary depends on: the sources, the flags, torch and Python."""
+    digest = hashlib.sha256()
+    for source in sorted(_SOURCES.iterdir()):
+        if source.suffix in (".cpp", ".h"):
+            digest.update(source.name.encode() + b"\0" + source.read_bytes())
+    digest.update(repr((flags, torch.__version__, sys.version_info[:2], sys.platform)).encode())
+    return digest.hexdigest()[:16]
+
+
+def _import(path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(_MODULE, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@functools.cache
+def _build() -> ModuleType | str:
+    """The compiled kernel module, or the reason it could not be built.
+
+    Built in a fresh temporary folder and moved into the cache with an atomic rename, so that
+    concurrent processes (sweep workers) never see a half-written binary and a build killed
+    midway leaves nothing that blocks the next one (torch's own cache waits forever on the lock
+    file of a killed build).
+    """
+    try:
+        flags = _build_flags()
+        target = _cache_root() / _build_key(flags) / f"{_MODULE}.so"
+        if target.exists():
+            return _import(target)
+        import ninja  # the build tool torch's extension loader runs; a pip dependency
+
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+        from torch.utils.cpp_extension import load
+
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=target.parent, prefix="build-") as folder:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                module = load(
+                    name=_MODULE,
+                    sources=[str(_SOURCES / "gru.cpp"), str(_SOURCES / "gru_cells.cpp")],
+                    extra_include_paths=[str(_SOURCES)],
+                    extra_cflags=flags,
+                    extra_ldflags=["-lmvec"],
+                    build_directory=folder,
+                    verbose=False,
+                )
+            built = Path(folder) / f"{_MODULE}.so"
+            staged = target.with_name(f"{target.name}.{os.getpid()}.tmp")
+            shutil.copyfile(built, staged)
+            os.replace(staged, target)
+        return module
+    except Exception as error:  # any build failure means: use the fallback
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        return f"{type(error).__name__}: {first_line}"
+
+
+def available() -> tuple[bool, str]:
+    """Whether the fused kernel can run here (building it on first call), and if not, why."""
+    built = _build()
+    return (True, "") if isinstance(built, ModuleType) else (False, built)
+
+
+def resolve(kernel: str) -> bool:
+    """Whether ``model.gru_kernel = kernel`` runs the fused kernel on this machine.
+
+    ``auto`` uses it where it builds and warns once where it does not; ``fused`` raises then.
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"model.gru_kernel: {kernel!r} is not one of {', '.join(KERNELS)}")
+    if kernel == "python":
+        return False
+    ok, why = available()
+    if ok:
+        return True
+    if kernel == "fused":
+        raise RuntimeError(f"model.gru_kernel: fused: the kernel cannot be built here ({why})")
+    _warn_fallback(why)
+    return False
+
+
+@functools.cache
+def _warn_fallback(why: str) -> None:
+    warnings.warn(
+        f"model.gru_kernel auto: the fused GRU kernel cannot be built here ({why}); "
+        "using the written-out recurrence (same equations, slower)",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
+def _kernel() -> Any:
+    built = _build()
+    if isinstance(built, str):
+        raise RuntimeError(f"the fused GRU kernel is not available: {built}")
+    return built
+
+
+def _fold(tensor: Tensor, dim: int | None, size: int) -> Tensor:
+    """``[..]`` with vmap dimension ``dim`` of ``size`` to ``[size * M, ..]`` (member-major)."""
+    if dim is None:
+        tensor = tensor.unsqueeze(0).expand(size, *tensor.shape)
+    else:
+        tensor = tensor.movedim(dim, 0)
+    return tensor.reshape(size * tensor.shape[1], *tensor.shape[2:])
+
+
+def _unfold(tensor: Tensor, size: int) -> Tensor:
+    return tensor.reshape(size, tensor.shape[0] // size, *tensor.shape[1:])
+
+
+def _wrapped(*tensors: Tensor | None) -> bool:
+    """Whether any tensor is a torch.func wrapper (vmap / grad): then the kernel, which reads
+    raw memory, must be reached through the Functions' transform rules."""
+    return any(
+        t is not None and torch._C._functorch.is_functorch_wrapped_tensor(t) for t in tensors
+    )
+
+
+class _Backward(torch.autograd.Function):
+    """The layer's backward pass as one node, for torch.func transforms (a vmap rule; no
+    double backward). Plain autograd calls the kernel directly (:meth:`_Forward.backward`)."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        grad_states: Tensor | None,
+        grad_last: Tensor | None,
+        w_ih: Tensor,
+        w_hh: Tensor,
+        states: Tensor,
+        saved: Tensor,
+        xt: Tensor,
+    ) -> tuple[Tensor, ...]:
+        return tuple(_kernel().backward(grad_states, grad_last, w_ih, w_hh, states, saved, xt))
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: Any, output: Any) -> None:
+        pass
+
+    @staticmethod
+    def backward(ctx: Any, *grads: Tensor) -> Any:
+        raise RuntimeError("the fused GRU kernel has no second derivative")
+
+    @staticmethod
+    def vmap(info: Any, in_dims: Any, *args: Tensor | None) -> Any:
+        folded = [
+            None if a is None else _fold(a, d, info.batch_size)
+            for a, d in zip(args, in_dims, strict=True)
+        ]
+        outs = _Backward.apply(*folded)
+        return tuple(_unfold(o, info.batch_size) for o in outs), (0,) * len(outs)
+
+
+class _Forward(torch.autograd.Function):
+    """``[M, B, T, D]`` windows to the states ``[M, H, T, B]`` and the last state ``[M, B, H]``
+    of one layer (plus what the backward pass needs, not differentiable)."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+        return states, saved, xt, last
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: Any, output: Any) -> None:
+        _, w_ih, w_hh, _, _ = inputs
+        states, saved, xt, _ = output
+        ctx.mark_non_differentiable(saved, xt)
+        ctx.set_materialize_grads(False)  # no zero tensors for outputs a caller does not use
+        ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
+
+    @staticmethod
+    def backward(
+        ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
+    ) -> Any:
+        if grad_states is None and grad_last is None:
+            return None, None, None, None, None
+        if _wrapped(grad_states, grad_last, *ctx.saved_tensors):
+            return _Backward.apply(grad_states, grad_last, *ctx.saved_tensors)
+        return tuple(_kernel().backward(grad_states, grad_last, *ctx.saved_tensors))
+
+    @staticmethod
+    def vmap(info: Any, in_dims: Any, *args: Tensor) -> Any:
+        folded = [_fold(a, d, info.batch_size) for a, d in zip(args, in_dims, strict=True)]
+        outs = _Forward.apply(*folded)
+        return tuple(_unfold(o, info.batch_size) for o in outs), (0, 0, 0, 0)
+
+
+def gru_layer(
+    x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, keep_sequence: bool
+) -> Tensor:
+    """One GRU layer over ``x: [B, h, D]`` from a zero state with ``nn.GRU``'s parameters:
+    the last hidden state ``[B, H]``, or every state ``[B, h, H]`` when ``keep_sequence``.
+    Same contract as the written-out ``encoders._gru_layer``."""
+    args = (x[None], w_ih[None], w_hh[None], b_ih[None], b_hh[None])
+    needs_graph = torch.is_grad_enabled() and any(a.requires_grad for a in args)
+    if needs_graph or _wrapped(*args):
+        states, _, _, last = _Forward.apply(*args)
+    else:  # acting and targets: no autograd node, no saved tensors kept
+        states, _, _, last = _kernel().forward(*args)
+    return states[0].permute(2, 1, 0) if keep_sequence else last[0]

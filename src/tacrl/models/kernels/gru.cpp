@@ -1,0 +1,197 @@
+// Fused GRU layer: forward and backward of one layer over a window, from a zero hidden state,
+// for M independent weight sets at once (M = 1 for a single run, the population size under
+// vmap). Tensors are feature-major, [M, features, T, B], so each time step is one batched
+// matmul for the hidden projection plus one pass of the row kernels over contiguous rows.
+#include <torch/extension.h>
+
+#include <vector>
+
+#include "gru_cells.h"
+
+using at::Tensor;
+
+namespace {
+
+void check_inputs(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh, const Tensor& b_ih,
+                  const Tensor& b_hh) {
+  TORCH_CHECK(x.dim() == 4, "fused GRU: x must be [M, B, T, D], got ", x.sizes());
+  for (const Tensor* t : {&x, &w_ih, &w_hh, &b_ih, &b_hh}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(),
+                "fused GRU: float32 CPU tensors only");
+  }
+  const int64_t M = x.size(0), D = x.size(3), H = w_hh.size(2);
+  TORCH_CHECK(w_ih.sizes() == at::IntArrayRef({M, 3 * H, D}), "fused GRU: w_ih shape ",
+              w_ih.sizes());
+  TORCH_CHECK(w_hh.sizes() == at::IntArrayRef({M, 3 * H, H}), "fused GRU: w_hh shape ",
+              w_hh.sizes());
+  TORCH_CHECK(b_ih.sizes() == at::IntArrayRef({M, 3 * H}) && b_hh.sizes() == b_ih.sizes(),
+              "fused GRU: bias shapes ", b_ih.sizes(), " ", b_hh.sizes());
+}
+
+// Members are independent; split them over threads when there is enough work per thread.
+int64_t member_grain(int64_t M, int64_t work_per_member) {
+  const int64_t min_work = 16384;
+  return std::max<int64_t>(1, std::min<int64_t>(M, (min_work + work_per_member - 1) / work_per_member));
+}
+
+}  // namespace
+
+// x: [M, B, T, D]; w_ih: [M, 3H, D]; w_hh: [M, 3H, H]; b_ih, b_hh: [M, 3H].
+// Returns the states [M, H, T, B], the saved gates [M, 4H, T, B] (r, z, n, W_hn h + b_hn) and
+// x feature-major [M, D, T, B] (for the weight gradient) and the last state [M, B, H].
+std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const Tensor& w_hh_in,
+                                const Tensor& b_ih_in, const Tensor& b_hh_in) {
+  check_inputs(x_in, w_ih_in, w_hh_in, b_ih_in, b_hh_in);
+  const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
+  const Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
+  const int64_t M = x_in.size(0), B = x_in.size(1), T = x_in.size(2), D = x_in.size(3);
+  const int64_t H = w_hh.size(2);
+  const Tensor xt = x_in.permute({0, 3, 2, 1}).contiguous();           // [M, D, T, B]
+  const Tensor gx = at::bmm(w_ih, xt.view({M, D, T * B}));             // [M, 3H, T*B]
+  Tensor states = at::empty({M, H, T, B}, x_in.options());
+  Tensor saved = at::empty({M, 4 * H, T, B}, x_in.options());
+  Tensor q = at::empty({M, 3 * H, B}, x_in.options());  // per step: W_hh h_{t-1}
+  // h_{t-1} again, contiguous: rows of the states are T * B apart, a multiple of 4 KiB for
+  // T * B = 1024, where a matmul reading 30 such rows thrashes the L1 cache.
+  Tensor h_step = at::empty({M, H, B}, x_in.options());
+  const Tensor zero = at::zeros({B}, x_in.options());
+  const float* gxp = gx.data_ptr<float>();
+  float* qp = q.data_ptr<float>();
+  float* hsp = h_step.data_ptr<float>();
+  const float* whp = w_hh.data_ptr<float>();
+  const float* zp = zero.data_ptr<float>();
+  const float* bip = b_ih.data_ptr<float>();
+  const float* bhp = b_hh.data_ptr<float>();
+  float* sp = states.data_ptr<float>();
+  float* svp = saved.data_ptr<float>();
+  const int64_t TB = T * B;
+  for (int64_t t = 0; t < T; ++t) {
+    at::parallel_for(0, M, member_grain(M, 3 * H * B), [&](int64_t begin, int64_t end) {
+      for (int64_t m = begin; m < end; ++m) {
+        const float* g = gxp + m * 3 * H * TB + t * B;
+        float* qm = qp + m * 3 * H * B;
+        const float* bi = bip + m * 3 * H;
+        const float* bh = bhp + m * 3 * H;
+        float* s = sp + m * H * TB + t * B;
+        float* sv = svp + m * 4 * H * TB + t * B;
+        float* hs = hsp + m * H * B;
+        // q = W_hh h_{t-1}: [3H, H] x [H, B]
+        if (t > 0) rows_matmul(B, 3 * H, H, whp + m * 3 * H * H, H, 1, hs, B, nullptr, qm);
+        for (int64_t j = 0; j < H; ++j) {
+          GruRowIn in;
+          in.gx_r = g + j * TB;
+          in.gx_z = g + (H + j) * TB;
+          in.gx_n = g + (2 * H + j) * TB;
+          in.q_r = t > 0 ? qm + j * B : zp;
+          in.q_z = t > 0 ? qm + (H + j) * B : zp;
+          in.q_n = t > 0 ? qm + (2 * H + j) * B : zp;
+          in.h_prev = t > 0 ? s - B + j * TB : zp;
+          in.bias_r = bi[j] + bh[j];
+          in.bias_z = bi[H + j] + bh[H + j];
+          in.bias_in = bi[2 * H + j];
+          in.bias_hn = bh[2 * H + j];
+          GruRowOut out;
+          out.r = sv + j * TB;
+          out.z = sv + (H + j) * TB;
+          out.n = sv + (2 * H + j) * TB;
+          out.hn = sv + (3 * H + j) * TB;
+          out.h = s + j * TB;
+          out.h_next = hs + j * B;
+          gru_row_forward(B, in, out);
+        }
+      }
+    });
+  }
+  Tensor last = states.select(2, T - 1).transpose(1, 2).contiguous();
+  return {states, saved, xt, last};
+}
+
+// grad_states: [M, H, T, B] (dL/d states) and grad_last: [M, B, H] (dL/d last state), either
+// may be absent. Returns the gradients of x ([M, B, T, D]), w_ih, w_hh, b_ih and b_hh.
+std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
+                                 const c10::optional<Tensor>& grad_last, const Tensor& w_ih_in,
+                                 const Tensor& w_hh_in, const Tensor& states, const Tensor& saved,
+                                 const Tensor& xt) {
+  const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
+  const int64_t M = states.size(0), H = states.size(1), T = states.size(2), B = states.size(3);
+  Tensor grad_states = grad_states_in.has_value() && grad_states_in->defined()
+                           ? grad_states_in->contiguous().clone()
+                           : at::zeros_like(states);
+  if (grad_last.has_value() && grad_last->defined()) {
+    grad_states.select(2, T - 1).add_(grad_last->transpose(1, 2));
+  }
+  const int64_t D = xt.size(1);
+  const int64_t TB = T * B;
+  Tensor dgx = at::empty({M, 3 * H, T, B}, states.options());
+  Tensor dq = at::empty({M, 3 * H, T, B}, states.options());
+  Tensor carry = at::zeros({M, H, B}, states.options());
+  Tensor direct = at::empty({M, H, B}, states.options());
+  Tensor dq_step = at::empty({M, 3 * H, B}, states.options());  // dq_t, contiguous
+  const Tensor zero = at::zeros({B}, states.options());
+  const float* gsp = grad_states.data_ptr<float>();
+  const float* sp = states.data_ptr<float>();
+  const float* svp = saved.data_ptr<float>();
+  float* cp = carry.data_ptr<float>();
+  const float* whp = w_hh.data_ptr<float>();
+  const float* zp = zero.data_ptr<float>();
+  float* dgp = dgx.data_ptr<float>();
+  float* dqp = dq.data_ptr<float>();
+  float* dirp = direct.data_ptr<float>();
+  float* dqsp = dq_step.data_ptr<float>();
+  for (int64_t t = T - 1; t >= 0; --t) {
+    at::parallel_for(0, M, member_grain(M, 3 * H * B), [&](int64_t begin, int64_t end) {
+      for (int64_t m = begin; m < end; ++m) {
+        const float* s = sp + m * H * TB + t * B;
+        const float* sv = svp + m * 4 * H * TB + t * B;
+        const float* gs = gsp + m * H * TB + t * B;
+        const float* c = cp + m * H * B;
+        float* dg = dgp + m * 3 * H * TB + t * B;
+        float* dqm = dqp + m * 3 * H * TB + t * B;
+        float* dir = dirp + m * H * B;
+        float* dqs = dqsp + m * 3 * H * B;
+        for (int64_t j = 0; j < H; ++j) {
+          GruRowGradIn in;
+          in.r = sv + j * TB;
+          in.z = sv + (H + j) * TB;
+          in.n = sv + (2 * H + j) * TB;
+          in.hn = sv + (3 * H + j) * TB;
+          in.h_prev = t > 0 ? s - B + j * TB : zp;
+          in.grad_state = gs + j * TB;
+          in.grad_carry = t < T - 1 ? c + j * B : zp;
+          GruRowGradOut out;
+          out.dgx_r = dg + j * TB;
+          out.dgx_z = dg + (H + j) * TB;
+          out.dgx_n = dg + (2 * H + j) * TB;
+          out.dq_r = dqm + j * TB;
+          out.dq_z = dqm + (H + j) * TB;
+          out.dq_n = dqm + (2 * H + j) * TB;
+          out.dq_r_step = dqs + j * B;
+          out.dq_z_step = dqs + (H + j) * B;
+          out.dq_n_step = dqs + (2 * H + j) * B;
+          out.direct = dir + j * B;
+          gru_row_backward(B, in, out);
+        }
+        // dL/dh_{t-1} = direct + W_hh^T dq_t: [H, 3H] x [3H, B]
+        if (t > 0) {
+          rows_matmul(B, H, 3 * H, whp + m * 3 * H * H, 1, H, dqs, B, dir, cp + m * H * B);
+        }
+      }
+    });
+  }
+  // dW_hh = sum over t >= 1 of dq_t h_{t-1}^T, as one matmul over the (t, b) columns.
+  Tensor dw_hh = T > 1 ? at::bmm(dq.narrow(2, 1, T - 1).reshape({M, 3 * H, (T - 1) * B}),
+                                 states.narrow(2, 0, T - 1).reshape({M, H, (T - 1) * B})
+                                     .transpose(1, 2))
+                       : at::zeros_like(w_hh);
+  const Tensor dg2 = dgx.view({M, 3 * H, TB});
+  Tensor dx = at::bmm(w_ih.transpose(1, 2), dg2).view({M, D, T, B}).permute({0, 3, 2, 1});
+  Tensor dw_ih = at::bmm(dg2, xt.view({M, D, TB}).transpose(1, 2));
+  Tensor db_ih = dg2.sum(2);
+  Tensor db_hh = at::cat({db_ih.narrow(1, 0, 2 * H), dq.narrow(1, 2 * H, H).sum({2, 3})}, 1);
+  return {dx, dw_ih, dw_hh, db_ih, db_hh};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &gru_forward, "fused GRU layer, forward");
+  m.def("backward", &gru_backward, "fused GRU layer, backward");
+}

@@ -1,0 +1,150 @@
+// The elementwise part of one GRU time step, one row of B batch entries at a time.
+//
+// Compiled with -ffast-math so that the compiler vectorises expf through glibc's libmvec; the
+// file has no torch headers so that flag touches only these loops. Arrays are feature-major
+// rows: the B entries of one feature are contiguous, which keeps the inner loop long and free
+// of remainders (B is the batch size; a row of H features would leave a tail on every row).
+#include <math.h>
+#include <stdint.h>
+
+#include "gru_cells.h"
+
+static inline float sigmoid(float a) { return 1.0f / (1.0f + expf(-a)); }
+
+// tanh from one exp: 1 - 2 / (1 + e^{2a}); +-1 at the extremes (e^{2a} -> inf or 0).
+static inline float tanh_from_exp(float a) { return 1.0f - 2.0f / (1.0f + expf(2.0f * a)); }
+
+// One register of floats, as a gcc vector type: 16 lanes with AVX-512, 8 with AVX2, 4 otherwise
+// (SSE, or whatever the target has). Blocks of R = 4 output rows by V registers of batch
+// entries keep R * V accumulators in registers: 16 of AVX-512's 32, 8 of AVX2's / SSE's 16.
+#if defined(__AVX512F__)
+constexpr int kLanes = 16, kVectors = 4;
+#elif defined(__AVX__)
+constexpr int kLanes = 8, kVectors = 2;
+#else
+constexpr int kLanes = 4, kVectors = 2;
+#endif
+typedef float vfloat __attribute__((vector_size(4 * kLanes)));
+typedef float vfloat_u __attribute__((vector_size(4 * kLanes), aligned(4)));  // unaligned
+
+static inline vfloat load(const float* p) { return *reinterpret_cast<const vfloat_u*>(p); }
+static inline void store(float* p, vfloat v) { *reinterpret_cast<vfloat_u*>(p) = v; }
+
+// R output rows x V registers of batch entries, accumulated in registers over the inner sum.
+template <int R, int V>
+static inline void matmul_block(int64_t B, int64_t inner, const float* w, int64_t w_i,
+                                int64_t w_k, const float* in, int64_t in_stride,
+                                const float* init, float* out, int64_t i, int64_t b0) {
+  vfloat acc[R][V];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < V; ++v)
+      acc[r][v] = init ? load(init + (i + r) * B + b0 + kLanes * v) : vfloat{};
+  for (int64_t k = 0; k < inner; ++k) {
+    vfloat x[V];
+    for (int v = 0; v < V; ++v) x[v] = load(in + k * in_stride + b0 + kLanes * v);
+    for (int r = 0; r < R; ++r) {
+      const float wk = w[(i + r) * w_i + k * w_k];
+      for (int v = 0; v < V; ++v) acc[r][v] += wk * x[v];
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < V; ++v) store(out + (i + r) * B + b0 + kLanes * v, acc[r][v]);
+}
+
+template <int R>
+static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t w_i,
+                               int64_t w_k, const float* in, int64_t in_stride,
+                               const float* init, float* out, int64_t i) {
+  int64_t b0 = 0;
+  for (; b0 + kLanes * kVectors <= B; b0 += kLanes * kVectors)
+    matmul_block<R, kVectors>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
+  for (; b0 + kLanes <= B; b0 += kLanes)
+    matmul_block<R, 1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
+  for (int r = 0; r < R; ++r) {  // the last B % kLanes entries (all of them when acting, B = 1)
+    for (int64_t b = b0; b < B; ++b) {
+      float acc = init ? init[(i + r) * B + b] : 0.0f;
+      for (int64_t k = 0; k < inner; ++k) acc += w[(i + r) * w_i + k * w_k] * in[k * in_stride + b];
+      out[(i + r) * B + b] = acc;
+    }
+  }
+}
+
+void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
+                 const float* in, int64_t in_stride, const float* init, float* out) {
+  int64_t i = 0;
+  for (; i + 4 <= rows; i += 4) matmul_rows<4>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
+  for (; i < rows; ++i) matmul_rows<1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
+}
+
+void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out) {
+  const float* __restrict gr = in.gx_r;
+  const float* __restrict gz = in.gx_z;
+  const float* __restrict gn = in.gx_n;
+  const float* __restrict qr = in.q_r;
+  const float* __restrict qz = in.q_z;
+  const float* __restrict qn = in.q_n;
+  const float* __restrict hp = in.h_prev;
+  float* __restrict sr = out.r;
+  float* __restrict sz = out.z;
+  float* __restrict sn = out.n;
+  float* __restrict shn = out.hn;
+  float* __restrict h = out.h;
+  float* __restrict h_next = out.h_next;
+  const float br = in.bias_r, bz = in.bias_z, bin = in.bias_in, bhn = in.bias_hn;
+  // The rows never overlap (distinct rows of distinct tensors); gcc does not take __restrict
+  // from local copies, so say it here, or it gives up on the alias checks.
+#pragma GCC ivdep
+  for (int64_t b = 0; b < B; ++b) {
+    const float r = sigmoid(gr[b] + br + qr[b]);
+    const float z = sigmoid(gz[b] + bz + qz[b]);
+    const float hn = qn[b] + bhn;
+    const float n = tanh_from_exp(gn[b] + bin + r * hn);
+    sr[b] = r;
+    sz[b] = z;
+    sn[b] = n;
+    shn[b] = hn;
+    const float h_new = n + z * (hp[b] - n);
+    h[b] = h_new;
+    h_next[b] = h_new;
+  }
+}
+
+void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& out) {
+  const float* __restrict sr = in.r;
+  const float* __restrict sz = in.z;
+  const float* __restrict sn = in.n;
+  const float* __restrict shn = in.hn;
+  const float* __restrict hp = in.h_prev;
+  const float* __restrict gs = in.grad_state;
+  const float* __restrict dh = in.grad_carry;
+  float* __restrict dgr = out.dgx_r;
+  float* __restrict dgz = out.dgx_z;
+  float* __restrict dgn = out.dgx_n;
+  float* __restrict dqr = out.dq_r;
+  float* __restrict dqz = out.dq_z;
+  float* __restrict dqn = out.dq_n;
+  float* __restrict dqr_step = out.dq_r_step;
+  float* __restrict dqz_step = out.dq_z_step;
+  float* __restrict dqn_step = out.dq_n_step;
+  float* __restrict direct = out.direct;
+  // The rows never overlap (distinct rows of distinct tensors); gcc does not take __restrict
+  // from local copies, so say it here, or it gives up on the alias checks.
+#pragma GCC ivdep
+  for (int64_t b = 0; b < B; ++b) {
+    const float r = sr[b], z = sz[b], n = sn[b], hn = shn[b];
+    const float g = dh[b] + gs[b];                     // dL/dh_t
+    const float dan = g * (1.0f - z) * (1.0f - n * n);  // through n = tanh(a_n)
+    const float dar = dan * hn * r * (1.0f - r);        // a_n = gx_n + r * hn
+    const float daz = g * (hp[b] - n) * z * (1.0f - z);  // h = n + z (h_prev - n)
+    dgr[b] = dar;
+    dgz[b] = daz;
+    dgn[b] = dan;
+    dqr[b] = dar;
+    dqz[b] = daz;
+    dqn[b] = dan * r;
+    dqr_step[b] = dar;
+    dqz_step[b] = daz;
+    dqn_step[b] = dan * r;
+    direct[b] = g * z;
+  }
+}

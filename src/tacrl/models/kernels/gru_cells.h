@@ -1,0 +1,39 @@
+// Row kernels of the fused GRU (see gru_cells.cpp). Plain C++: no torch types.
+#pragma once
+#include <stdint.h>
+
+struct GruRowIn {
+  const float *gx_r, *gx_z, *gx_n;  // input projections x W_ih^T (no bias)
+  const float *q_r, *q_z, *q_n;     // hidden projections h_prev W_hh^T (no bias); zeros at t = 0
+  const float* h_prev;              // zeros at t = 0
+  float bias_r, bias_z;             // b_ih + b_hh of the r and z gates
+  float bias_in, bias_hn;           // b_ih and b_hh of the candidate
+};
+
+struct GruRowOut {
+  float *r, *z, *n, *hn;  // saved for the backward pass (hn = W_hn h_prev + b_hn)
+  float* h;               // the new hidden state, in the layer's states
+  float* h_next;          // and again, in the contiguous input of the next step's matmul
+};
+
+struct GruRowGradIn {
+  const float *r, *z, *n, *hn, *h_prev;
+  const float* grad_state;  // dL/dh_t from the layer's output
+  const float* grad_carry;  // dL/dh_t through h_{t+1} (zeros at the last step)
+};
+
+struct GruRowGradOut {
+  float *dgx_r, *dgx_z, *dgx_n;  // dL/d(input-side pre-activations)
+  float *dq_r, *dq_z, *dq_n;     // dL/d(hidden-side pre-activations), kept for dW_hh
+  float *dq_r_step, *dq_z_step, *dq_n_step;  // and again, contiguous, for this step's matmul
+  float* direct;                 // dL/dh_{t-1} through h_t = n + z (h_{t-1} - n)
+};
+
+// out[i, :] = (init ? init[i, :] : 0) + sum_k w[i * w_i + k * w_k] * in[k, :] for i < rows, over
+// rows of B contiguous entries (in: row stride in_stride; out, init: contiguous rows). The hidden
+// projection of one time step, a [rows x inner] by [inner x B] product.
+void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
+                 const float* in, int64_t in_stride, const float* init, float* out);
+
+void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out);
+void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& out);
