@@ -36,7 +36,9 @@ FULL_RUNS = {  # benchmark: (tasks, steps per task, episode length)
 }
 
 
-def _config(method: str, steps: int, device: str, threads: int) -> RunConfig:
+def _config(
+    method: str, steps: int, device: str, threads: int, gru_kernel: str = "auto"
+) -> RunConfig:
     base = {
         "method": method,
         "device": device,
@@ -49,11 +51,14 @@ def _config(method: str, steps: int, device: str, threads: int) -> RunConfig:
     # Time the update phase: learning starts right away instead of after 10k random steps.
     data["sac"].update(warmup_steps=50, burnin_steps=50)
     data["eval"]["episodes"] = 1
+    data["model"]["gru_kernel"] = gru_kernel
     return RunConfig.from_dict(data)
 
 
-def training_steps_per_s(method: str, steps: int, device: str, threads: int) -> float:
-    runner = Runner(_config(method, steps, device, threads), progress=False)
+def training_steps_per_s(
+    method: str, steps: int, device: str, threads: int, gru_kernel: str = "auto"
+) -> float:
+    runner = Runner(_config(method, steps, device, threads, gru_kernel), progress=False)
     for _ in range(100):  # past warm-up and burn-in, caches warm
         runner._train_step()
         runner.step += 1
@@ -121,6 +126,14 @@ def main() -> None:
     for method in ("er", "er-mh", "3rl"):
         rates[method] = training_steps_per_s(method, args.steps, args.device, args.threads)
         print(f"{method:<6} training: {rates[method]:7.1f} steps/s  ({args.device})", flush=True)
+    if args.device == "cpu":  # the fused GRU kernel is a CPU kernel; the A/B of its speed-up
+        python_gru = training_steps_per_s("3rl", args.steps, args.device, args.threads, "python")
+        print(
+            f"3rl with the written-out GRU (model.gru_kernel python): {python_gru:7.1f} steps/s; "
+            f"fused kernel {rates['3rl'] / python_gru:.2f}x; 3rl / er step time "
+            f"{rates['er'] / rates['3rl']:.2f}x (written-out GRU {rates['er'] / python_gru:.2f}x)",
+            flush=True,
+        )
     every = RunConfig().diagnostics_every
     conflict = {}
     for method in rates:

@@ -97,7 +97,9 @@ def test_sigterm_checkpoints_and_marks_interrupted(tmp_path: Path) -> None:
     while not (out / "summary.json").exists():
         assert time.monotonic() < deadline
         time.sleep(0.02)
-    time.sleep(1.0)
+    # summary.json is written as training starts: stop a third of the way through its loop
+    # (scaled to this machine; a fixed delay outlasted the whole run once 3RL became faster).
+    time.sleep(0.3 * _training_time(reference))
     proc.send_signal(signal.SIGTERM)
     proc.wait()
     assert proc.returncode == 130, proc.stderr.read() if proc.stderr else ""

@@ -76,7 +76,9 @@ class GRUEncoder(ContextEncoder):
     ``kernel`` (``model.gru_kernel``): ``fused`` runs each layer through the C++ kernel of
     :mod:`tacrl.models.fused_gru`, ``python`` through :func:`_gru_layer`; ``auto`` takes the
     kernel where it builds. Both compute ``nn.GRU``'s equations with its parameters (the
-    ``gru`` module holds them) and agree to rounding; which ran is ``kernel_used``.
+    ``gru`` module holds them) and agree to rounding; ``kernel_used`` says which runs on the
+    CPU. The kernel is a CPU kernel: float32 windows on another device (``--device cuda``)
+    take the written-out recurrence, whose ops run there.
     """
 
     needs_history = True
@@ -88,14 +90,15 @@ class GRUEncoder(ContextEncoder):
         self.output_dim = context_size
         self.gru = nn.GRU(tuple_dim, context_size, num_layers=num_layers, batch_first=True)
         self.kernel_used = "fused" if fused_gru.resolve(kernel) else "python"
-        self._layer = fused_gru.gru_layer if self.kernel_used == "fused" else _gru_layer
 
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
         if history is None:
             raise ValueError("GRUEncoder needs the history window")
+        fused = self.kernel_used == "fused" and history.is_cpu and history.dtype == torch.float32
+        run_layer = fused_gru.gru_layer if fused else _gru_layer
         x = history
         for layer in range(self.gru.num_layers):
-            x = self._layer(
+            x = run_layer(
                 x,
                 getattr(self.gru, f"weight_ih_l{layer}"),
                 getattr(self.gru, f"weight_hh_l{layer}"),
