@@ -633,12 +633,15 @@ def format_table(table: list[dict]) -> str:
 
 def update_flops(method: str, hidden: int, s: Settings) -> float:
     """Matmul FLOPs (forward and backward) of one tacrl update of this configuration, counted
-    by ``torch.utils.flop_counter`` on a real batch after the warm-up."""
+    by ``torch.utils.flop_counter`` on a real batch after the warm-up. Counted with the
+    written-out GRU: the counter sees torch's matmuls, not those inside the fused kernel,
+    which does the same arithmetic."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from tacrl.runner import Runner
 
-    runner = Runner(tacrl_config(method, hidden, s), out_dir=None, progress=False)
+    cfg = tacrl_config(method, hidden, s, gru_kernel="python")
+    runner = Runner(cfg, out_dir=None, progress=False)
     while runner.step < s.warmup + 1:
         runner._train_step()
         runner.step += 1

@@ -5,8 +5,9 @@ tables are compared with ``tests/data/reference_results.json``, recorded with th
 the single-run speed-ups of ``benchmarks/README.md`` (git 7523f3c); the three GRU cases were
 re-recorded after the leaner GRU recurrence, a stated change of numerics (at most 2.1e-6
 relative on their logged quantities, 6e-9 on returns), and again when the fused GRU kernel
-became the default (at most 1.6e-6 relative, 2.2e-9 on returns); ``3rl-python-gru`` keeps the
-written-out recurrence's numbers. On the machine kind that recorded them (same
+became the default (``3rl`` against ``3rl-python-gru``, which keeps the written-out
+recurrence's numbers: at most 2.1e-6 relative, 1.8e-9 on returns). On the machine kind that
+recorded them (same
 CPU model, instruction set level and torch version) they must agree bit for bit. Elsewhere the
 matrix kernels may take other code paths and round differently, which a few hundred updates
 amplify; there the tables must agree to ``rtol=1e-3`` (a real change of the computation, such

@@ -147,16 +147,27 @@ def test_fused_kernel_per_sample_gradients_inside_a_population() -> None:
                 torch.testing.assert_close(per_sample[name][k, i], g, rtol=1e-6, atol=1e-7)
 
 
-def test_fused_kernel_propagates_non_finite_values() -> None:
-    """The divergence guard relies on NaN reaching the loss (the kernel is built with
-    -ffast-math, which must not hide it)."""
+def test_fused_kernel_propagates_nan() -> None:
+    """The divergence guard relies on NaN reaching the loss: the kernel's vectorised exp and
+    its clamps must pass it through."""
     encoder = GRUEncoder(3, 4, kernel="fused")
     window = torch.randn(2, 4, 3)
     window[0, 1, 0] = float("nan")
     out = encoder(None, window)
     assert torch.isnan(out[0]).all() and torch.isfinite(out[1]).all()
-    big = encoder(None, torch.full((1, 4, 3), 1e30))
-    assert torch.isfinite(big).all()  # saturated gates, not overflow
+
+
+@pytest.mark.parametrize("scale", [50.0, 100.0, 1e5, 1e30])
+def test_fused_kernel_saturates_like_nn_gru_on_huge_inputs(scale: float) -> None:
+    """Pre-activations far beyond exp's range (a diverging run's observations and rewards):
+    saturated gates, finite outputs and gradients, as nn.GRU (an overflowing exp gave NaN)."""
+    torch.manual_seed(6)
+    encoder = GRUEncoder(6, 30, kernel="fused")
+    window = (torch.randn(64, 8, 6) * scale).requires_grad_()
+    ours = encoder(None, window)
+    torch.testing.assert_close(ours, encoder.gru(window)[1][-1], rtol=1e-5, atol=1e-5)
+    grads = torch.autograd.grad(ours.sum(), [window, *encoder.parameters()])
+    assert all(torch.isfinite(g).all() for g in grads)
 
 
 def test_gru_kernel_choice_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:

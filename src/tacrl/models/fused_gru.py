@@ -8,7 +8,8 @@ autograd node with the same structure, the weight gradients as single matmuls ov
 
 What it computes: ``nn.GRU``'s equations (gates r, z, n; ``b_hn`` inside ``r * (W_hn h + b_hn)``)
 from a zero state, to rounding (about 1e-7; ``tanh`` is evaluated as ``1 - 2 / (1 + e^{2a})``
-and both exponentials by glibc's vector ``expf``; tested against ``nn.GRU`` to 1e-5). Results
+and the exponentials by the kernel's own vectorised polynomial, saturated beyond float's range,
+NaN-propagating; tested against ``nn.GRU`` to 1e-5, for inputs up to 1e30). Results
 are deterministic: no atomics, members split over threads never share outputs.
 
 How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run calls
@@ -21,8 +22,8 @@ Building: ``torch.utils.cpp_extension.load`` compiles the two sources in ``kerne
 system's C++ compiler and ``ninja`` (a dependency), about 25 s once per machine, into
 ``~/.cache/tacrl/kernels`` (``TACRL_KERNEL_CACHE`` to move it), keyed by the sources, the flags
 (which follow the CPU's vector extension, so a cache shared between different machines does
-not load code a CPU cannot run), torch and Python. Where it cannot be built (no compiler, no
-glibc), :func:`available` says why and the encoder falls back to the written-out recurrence
+not load code a CPU cannot run), torch and Python. Where it cannot be built (no C++ compiler),
+:func:`available` says why and the encoder falls back to the written-out recurrence
 (``model.gru_kernel: auto``) or stops with that reason (``fused``).
 """
 
@@ -74,10 +75,10 @@ def _cache_root() -> Path:
 
 
 def _build_flags() -> list[str]:
-    # -ffast-math lets gcc call libmvec's vector expf in the row loops; it is not passed to the
-    # link, so it does not switch the process to flush-to-zero.
+    # IEEE arithmetic (no -ffast-math; the kernel's own exp vectorises without it), except that
+    # floating-point exceptions may not trap, which lets gcc turn the exp's clamps into blends.
     capability = torch.backends.cpu.get_cpu_capability()
-    return ["-O3", "-ffast-math", "-fopenmp-simd", *_ARCH_FLAGS.get(capability, [])]
+    return ["-O3", "-fno-trapping-math", *_ARCH_FLAGS.get(capability, [])]
 
 
 def _build_key(flags: list[str]) -> str:
@@ -126,7 +127,6 @@ def _build() -> ModuleType | str:
                     sources=[str(_SOURCES / "gru.cpp"), str(_SOURCES / "gru_cells.cpp")],
                     extra_include_paths=[str(_SOURCES)],
                     extra_cflags=flags,
-                    extra_ldflags=["-lmvec"],
                     build_directory=folder,
                     verbose=False,
                 )

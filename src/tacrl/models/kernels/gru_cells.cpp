@@ -1,18 +1,43 @@
-// The elementwise part of one GRU time step, one row of B batch entries at a time.
+// The elementwise part of one GRU time step, one row of B batch entries at a time, and the
+// register-blocked matmul of the hidden projection.
 //
-// Compiled with -ffast-math so that the compiler vectorises expf through glibc's libmvec; the
-// file has no torch headers so that flag touches only these loops. Arrays are feature-major
-// rows: the B entries of one feature are contiguous, which keeps the inner loop long and free
-// of remainders (B is the batch size; a row of H features would leave a tail on every row).
-#include <math.h>
+// No torch headers and no -ffast-math: the exponential is written out below (Cephes' expf
+// polynomial) so that gcc vectorises the row loops with IEEE semantics: NaN propagates (the
+// divergence guard relies on it) and arguments beyond float's range saturate instead of
+// overflowing. Arrays are feature-major rows: the B entries of one feature are contiguous,
+// which keeps the inner loop long and free of remainders.
 #include <stdint.h>
+#include <string.h>
 
 #include "gru_cells.h"
 
-static inline float sigmoid(float a) { return 1.0f / (1.0f + expf(-a)); }
+// e^x to about 2 ulp for x in [-87, 88], saturated outside (0 < e^-87, e^88 < FLT_MAX), NaN
+// for NaN. Branch-free, so it vectorises.
+static inline float exp_saturated(float x) {
+  x = x < -87.0f ? -87.0f : x;  // a NaN fails both comparisons and passes through
+  x = x > 88.0f ? 88.0f : x;
+  const float fx = x * 1.44269504088896341f + 0.5f;  // round(x / ln 2) as floor(fx)
+  int32_t n = static_cast<int32_t>(fx);
+  n -= fx < static_cast<float>(n) ? 1 : 0;
+  const float fn = static_cast<float>(n);
+  const float r = (x - fn * 0.693359375f) + fn * 2.12194440e-4f;  // x - n ln 2, in two parts
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t bits = (n + 127) << 23;  // 2^n, n in [-126, 127]: a normal float
+  float scale;
+  memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
 
-// tanh from one exp: 1 - 2 / (1 + e^{2a}); +-1 at the extremes (e^{2a} -> inf or 0).
-static inline float tanh_from_exp(float a) { return 1.0f - 2.0f / (1.0f + expf(2.0f * a)); }
+static inline float sigmoid(float a) { return 1.0f / (1.0f + exp_saturated(-a)); }
+
+// tanh from one exp: 1 - 2 / (1 + e^{2a}); exactly +-1 once e^{2a} saturates.
+static inline float tanh_from_exp(float a) { return 1.0f - 2.0f / (1.0f + exp_saturated(2.0f * a)); }
 
 // One register of floats, as a gcc vector type: 16 lanes with AVX-512, 8 with AVX2, 4 otherwise
 // (SSE, or whatever the target has). Blocks of R = 4 output rows by V registers of batch
