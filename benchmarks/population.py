@@ -131,7 +131,9 @@ def update_flops(
     history: int = 8,
     **model: Any,
 ) -> float:
-    """Matmul FLOPs of one SAC update (forward and backward) of one agent."""
+    """Matmul FLOPs of one SAC update (forward and backward) of one agent. Counted with the
+    written-out GRU: the counter sees torch's matmuls, not those inside the fused kernel,
+    which does the same arithmetic."""
     from torch.utils.flop_counter import FlopCounterMode
 
     cfg = resolve(config(method, dims, 0, 1000))
@@ -140,7 +142,7 @@ def update_flops(
         head=cfg.model.head,
         hidden_sizes=hidden,
         history_length=history,
-        **model,
+        **{"gru_kernel": "python", **model},
     )
     agent = SAC(dims, dims, spec, cfg.sac, 2)
     windows = torch.randn(batch, history, 2 * dims + 1) if spec.needs_history else None

@@ -67,8 +67,8 @@ _MODULE = "tacrl_fused_gru"
 
 
 def _cache_root() -> Path:
-    """Where built kernels are kept: ``TACRL_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/tacrl``
-    (``~/.cache/tacrl``)."""
+    """Where built kernels are kept: ``TACRL_KERNEL_CACHE``, else
+    ``$XDG_CACHE_HOME/tacrl/kernels`` (``~/.cache/tacrl/kernels``)."""
     if "TACRL_KERNEL_CACHE" in os.environ:
         return Path(os.environ["TACRL_KERNEL_CACHE"])
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tacrl" / "kernels"

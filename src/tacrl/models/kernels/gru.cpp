@@ -1,9 +1,11 @@
 // Fused GRU layer: forward and backward of one layer over a window, from a zero hidden state,
 // for M independent weight sets at once (M = 1 for a single run, the population size under
-// vmap). Tensors are feature-major, [M, features, T, B], so each time step is one batched
-// matmul for the hidden projection plus one pass of the row kernels over contiguous rows.
+// vmap). Tensors are feature-major, [M, features, T, B], so each time step of a member is the
+// hidden projection (gru_cells.cpp's register-blocked matmul) plus one pass of the row kernels
+// over contiguous rows; torch's matmuls do only the input projection and the weight gradients.
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <vector>
 
 #include "gru_cells.h"
