@@ -87,6 +87,7 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--benchmark", "gym", "--tasks", "NoSuchEnv-v0"], "tasks"),
         (["--alpha", "0", "--auto-entropy", "on"], "sac.alpha: the initial entropy coefficient"),
         (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
+        (["--method", "3rl", "--gru-kernel", "cuda"], "model.gru_kernel"),
     ],
 )
 def test_bad_input_is_one_line_error_before_work(
@@ -170,3 +171,18 @@ def test_list_sweeps_shows_the_built_in_specs(capsys: pytest.CaptureFixture[str]
     assert lines[0].startswith("sweep spec")
     names = {line.split()[0] for line in lines[1:]}
     assert {"paper-synthetic", "paper-synthetic-laptop"} <= names
+
+
+def test_gru_kernel_choice_through_the_cli(tmp_path: Path) -> None:
+    """3RL with the fused kernel (the default) and with the written-out recurrence: the choice
+    is recorded in the run's config and both train to the same numbers, rounding apart."""
+    returns = {}
+    for kernel in ("fused", "python"):
+        out = tmp_path / kernel
+        assert (
+            main(["run", *TINY, "--method", "3rl", "--gru-kernel", kernel, "--out", str(out)]) == 0
+        )
+        assert f"gru_kernel: {kernel}" in (out / "config.yaml").read_text()
+        returns[kernel] = pd.read_csv(out / "metrics.csv")["global_return"].to_numpy()
+    assert len(returns["fused"]) > 1
+    assert abs(returns["fused"] - returns["python"]).max() <= 1e-4 * abs(returns["python"]).max()
