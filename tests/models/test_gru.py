@@ -27,10 +27,12 @@ def test_gru_encoder_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
         torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-5)
 
 
-def test_gru_encoder_under_vmap_gives_each_members_numbers() -> None:
-    """What a population computes for member k equals what member k computes alone."""
+@pytest.mark.parametrize("kernel", ["python", "fused"])
+def test_gru_encoder_under_vmap_gives_each_members_numbers(kernel: str) -> None:
+    """What a population computes for member k equals what member k computes alone (the fused
+    kernel runs all members with M = K weight sets, each alone with M = 1)."""
     torch.manual_seed(0)
-    members = [GRUEncoder(7, 12, kernel="python") for _ in range(3)]
+    members = [GRUEncoder(7, 12, kernel=kernel) for _ in range(3)]
     windows = torch.randn(3, 16, 5, 7)
     stacked = {
         name: torch.stack([dict(m.named_parameters())[name] for m in members])
@@ -100,29 +102,6 @@ def test_fused_kernel_acting_path_equals_the_training_path() -> None:
     with torch.no_grad():
         acting = encoder(None, window)
     assert torch.equal(acting, encoder(None, window).detach())
-
-
-def test_fused_kernel_under_vmap_gives_each_members_numbers() -> None:
-    """Population members (vmap over stacked weights) run the kernel with M = K and get
-    exactly what each computes alone with M = 1, gradients included."""
-    torch.manual_seed(4)
-    members = [GRUEncoder(7, 12, kernel="fused") for _ in range(3)]
-    windows = torch.randn(3, 16, 5, 7)
-    stacked = {
-        name: torch.stack([dict(m.named_parameters())[name] for m in members])
-        for name, _ in members[0].named_parameters()
-    }
-
-    def loss(params: dict[str, torch.Tensor], window: torch.Tensor) -> torch.Tensor:
-        return functional_call(members[0], params, (None, window)).square().sum()
-
-    batched = vmap(grad(loss))(stacked, windows)
-    for k, member in enumerate(members):
-        alone = torch.autograd.grad(
-            member(None, windows[k]).square().sum(), list(member.parameters())
-        )
-        for (name, _), g in zip(member.named_parameters(), alone, strict=True):
-            assert torch.equal(batched[name][k], g), name
 
 
 def test_fused_kernel_per_sample_gradients_inside_a_population() -> None:
