@@ -24,6 +24,7 @@ from tacrl.errors import ConfigError
 
 BENCHMARKS = ("quadratic", "gym", "cw10", "cw20", "mw20", "mt10", "metaworld")
 ENCODERS = ("none", "taskid", "rnn", "tx")
+GRU_KERNELS = ("auto", "fused", "python")  # model.gru_kernel (tacrl.models.fused_gru)
 HEADS = ("single", "multi", "tamh")
 STRATEGIES = ("finetuning", "er", "mtl", "independent", "er-ta")
 TASK_INFO = ("aware", "agnostic", "none")
@@ -79,7 +80,7 @@ class ModelConfig:
     tx_positional: str = field(default="learned", metadata=_choices("learned", "sinusoidal"))
     tx_token_embedding: str = field(default="learned", metadata=_choices("learned", "none"))
     tx_dropout: float = field(default=0.1, metadata=_range(0.0, 0.99))
-    gru_kernel: str = field(default="auto", metadata=_choices("auto", "fused", "python"))
+    gru_kernel: str = field(default="auto", metadata=_choices(*GRU_KERNELS))
 
 
 @dataclass

@@ -44,7 +44,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-KERNELS = ("auto", "fused", "python")
+from tacrl.config import GRU_KERNELS
 
 _SOURCES = Path(__file__).with_name("kernels")
 
@@ -151,8 +151,8 @@ def resolve(kernel: str) -> bool:
 
     ``auto`` uses it where it builds and warns once where it does not; ``fused`` raises then.
     """
-    if kernel not in KERNELS:
-        raise ValueError(f"model.gru_kernel: {kernel!r} is not one of {', '.join(KERNELS)}")
+    if kernel not in GRU_KERNELS:
+        raise ValueError(f"model.gru_kernel: {kernel!r} is not one of {', '.join(GRU_KERNELS)}")
     if kernel == "python":
         return False
     ok, why = available()
