@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 
 from tacrl import __version__
 from tacrl.agents.sac import SAC
+from tacrl.allocator import keep_freed_memory
 from tacrl.batch import Batch
 from tacrl.buffers import Transition
 from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
@@ -130,6 +131,7 @@ class Runner:
         self.progress = progress
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
+        keep_freed_memory()  # before training allocates: freed blocks stay in the process
 
         # Independent streams for every source of randomness, all derived from the run seed.
         torch_seed, action_seed, env_seed, eval_seed, sample_seed, policy_seed = (

@@ -202,9 +202,48 @@ def _wrapped(*tensors: Tensor | None) -> bool:
     )
 
 
+def _kernel_backward(
+    grad_states: Tensor | None, grad_last: Tensor | None, saved: tuple[Tensor, ...]
+) -> tuple[Tensor | None, ...]:
+    """The gradients of ``(x, w_ih, w_hh, b_ih, b_hh)`` from those of the states and of the last
+    state (``saved``: the forward pass's ``w_ih, w_hh, states, saved gates, xt``)."""
+    if grad_states is None and grad_last is None:
+        return None, None, None, None, None
+    if _wrapped(grad_states, grad_last, *saved):
+        return _Backward.apply(grad_states, grad_last, *saved)
+    return tuple(_kernel().backward(grad_states, grad_last, *saved))
+
+
+class _Forward(torch.autograd.Function):
+    """``[M, B, T, D]`` windows to the states ``[M, H, T, B]`` and the last state ``[M, B, H]``
+    of one layer (plus what the backward pass needs, not differentiable), for plain autograd.
+
+    Written in the ``forward(ctx, ...)`` style: with a ``setup_context``, every ``apply`` binds
+    its arguments through ``inspect.signature`` (about 40 us, a tenth of the layer's forward
+    pass at the sizes of a 3RL update). torch.func transforms need that style
+    (:class:`_TransformableForward`), so :func:`gru_layer` picks the class per call.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+        ctx.mark_non_differentiable(saved, xt)
+        ctx.set_materialize_grads(False)  # no zero tensors for outputs a caller does not use
+        ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
+        return states, saved, xt, last
+
+    @staticmethod
+    def backward(
+        ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
+    ) -> Any:
+        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors)
+
+
 class _Backward(torch.autograd.Function):
     """The layer's backward pass as one node, for torch.func transforms (a vmap rule; no
-    double backward). Plain autograd calls the kernel directly (:meth:`_Forward.backward`)."""
+    double backward). Plain autograd calls the kernel directly (:func:`_kernel_backward`)."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -236,9 +275,9 @@ class _Backward(torch.autograd.Function):
         return tuple(_unfold(o, info.batch_size) for o in outs), (0,) * len(outs)
 
 
-class _Forward(torch.autograd.Function):
-    """``[M, B, T, D]`` windows to the states ``[M, H, T, B]`` and the last state ``[M, B, H]``
-    of one layer (plus what the backward pass needs, not differentiable)."""
+class _TransformableForward(torch.autograd.Function):
+    """:class:`_Forward` for torch.func transforms: ``setup_context`` style, and a ``vmap``
+    rule that folds the vmapped dimension into the kernel's ``M``."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -252,23 +291,19 @@ class _Forward(torch.autograd.Function):
         _, w_ih, w_hh, _, _ = inputs
         states, saved, xt, _ = output
         ctx.mark_non_differentiable(saved, xt)
-        ctx.set_materialize_grads(False)  # no zero tensors for outputs a caller does not use
+        ctx.set_materialize_grads(False)
         ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
 
     @staticmethod
     def backward(
         ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
     ) -> Any:
-        if grad_states is None and grad_last is None:
-            return None, None, None, None, None
-        if _wrapped(grad_states, grad_last, *ctx.saved_tensors):
-            return _Backward.apply(grad_states, grad_last, *ctx.saved_tensors)
-        return tuple(_kernel().backward(grad_states, grad_last, *ctx.saved_tensors))
+        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors)
 
     @staticmethod
     def vmap(info: Any, in_dims: Any, *args: Tensor) -> Any:
         folded = [_fold(a, d, info.batch_size) for a, d in zip(args, in_dims, strict=True)]
-        outs = _Forward.apply(*folded)
+        outs = _TransformableForward.apply(*folded)
         return tuple(_unfold(o, info.batch_size) for o in outs), (0, 0, 0, 0)
 
 
@@ -279,8 +314,9 @@ def gru_layer(
     the last hidden state ``[B, H]``, or every state ``[B, h, H]`` when ``keep_sequence``.
     Same contract as the written-out ``encoders._gru_layer``."""
     args = (x[None], w_ih[None], w_hh[None], b_ih[None], b_hh[None])
-    needs_graph = torch.is_grad_enabled() and any(a.requires_grad for a in args)
-    if needs_graph or _wrapped(*args):
+    if _wrapped(*args):  # vmap / grad of torch.func (populations, per-sample gradients)
+        states, _, _, last = _TransformableForward.apply(*args)
+    elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
         states, _, _, last = _Forward.apply(*args)
     else:  # acting and targets: no autograd node, no saved tensors kept
         states, _, _, last = _kernel().forward(*args)

@@ -1,0 +1,67 @@
+"""The runner's glibc malloc settings: freed blocks stay in the process (no page faults when the
+next step allocates the same sizes again), unless disabled or set by the user."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+    reason="the settings apply to glibc's malloc only",
+)
+
+# Builds a Runner (as every run, population and sweep worker does), then counts the page faults
+# of an allocation pattern like a training step's: blocks of a few MiB freed and allocated again.
+_PROBE = """
+import json, resource, torch
+from tacrl.allocator import keep_freed_memory
+from tacrl.config import RunConfig
+from tacrl.runner import Runner
+
+cfg = RunConfig(method="finetuning", total_steps=10)
+cfg.benchmark.num_tasks, cfg.benchmark.dims = 2, 2
+Runner(cfg, out_dir=None, progress=False)
+
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+for _ in range(3):
+    torch.ones(1 << 20) + 1
+before = faults()
+for _ in range(100):
+    a = torch.ones(1 << 20)  # 4 MiB
+    b = torch.ones(1 << 18)  # 1 MiB
+    del a
+    c = torch.ones(3 << 18)  # 3 MiB
+    del b, c
+print(json.dumps({"outcome": keep_freed_memory(), "faults": (faults() - before) / 100}))
+"""
+
+
+def _probe(**env: str) -> dict:
+    environment = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    environment.update(env)
+    done = subprocess.run(
+        [sys.executable, "-c", _PROBE], env=environment, capture_output=True, text=True, check=True
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_a_runner_keeps_freed_memory_in_the_process() -> None:
+    default = _probe(TACRL_KEEP_FREED_MEMORY="0")
+    assert default["outcome"] == "disabled"
+    if default["faults"] < 5:
+        pytest.skip(f"this glibc keeps these blocks anyway ({default['faults']} faults per step)")
+    kept = _probe()
+    assert kept["outcome"] == "applied"
+    assert kept["faults"] <= 0.1 * default["faults"], (kept, default)
+
+
+def test_the_users_own_malloc_settings_stand() -> None:
+    assert _probe(MALLOC_TRIM_THRESHOLD_="131072")["outcome"] == "user settings"
