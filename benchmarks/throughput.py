@@ -75,8 +75,15 @@ SB3 = "sb3-sac"
 TACRL_SAC = "tacrl-sac"
 TACRL_3RL = "tacrl-3rl"
 TACRL_3RL_PYTHON_GRU = "tacrl-3rl-python-gru"  # 3RL with the written-out recurrence
+TACRL_SAC_COMPILED = "tacrl-sac-compiled"  # plain SAC with sac.compile (the compiled loss)
 # tacrl method of each implementation
-METHODS = {TACRL_SAC: "finetuning", TACRL_3RL: "3rl", TACRL_3RL_PYTHON_GRU: "3rl"}
+METHODS = {
+    TACRL_SAC: "finetuning",
+    TACRL_SAC_COMPILED: "finetuning",
+    TACRL_3RL: "3rl",
+    TACRL_3RL_PYTHON_GRU: "3rl",
+}
+COMPILED = {TACRL_SAC_COMPILED}  # implementations that run with sac.compile
 # model.gru_kernel of each implementation (fused: the C++ kernel; the A/B of its speed-up)
 GRU_KERNELS = {TACRL_3RL_PYTHON_GRU: "python", TACRL_3RL: "fused"}
 
@@ -164,12 +171,15 @@ def time_sb3(hidden: int, s: Settings) -> RunTiming:
     return RunTiming(start, time.perf_counter(), times)
 
 
-def tacrl_config(method: str, hidden: int, s: Settings, gru_kernel: str = "auto") -> Any:
+def tacrl_config(
+    method: str, hidden: int, s: Settings, gru_kernel: str = "auto", compile: bool = False
+) -> Any:
     """The tacrl run config matching the stable-baselines3 one."""
     from tacrl.config import RunConfig
 
     cfg = RunConfig(method=method, total_steps=s.steps, seed=s.seed, torch_threads=s.threads)
     cfg.model.gru_kernel = gru_kernel
+    cfg.sac.compile = compile
     cfg.device = "cpu"
     cfg.benchmark.name = "gym"
     cfg.benchmark.env_ids = [ENV_ID]
@@ -201,7 +211,9 @@ class _ClockedFactory:
         return StepClock(env, self.times) if self.armed else env
 
 
-def time_tacrl(method: str, hidden: int, s: Settings, gru_kernel: str = "auto") -> RunTiming:
+def time_tacrl(
+    method: str, hidden: int, s: Settings, gru_kernel: str = "auto", compile: bool = False
+) -> RunTiming:
     """Time ``Runner.run()`` (construction excluded, final evaluation included).
 
     The evaluator's envs are made when the runner is built, the training env at the first step
@@ -212,7 +224,7 @@ def time_tacrl(method: str, hidden: int, s: Settings, gru_kernel: str = "auto") 
     from tacrl.runner import Runner
 
     torch.set_num_threads(s.threads)
-    cfg = tacrl_config(method, hidden, s, gru_kernel)
+    cfg = tacrl_config(method, hidden, s, gru_kernel, compile)
     bench = make_benchmark(resolve(cfg).benchmark)
     times: list[float] = []
     factories = [_ClockedFactory(task.make_env, times) for task in bench.tasks]
@@ -233,7 +245,13 @@ def time_tacrl(method: str, hidden: int, s: Settings, gru_kernel: str = "auto") 
 def time_case(case: Case, s: Settings) -> RunTiming:
     if case.impl == SB3:
         return time_sb3(case.hidden, s)
-    return time_tacrl(METHODS[case.impl], case.hidden, s, GRU_KERNELS.get(case.impl, "auto"))
+    return time_tacrl(
+        METHODS[case.impl],
+        case.hidden,
+        s,
+        GRU_KERNELS.get(case.impl, "auto"),
+        compile=case.impl in COMPILED,
+    )
 
 
 def child_main(spec: str) -> None:
@@ -483,7 +501,7 @@ def fused_gru_status(code: Path) -> str:
 def make_cases(sizes: Sequence[int], rl3_sizes: Sequence[int]) -> list[Case]:
     cases: list[Case] = []
     for h in sizes:
-        cases += [Case(SB3, h), Case(TACRL_SAC, h)]
+        cases += [Case(SB3, h), Case(TACRL_SAC, h), Case(TACRL_SAC_COMPILED, h)]
         if h in rl3_sizes:
             cases += [Case(TACRL_3RL, h), Case(TACRL_3RL_PYTHON_GRU, h)]
     for h in rl3_sizes:

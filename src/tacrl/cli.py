@@ -46,6 +46,7 @@ _FLAG_PATHS = {
     "tx_token_embedding": "model.tx_token_embedding",
     "tx_dropout": "model.tx_dropout",
     "gru_kernel": "model.gru_kernel",
+    "compile": "sac.compile",
     "task_info": "task_info",
     "lr": "sac.lr",
     "batch_size": "sac.batch_size",
@@ -104,6 +105,12 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--tx-dropout", type=float, help="transformer dropout (off at evaluation)")
     p.add_argument(
         "--gru-kernel", help="RNN recurrence: auto | fused (C++ kernel) | python (torch ops)"
+    )
+    p.add_argument(
+        "--compile",
+        action="store_const",
+        const=True,
+        help="torch.compile the SAC loss (single runs; faster small networks, ~10 s to compile)",
     )
     p.add_argument(
         "--task-info",

@@ -115,6 +115,10 @@ class SACConfig:
     update_order: str = field(default="joint", metadata=_choices(*UPDATE_ORDERS))
     warmup_steps: int = field(default=100, metadata=_range(0))
     burnin_steps: int = field(default=100, metadata=_range(0))
+    # torch.compile the loss (forward and backward): fewer, fused ops for small networks, at a
+    # one-off compile of ~10 s per run. Deterministic, but rounds differently from the eager
+    # default (see docs/design.md); single runs only (populations take vmap of the eager loss).
+    compile: bool = False
 
     def initial_alpha(self) -> float:
         """``alpha``, or its default: 1 with automatic tuning (the paper's code starts from

@@ -122,6 +122,12 @@ def check_compatible(configs: Sequence[RunConfig]) -> None:
     if not configs:
         raise ConfigError("population: no member configs given")
     first = configs[0]
+    for index, cfg in enumerate(configs):
+        if cfg.sac.compile:
+            raise ConfigError(
+                f"sac.compile: member {index} asks for the compiled loss, but a population "
+                "takes torch.func.vmap of the eager loss; set sac.compile: false (or run it alone)"
+            )
     for index, cfg in enumerate(configs[1:], start=1):
         for path, condition in SHARED_FIELDS.items():
             if shared_field_applies(condition, first) and get_field(cfg, path) != get_field(

@@ -164,3 +164,15 @@ def test_the_critic_encodes_the_window_once_when_its_context_can_be_shared(
     agent.critic.encoder.register_forward_hook(lambda *_: calls.append(1))
     agent.update(batch)
     assert len(calls) == passes
+
+
+@pytest.mark.parametrize("order", ["joint", "sequential"])
+def test_the_compiled_loss_steps_like_the_eager_one(order: str) -> None:
+    """sac.compile: the same update as the eager loss, to float rounding (inductor fuses and
+    reorders the arithmetic, so not bit for bit)."""
+    eager, compiled = _agent(update_order=order), _agent(update_order=order, compile=True)
+    assert torch.equal(_flat(eager.nets), _flat(compiled.nets))
+    for seed in range(3):
+        eager.update(_batch(seed))
+        compiled.update(_batch(seed))
+    torch.testing.assert_close(_flat(compiled.nets), _flat(eager.nets), rtol=1e-5, atol=1e-6)

@@ -88,6 +88,8 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--alpha", "0", "--auto-entropy", "on"], "sac.alpha: the initial entropy coefficient"),
         (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
         (["--method", "3rl", "--gru-kernel", "cuda"], "model.gru_kernel"),
+        (["--method", "3rl", "--compile"], "sac.compile: the fused GRU kernel"),
+        (["--method", "finetuning", "--compile", "--seeds", "0,1"], "sac.compile: member 0"),
     ],
 )
 def test_bad_input_is_one_line_error_before_work(
@@ -186,3 +188,23 @@ def test_gru_kernel_choice_through_the_cli(tmp_path: Path) -> None:
         returns[kernel] = pd.read_csv(out / "metrics.csv")["global_return"].to_numpy()
     assert len(returns["fused"]) > 1
     assert abs(returns["fused"] - returns["python"]).max() <= 1e-4 * abs(returns["python"]).max()
+
+
+def test_compiled_loss_through_the_cli(tmp_path: Path) -> None:
+    """``--compile``: recorded in the run's config, the same seed gives the same numbers
+    (compiled code is deterministic too), and they agree with the eager default to rounding
+    over the first updates (later, the rounding apart grows as training does)."""
+    metrics, train = {}, {}
+    for name, flags in (("eager", []), ("compiled", ["--compile"]), ("again", ["--compile"])):
+        out = tmp_path / name
+        args = ["run", *TINY, "--method", "finetuning", "--threads", "1", *flags]
+        assert main([*args, "--out", str(out)]) == 0
+        metrics[name] = pd.read_csv(out / "metrics.csv")
+        train[name] = pd.read_csv(out / "train.csv")
+    assert "compile: true" in (tmp_path / "compiled" / "config.yaml").read_text()
+    pd.testing.assert_frame_equal(
+        metrics["compiled"].drop(columns="wall_time", errors="ignore"),
+        metrics["again"].drop(columns="wall_time", errors="ignore"),
+    )
+    first = train["eager"]["critic_loss"].iloc[0]
+    assert abs(train["compiled"]["critic_loss"].iloc[0] - first) <= 1e-5 * abs(first)

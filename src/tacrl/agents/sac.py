@@ -28,7 +28,7 @@ import copy
 import dataclasses
 import functools
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -446,7 +446,7 @@ def loss_data(
 
 
 def sac_gradients(
-    nets: SACNetworks,
+    nets: Callable[..., tuple[Tensor, dict[str, Tensor]]],
     trained: dict[str, Tensor],
     data: dict[str, Tensor],
     hyper: dict[str, Tensor],
@@ -454,7 +454,8 @@ def sac_gradients(
     frozen_critic: dict[str, Tensor] | None = None,
     diagnostics: bool = True,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    """One agent's gradients of the ``part`` loss with respect to the parameters ``trained``
+    """One agent's gradients of the ``part`` loss (``nets``: :class:`SACNetworks`, or its
+    compiled forward) with respect to the parameters ``trained``
     (the leaves its modules hold, by name; a parameter the loss does not reach gets zeros)
     and the diagnostics, by autograd.
 
@@ -518,6 +519,11 @@ class SAC:
         alpha = config.initial_alpha()
         log_alpha = math.log(alpha) if alpha > 0 else -math.inf
         self.nets = SACNetworks(actor, critic, log_alpha).to(self.device)
+        # The loss a lone agent's update calls: the module itself, or (sac.compile) its
+        # compiled forward, whose backward AOTAutograd compiles too. Compiled on first use.
+        self._loss: Callable[..., tuple[Tensor, dict[str, Tensor]]] = (
+            torch.compile(self.nets, dynamic=False) if config.compile else self.nets
+        )
         if generator is None:
             generator = torch.Generator(device=self.device)
             generator.manual_seed(int(torch.randint(0, 2**62, (1,))))
@@ -640,7 +646,7 @@ class SAC:
             frozen = layout.critic_views(table.params[0]) if part == "actor" else None
             trained, flat, views = self._part_gradients[part]
             grads, aux = sac_gradients(
-                self.nets, trained, data, self._hyper, part, frozen, diagnostics
+                self._loss, trained, data, self._hyper, part, frozen, diagnostics
             )
             torch._foreach_copy_(views, list(grads.values()))
             # Divergence guard, one host sync: the sum is finite only if every gradient and the

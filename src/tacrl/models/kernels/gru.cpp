@@ -36,6 +36,32 @@ int64_t member_grain(int64_t M, int64_t work_per_member) {
   return std::max<int64_t>(1, std::min<int64_t>(M, (min_work + work_per_member - 1) / work_per_member));
 }
 
+// Runs the enclosed ATen calls (the projections and weight gradients) on one thread when the
+// layer is small: then two threads cost more than they give, as the second core must first
+// fetch operands that sit in the first one's cache (measured, 2-core Xeon, H 30, T 8: a
+// backward pass of 128 windows 340 us with two threads, 224 with one; 256 windows 566 vs 462;
+// from about 512 windows, or H 64 x T 16, two threads win). Members that parallel_for splits
+// over threads keep them. at::set_num_threads is process-wide and cheap (0.2 us a pair).
+class SmallLayerOnOneThread {
+ public:
+  SmallLayerOnOneThread(int64_t M, int64_t B, int64_t T, int64_t H)
+      : previous_(at::get_num_threads()) {
+    const bool members_split = member_grain(M, 3 * H * B) < M;
+    const bool small = M * 3 * H * H * T * B < 8'000'000;  // multiply-adds of W_hh over the window
+    restore_ = previous_ > 1 && small && !members_split;
+    if (restore_) at::set_num_threads(1);
+  }
+  ~SmallLayerOnOneThread() {
+    if (restore_) at::set_num_threads(previous_);
+  }
+  SmallLayerOnOneThread(const SmallLayerOnOneThread&) = delete;
+  SmallLayerOnOneThread& operator=(const SmallLayerOnOneThread&) = delete;
+
+ private:
+  int previous_;
+  bool restore_;
+};
+
 }  // namespace
 
 // x: [M, B, T, D]; w_ih: [M, 3H, D]; w_hh: [M, 3H, H]; b_ih, b_hh: [M, 3H].
@@ -48,6 +74,7 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   const Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
   const int64_t M = x_in.size(0), B = x_in.size(1), T = x_in.size(2), D = x_in.size(3);
   const int64_t H = w_hh.size(2);
+  const SmallLayerOnOneThread threads(M, B, T, H);
   const Tensor xt = x_in.permute({0, 3, 2, 1}).contiguous();           // [M, D, T, B]
   const Tensor gx = at::bmm(w_ih, xt.view({M, D, T * B}));             // [M, 3H, T*B]
   Tensor states = at::empty({M, H, T, B}, x_in.options());
@@ -116,6 +143,7 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
                                  const Tensor& xt) {
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const int64_t M = states.size(0), H = states.size(1), T = states.size(2), B = states.size(3);
+  const SmallLayerOnOneThread threads(M, B, T, H);
   Tensor grad_states = grad_states_in.has_value() && grad_states_in->defined()
                            ? grad_states_in->contiguous().clone()
                            : at::zeros_like(states);
