@@ -76,14 +76,16 @@ TACRL_SAC = "tacrl-sac"
 TACRL_3RL = "tacrl-3rl"
 TACRL_3RL_PYTHON_GRU = "tacrl-3rl-python-gru"  # 3RL with the written-out recurrence
 TACRL_SAC_COMPILED = "tacrl-sac-compiled"  # plain SAC with sac.compile (the compiled loss)
+TACRL_3RL_COMPILED = "tacrl-3rl-compiled"  # 3RL with sac.compile
 # tacrl method of each implementation
 METHODS = {
     TACRL_SAC: "finetuning",
     TACRL_SAC_COMPILED: "finetuning",
     TACRL_3RL: "3rl",
     TACRL_3RL_PYTHON_GRU: "3rl",
+    TACRL_3RL_COMPILED: "3rl",
 }
-COMPILED = {TACRL_SAC_COMPILED}  # implementations that run with sac.compile
+COMPILED = {TACRL_SAC_COMPILED, TACRL_3RL_COMPILED}  # implementations run with sac.compile
 # model.gru_kernel of each implementation (fused: the C++ kernel; the A/B of its speed-up)
 GRU_KERNELS = {TACRL_3RL_PYTHON_GRU: "python", TACRL_3RL: "fused"}
 
@@ -498,15 +500,18 @@ def fused_gru_status(code: Path) -> str:
     return (done.stdout.strip() or done.stderr.strip()[-300:]) or "?"
 
 
+RL3_IMPLS = (TACRL_3RL, TACRL_3RL_PYTHON_GRU, TACRL_3RL_COMPILED)  # run at every 3RL size
+
+
 def make_cases(sizes: Sequence[int], rl3_sizes: Sequence[int]) -> list[Case]:
     cases: list[Case] = []
     for h in sizes:
         cases += [Case(SB3, h), Case(TACRL_SAC, h), Case(TACRL_SAC_COMPILED, h)]
         if h in rl3_sizes:
-            cases += [Case(TACRL_3RL, h), Case(TACRL_3RL_PYTHON_GRU, h)]
+            cases += [Case(impl, h) for impl in RL3_IMPLS]
     for h in rl3_sizes:
         if h not in sizes:
-            cases += [Case(TACRL_3RL, h), Case(TACRL_3RL_PYTHON_GRU, h)]
+            cases += [Case(impl, h) for impl in RL3_IMPLS]
     return cases
 
 

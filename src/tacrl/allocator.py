@@ -4,11 +4,12 @@ Why: a training step allocates and frees the same tensors every step. With glibc
 freed block of a few hundred KiB or more goes back to the kernel (``munmap``, or a trim of
 the heap's top), and the next step's block of the same size is faulted in again page by page,
 each fault zeroing 4 KiB. Measured on the 2-core VM of ``benchmarks/README.md`` (torch 2.13,
-one thread): a population of 32 RNN members took 3,900 page faults per lockstep step, the
+one thread): a population of 32 RNN members took about 3,000 more page faults per lockstep
+step than with the settings below (1.17 million against 0.27 million in a 300-step run), the
 fused GRU kernel's forward pass over two weight sets ran in 270 or 780 us depending only on
 where one process's allocator happened to place its buffers (the slow processes took 500
-faults per call), and with the settings below a 32-member population trained 7-13% faster
-(RNN / MLP). Single runs at [64, 64] allocate less and gain little.
+faults per call), and with the settings a 32-member population trained 4-6% (MLP) and 2-8%
+(RNN) faster in three interleaved pairs. Single runs at [64, 64] allocate less and gain little.
 
 What: :func:`keep_freed_memory` raises ``M_MMAP_THRESHOLD`` to its maximum (32 MiB: blocks
 below it come from the heap and are reused), ``M_TRIM_THRESHOLD`` to 256 MiB (the heap's

@@ -314,11 +314,5 @@ def resolve(config: RunConfig) -> RunConfig:
             f"model.tx_heads: {cfg.model.tx_heads} attention heads must divide "
             f"model.tx_hidden_size={cfg.model.tx_hidden_size}"
         )
-    if cfg.sac.compile and cfg.model.encoder == "rnn" and cfg.model.gru_kernel != "python":
-        raise ConfigError(
-            "sac.compile: the fused GRU kernel cannot be traced (each call would split the "
-            "compiled loss, measured slower than not compiling); set model.gru_kernel: python "
-            "to compile the written-out recurrence, or sac.compile: false"
-        )
     check_fields(cfg)
     return cfg

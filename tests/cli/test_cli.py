@@ -88,7 +88,6 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--alpha", "0", "--auto-entropy", "on"], "sac.alpha: the initial entropy coefficient"),
         (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
         (["--method", "3rl", "--gru-kernel", "cuda"], "model.gru_kernel"),
-        (["--method", "3rl", "--compile"], "sac.compile: the fused GRU kernel"),
         (["--method", "finetuning", "--compile", "--seeds", "0,1"], "sac.compile: member 0"),
     ],
 )
@@ -190,14 +189,16 @@ def test_gru_kernel_choice_through_the_cli(tmp_path: Path) -> None:
     assert abs(returns["fused"] - returns["python"]).max() <= 1e-4 * abs(returns["python"]).max()
 
 
-def test_compiled_loss_through_the_cli(tmp_path: Path) -> None:
-    """``--compile``: recorded in the run's config, the same seed gives the same numbers
-    (compiled code is deterministic too), and they agree with the eager default to rounding
-    over the first updates (later, the rounding apart grows as training does)."""
+@pytest.mark.parametrize("method", ["finetuning", "3rl"])
+def test_compiled_loss_through_the_cli(method: str, tmp_path: Path) -> None:
+    """``--compile`` (3RL: the fused GRU kernel as a custom op of the compiled graph): recorded
+    in the run's config, the same seed gives the same numbers (compiled code is deterministic
+    too), and they agree with the eager default to rounding over the first updates (later,
+    the rounding apart grows as training does)."""
     metrics, train = {}, {}
     for name, flags in (("eager", []), ("compiled", ["--compile"]), ("again", ["--compile"])):
         out = tmp_path / name
-        args = ["run", *TINY, "--method", "finetuning", "--threads", "1", *flags]
+        args = ["run", *TINY, "--method", method, "--threads", "1", *flags]
         assert main([*args, "--out", str(out)]) == 0
         metrics[name] = pd.read_csv(out / "metrics.csv")
         train[name] = pd.read_csv(out / "train.csv")

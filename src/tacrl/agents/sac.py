@@ -521,9 +521,12 @@ class SAC:
         self.nets = SACNetworks(actor, critic, log_alpha).to(self.device)
         # The loss a lone agent's update calls: the module itself, or (sac.compile) its
         # compiled forward, whose backward AOTAutograd compiles too. Compiled on first use.
-        self._loss: Callable[..., tuple[Tensor, dict[str, Tensor]]] = (
-            torch.compile(self.nets, dynamic=False) if config.compile else self.nets
-        )
+        self._loss: Callable[..., tuple[Tensor, dict[str, Tensor]]] = self.nets
+        if config.compile:
+            # The GRU encoder keeps its parameters in an nn.GRU (their names are the layout's)
+            # but never calls it; dynamo would split the graph at the module unless allowed.
+            torch._dynamo.config.allow_rnn = True
+            self._loss = torch.compile(self.nets, dynamic=False)
         if generator is None:
             generator = torch.Generator(device=self.device)
             generator.manual_seed(int(torch.randint(0, 2**62, (1,))))

@@ -307,6 +307,83 @@ class _TransformableForward(torch.autograd.Function):
         return tuple(_unfold(o, info.batch_size) for o in outs), (0, 0, 0, 0)
 
 
+# For torch.compile (sac.compile): dynamo cannot trace the C++ call inside the Functions above,
+# and a graph break at every layer made the compiled 3RL loss slower than the eager one. As
+# torch.library custom ops the kernel is one opaque node of the compiled graph (forward and,
+# through register_autograd, backward); their fake implementations give the output shapes.
+@torch.library.custom_op("tacrl::fused_gru_forward", mutates_args=())
+def _forward_op(
+    x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+    return states, saved, xt, last
+
+
+@_forward_op.register_fake
+def _forward_shapes(
+    x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    M, B, T, D = x.shape
+    H = w_hh.shape[2]
+    return (
+        x.new_empty(M, H, T, B),
+        x.new_empty(M, 4 * H, T, B),
+        x.new_empty(M, D, T, B),
+        x.new_empty(M, B, H),
+    )
+
+
+@torch.library.custom_op("tacrl::fused_gru_backward", mutates_args=())
+def _backward_op(
+    grad_states: Tensor | None,
+    grad_last: Tensor | None,
+    w_ih: Tensor,
+    w_hh: Tensor,
+    states: Tensor,
+    saved: Tensor,
+    xt: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    dx, dw_ih, dw_hh, db_ih, db_hh = _kernel().backward(
+        grad_states, grad_last, w_ih, w_hh, states, saved, xt
+    )
+    return dx, dw_ih, dw_hh, db_ih, db_hh
+
+
+@_backward_op.register_fake
+def _backward_shapes(
+    grad_states: Tensor | None,
+    grad_last: Tensor | None,
+    w_ih: Tensor,
+    w_hh: Tensor,
+    states: Tensor,
+    saved: Tensor,
+    xt: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    M, D, T, B = xt.shape
+    return (
+        xt.new_empty(M, B, T, D),
+        torch.empty_like(w_ih),
+        torch.empty_like(w_hh),
+        w_ih.new_empty(M, w_ih.shape[1]),
+        w_ih.new_empty(M, w_ih.shape[1]),
+    )
+
+
+def _op_setup_context(ctx: Any, inputs: Any, output: Any) -> None:
+    _, w_ih, w_hh, _, _ = inputs
+    states, saved, xt, _ = output
+    ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
+
+
+def _op_backward(
+    ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
+) -> tuple[Tensor, ...]:
+    return _backward_op(grad_states, grad_last, *ctx.saved_tensors)
+
+
+_forward_op.register_autograd(_op_backward, setup_context=_op_setup_context)
+
+
 def gru_layer(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, keep_sequence: bool
 ) -> Tensor:
@@ -314,7 +391,9 @@ def gru_layer(
     the last hidden state ``[B, H]``, or every state ``[B, h, H]`` when ``keep_sequence``.
     Same contract as the written-out ``encoders._gru_layer``."""
     args = (x[None], w_ih[None], w_hh[None], b_ih[None], b_hh[None])
-    if _wrapped(*args):  # vmap / grad of torch.func (populations, per-sample gradients)
+    if torch.compiler.is_compiling():  # sac.compile: the kernel as one node of the graph
+        states, _, _, last = _forward_op(*args)
+    elif _wrapped(*args):  # vmap / grad of torch.func (populations, per-sample gradients)
         states, _, _, last = _TransformableForward.apply(*args)
     elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
         states, _, _, last = _Forward.apply(*args)
