@@ -61,6 +61,30 @@ def test_the_fused_kernel_builds_here() -> None:
     assert GRUEncoder(7, 12).kernel_used == "fused"
 
 
+@pytest.mark.parametrize("batch", [128, 1024])
+def test_fused_kernel_leaves_the_thread_count_as_it_found_it(batch: int) -> None:
+    """A small layer runs the kernel's matmuls on one thread (a larger one on all): either way
+    the process's thread count is back after the forward and the backward pass, and the
+    numbers are nn.GRU's."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(2)
+        encoder = GRUEncoder(tuple_dim=5, context_size=30, kernel="fused")
+        window = torch.randn(batch, 8, 5)
+        ours = encoder(None, window)
+        assert torch.get_num_threads() == 2
+        grads = torch.autograd.grad(ours.sum(), list(encoder.parameters()))
+        assert torch.get_num_threads() == 2
+        reference = encoder.gru(window)[1][-1]
+        torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-5)
+        ref_grads = torch.autograd.grad(reference.sum(), list(encoder.parameters()))
+        for mine, theirs in zip(grads, ref_grads, strict=True):
+            torch.testing.assert_close(mine, theirs, rtol=1e-4, atol=1e-4)
+    finally:
+        torch.set_num_threads(previous)
+
+
 @pytest.mark.parametrize("layers", [1, 2])
 def test_fused_kernel_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
     torch.manual_seed(1)
