@@ -17,7 +17,8 @@ pytestmark = pytest.mark.skipif(
 )
 
 # Builds a Runner (as every run, population and sweep worker does), then counts the page faults
-# of an allocation pattern like a training step's: blocks of a few MiB freed and allocated again.
+# of an allocation pattern like a training step's: blocks of several MiB freed together and
+# allocated again the next step (twenty 8 MiB blocks; the first two steps are left out).
 _PROBE = """
 import json, resource, torch
 from tacrl.allocator import keep_freed_memory
@@ -31,16 +32,16 @@ Runner(cfg, out_dir=None, progress=False)
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
-for _ in range(3):
-    torch.ones(1 << 20) + 1
+def step():
+    blocks = [torch.ones(2 << 20) for _ in range(20)]
+    del blocks
+
+step()
+step()
 before = faults()
-for _ in range(100):
-    a = torch.ones(1 << 20)  # 4 MiB
-    b = torch.ones(1 << 18)  # 1 MiB
-    del a
-    c = torch.ones(3 << 18)  # 3 MiB
-    del b, c
-print(json.dumps({"outcome": keep_freed_memory(), "faults": (faults() - before) / 100}))
+for _ in range(3):
+    step()
+print(json.dumps({"outcome": keep_freed_memory(), "faults": (faults() - before) / 3}))
 """
 
 
@@ -56,7 +57,7 @@ def _probe(**env: str) -> dict:
 def test_a_runner_keeps_freed_memory_in_the_process() -> None:
     default = _probe(TACRL_KEEP_FREED_MEMORY="0")
     assert default["outcome"] == "disabled"
-    if default["faults"] < 5:
+    if default["faults"] < 50:
         pytest.skip(f"this glibc keeps these blocks anyway ({default['faults']} faults per step)")
     kept = _probe()
     assert kept["outcome"] == "applied"
