@@ -57,8 +57,9 @@ def _probe(**env: str) -> dict:
 def test_a_runner_keeps_freed_memory_in_the_process() -> None:
     default = _probe(TACRL_KEEP_FREED_MEMORY="0")
     assert default["outcome"] == "disabled"
-    if default["faults"] < 50:
-        pytest.skip(f"this glibc keeps these blocks anyway ({default['faults']} faults per step)")
+    # The probe must fault without the settings (about 41,000 faults per step here: the whole
+    # 160 MiB again), or it would show nothing.
+    assert default["faults"] >= 1000, default
     kept = _probe()
     assert kept["outcome"] == "applied"
     assert kept["faults"] <= 0.1 * default["faults"], (kept, default)
