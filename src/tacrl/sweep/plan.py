@@ -221,6 +221,7 @@ def population_key(config: RunConfig, by_width: bool = True) -> tuple[Any, ...]:
     if config.model.encoder == "taskid" or config.model.head in ("multi", "tamh"):
         key.append(("num_tasks", config.benchmark.num_tasks))
     key.append(("total_steps", config.total_steps))
+    key.append(("compile", config.sac.compile))  # compiled runs train alone (no population)
     if by_width:
         key.append(("hidden_sizes", tuple(config.model.hidden_sizes)))
     return tuple(key)
@@ -262,11 +263,13 @@ def group_units(
     units: list[Unit] = []
     for members in groups.values():
         members.sort(key=lambda m: (m[1].model.hidden_sizes, m[1].sac.batch_size, m[0].index))
+        # A population takes vmap of the eager loss: runs with sac.compile are units of one.
+        size = 1 if members[0][1].sac.compile else max_size
         current: list[tuple[PlannedRun, RunConfig]] = []
         used = 0
         for member in members:
             cost = replay_bytes(member[1])
-            if current and (len(current) >= max_size or used + cost > memory_bytes):
+            if current and (len(current) >= size or used + cost > memory_bytes):
                 units.append(_unit(current))
                 current, used = [], 0
             current.append(member)
