@@ -150,6 +150,38 @@ def test_fused_kernel_per_sample_gradients_inside_a_population() -> None:
                 torch.testing.assert_close(per_sample[name][k, i], g, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_fused_kernel_population_backward_matches_nn_gru(threads: int) -> None:
+    """A population's backward pass runs member by member, each member's weight gradients
+    straight from its recurrence (one thread), or its recurrences split over threads and the
+    weight gradients as batched matmuls (two threads, enough members): either way each
+    member's gradients are nn.GRU's, with the last state's and every state's gradient."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(6)
+        members = [GRUEncoder(5, 30, num_layers=2, kernel="fused") for _ in range(8)]
+        windows = torch.randn(8, 128, 8, 5)
+        stacked = {
+            name: torch.stack([dict(m.named_parameters())[name] for m in members])
+            for name, _ in members[0].named_parameters()
+        }
+
+        def loss(params: dict[str, torch.Tensor], window: torch.Tensor) -> torch.Tensor:
+            return functional_call(members[0], params, (None, window)).square().sum()
+
+        batched = vmap(grad(loss))(stacked, windows)
+        assert torch.get_num_threads() == threads
+        for k, member in enumerate(members):
+            reference = member.gru(windows[k])[1][-1].square().sum()
+            names = [name for name, _ in member.named_parameters()]
+            ref_grads = torch.autograd.grad(reference, list(member.parameters()))
+            for name, g in zip(names, ref_grads, strict=True):
+                torch.testing.assert_close(batched[name][k], g, rtol=1e-4, atol=1e-5)
+    finally:
+        torch.set_num_threads(previous)
+
+
 def test_fused_kernel_propagates_nan() -> None:
     """The divergence guard relies on NaN reaching the loss: the kernel's vectorised exp and
     its clamps must pass it through."""

@@ -137,88 +137,135 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
 
 // grad_states: [M, H, T, B] (dL/d states) and grad_last: [M, B, H] (dL/d last state), either
 // may be absent. Returns the gradients of x ([M, B, T, D]), w_ih, w_hh, b_ih and b_hh.
+//
+// Member by member: the recurrence writes a member's gate gradients into per-thread scratch,
+// and the member's weight gradients are computed from it at once, while it is still in the
+// core's cache. Over all members at once (every time step of every member, then one batched
+// matmul of each weight gradient) a 32-member population (B 128, H 30, T 8) wrote about
+// 24 MB of gate gradients and read them back, and its backward pass took 2x what 32 lone
+// members' took. The matmuls are the same per member, so a member's gradients are those of
+// a single run.
 std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
-                                 const c10::optional<Tensor>& grad_last, const Tensor& w_ih_in,
+                                 const c10::optional<Tensor>& grad_last_in, const Tensor& w_ih_in,
                                  const Tensor& w_hh_in, const Tensor& states, const Tensor& saved,
                                  const Tensor& xt) {
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const int64_t M = states.size(0), H = states.size(1), T = states.size(2), B = states.size(3);
+  const int64_t D = xt.size(1), TB = T * B;
   const SmallLayerOnOneThread threads(M, B, T, H);
-  Tensor grad_states = grad_states_in.has_value() && grad_states_in->defined()
-                           ? grad_states_in->contiguous().clone()
-                           : at::zeros_like(states);
-  if (grad_last.has_value() && grad_last->defined()) {
-    grad_states.select(2, T - 1).add_(grad_last->transpose(1, 2));
-  }
-  const int64_t D = xt.size(1);
-  const int64_t TB = T * B;
-  Tensor dgx = at::empty({M, 3 * H, T, B}, states.options());
-  Tensor dq = at::empty({M, 3 * H, T, B}, states.options());
-  Tensor carry = at::zeros({M, H, B}, states.options());
-  Tensor direct = at::empty({M, H, B}, states.options());
-  Tensor dq_step = at::empty({M, 3 * H, B}, states.options());  // dq_t, contiguous
-  const Tensor zero = at::zeros({B}, states.options());
-  const float* gsp = grad_states.data_ptr<float>();
+  const bool has_states = grad_states_in.has_value() && grad_states_in->defined();
+  const bool has_last = grad_last_in.has_value() && grad_last_in->defined();
+  const auto options = states.options();
+  const Tensor grad_states = has_states ? grad_states_in->contiguous() : Tensor();
+  const Tensor grad_last = has_last ? grad_last_in->contiguous() : Tensor();
+  Tensor dxt = at::empty({M, D, T, B}, options);
+  Tensor dw_ih = at::empty({M, 3 * H, D}, options);
+  Tensor dw_hh = at::empty({M, 3 * H, H}, options);
+  Tensor db_ih = at::empty({M, 3 * H}, options);
+  Tensor db_hn = at::empty({M, H}, options);
+  // A member's gate gradients [3H, T, B] (input side, and hidden side for dW_hh); per step
+  // dL/dh_t through h_{t+1} (the carry), the part through h_t = n + z (h_{t-1} - n), and dq_t
+  // again in contiguous rows (for this step's matmul). One slot for members one after another;
+  // one per member when parallel_for splits them over threads.
+  const int64_t grain = member_grain(M, 3 * H * B);
+  const bool split = grain < M && at::get_num_threads() > 1;
+  const int64_t slots = split ? M : 1;
+  Tensor dgx = at::empty({slots, 3 * H, T, B}, options);
+  Tensor dq = at::empty({slots, 3 * H, T, B}, options);
+  Tensor carry = at::empty({slots, H, B}, options);
+  Tensor direct = at::empty({slots, H, B}, options);
+  Tensor dq_step = at::empty({slots, 3 * H, B}, options);
+  const Tensor zero = at::zeros({B}, options);
+  const float* gsp = has_states ? grad_states.data_ptr<float>() : nullptr;
+  const float* glp = has_last ? grad_last.data_ptr<float>() : nullptr;
   const float* sp = states.data_ptr<float>();
   const float* svp = saved.data_ptr<float>();
-  float* cp = carry.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
   const float* zp = zero.data_ptr<float>();
-  float* dgp = dgx.data_ptr<float>();
-  float* dqp = dq.data_ptr<float>();
-  float* dirp = direct.data_ptr<float>();
-  float* dqsp = dq_step.data_ptr<float>();
-  for (int64_t t = T - 1; t >= 0; --t) {
-    at::parallel_for(0, M, member_grain(M, 3 * H * B), [&](int64_t begin, int64_t end) {
-      for (int64_t m = begin; m < end; ++m) {
-        const float* s = sp + m * H * TB + t * B;
-        const float* sv = svp + m * 4 * H * TB + t * B;
-        const float* gs = gsp + m * H * TB + t * B;
-        const float* c = cp + m * H * B;
-        float* dg = dgp + m * 3 * H * TB + t * B;
-        float* dqm = dqp + m * 3 * H * TB + t * B;
-        float* dir = dirp + m * H * B;
-        float* dqs = dqsp + m * 3 * H * B;
-        for (int64_t j = 0; j < H; ++j) {
-          GruRowGradIn in;
-          in.r = sv + j * TB;
-          in.z = sv + (H + j) * TB;
-          in.n = sv + (2 * H + j) * TB;
-          in.hn = sv + (3 * H + j) * TB;
-          in.h_prev = t > 0 ? s - B + j * TB : zp;
-          in.grad_state = gs + j * TB;
-          in.grad_carry = t < T - 1 ? c + j * B : zp;
-          GruRowGradOut out;
-          out.dgx_r = dg + j * TB;
-          out.dgx_z = dg + (H + j) * TB;
-          out.dgx_n = dg + (2 * H + j) * TB;
-          out.dq_r = dqm + j * TB;
-          out.dq_z = dqm + (H + j) * TB;
-          out.dq_n = dqm + (2 * H + j) * TB;
-          out.dq_r_step = dqs + j * B;
-          out.dq_z_step = dqs + (H + j) * B;
-          out.dq_n_step = dqs + (2 * H + j) * B;
-          out.direct = dir + j * B;
-          gru_row_backward(B, in, out);
-        }
-        // dL/dh_{t-1} = direct + W_hh^T dq_t: [H, 3H] x [3H, B]
-        if (t > 0) {
-          rows_matmul(B, H, 3 * H, whp + m * 3 * H * H, 1, H, dqs, B, dir, cp + m * H * B);
-        }
+  auto recurrence = [&](int64_t m, int64_t slot) {
+    float* dg = dgx.data_ptr<float>() + slot * 3 * H * TB;
+    float* dqm = dq.data_ptr<float>() + slot * 3 * H * TB;
+    float* c = carry.data_ptr<float>() + slot * H * B;
+    float* dir = direct.data_ptr<float>() + slot * H * B;
+    float* dqs = dq_step.data_ptr<float>() + slot * 3 * H * B;
+    if (has_last) {  // dL/dh_{T-1} from the last state, as if carried from a step T
+      const float* gl = glp + m * B * H;
+      for (int64_t j = 0; j < H; ++j)
+        for (int64_t b = 0; b < B; ++b) c[j * B + b] = gl[b * H + j];
+    }
+    for (int64_t t = T - 1; t >= 0; --t) {
+      const float* s = sp + m * H * TB + t * B;
+      const float* sv = svp + m * 4 * H * TB + t * B;
+      const float* gs = has_states ? gsp + m * H * TB + t * B : nullptr;
+      const bool carried = t < T - 1 || has_last;
+      for (int64_t j = 0; j < H; ++j) {
+        GruRowGradIn in;
+        in.r = sv + j * TB;
+        in.z = sv + (H + j) * TB;
+        in.n = sv + (2 * H + j) * TB;
+        in.hn = sv + (3 * H + j) * TB;
+        in.h_prev = t > 0 ? s - B + j * TB : zp;
+        in.grad_state = has_states ? gs + j * TB : zp;
+        in.grad_carry = carried ? c + j * B : zp;
+        GruRowGradOut out;
+        out.dgx_r = dg + j * TB + t * B;
+        out.dgx_z = dg + (H + j) * TB + t * B;
+        out.dgx_n = dg + (2 * H + j) * TB + t * B;
+        out.dq_r = dqm + j * TB + t * B;
+        out.dq_z = dqm + (H + j) * TB + t * B;
+        out.dq_n = dqm + (2 * H + j) * TB + t * B;
+        out.dq_r_step = dqs + j * B;
+        out.dq_z_step = dqs + (H + j) * B;
+        out.dq_n_step = dqs + (2 * H + j) * B;
+        out.direct = dir + j * B;
+        gru_row_backward(B, in, out);
       }
+      // dL/dh_{t-1} = direct + W_hh^T dq_t: [H, 3H] x [3H, B]
+      if (t > 0) rows_matmul(B, H, 3 * H, whp + m * 3 * H * H, 1, H, dqs, B, dir, c);
+    }
+  };
+  // The weight gradients of member m, each one matmul over its (t, b) columns.
+  auto weight_gradients = [&](int64_t m, int64_t slot) {
+    const Tensor dg2 = dgx[slot].view({3 * H, TB});
+    const Tensor dq2 = dq[slot].view({3 * H, TB});
+    Tensor dw_ih_m = dw_ih[m], dw_hh_m = dw_hh[m], db_ih_m = db_ih[m], db_hn_m = db_hn[m];
+    Tensor dx_m = dxt[m].view({D, TB});
+    at::mm_out(dw_ih_m, dg2, xt[m].view({D, TB}).t());
+    if (T > 1) {  // dW_hh = sum over t >= 1 of dq_t h_{t-1}^T
+      at::mm_out(dw_hh_m, dq2.narrow(1, B, TB - B),
+                 states[m].view({H, TB}).narrow(1, 0, TB - B).t());
+    } else {
+      dw_hh_m.zero_();
+    }
+    at::mm_out(dx_m, w_ih[m].t(), dg2);
+    at::sum_out(db_ih_m, dg2, 1);
+    at::sum_out(db_hn_m, dq2.narrow(0, 2 * H, H), 1);
+  };
+  if (split) {  // the recurrences on all threads, then each weight gradient as one bmm (per
+                // member matmuls on two threads were slower: M 8, 2.1 vs 3.0 ms a pass)
+    at::parallel_for(0, M, grain, [&](int64_t begin, int64_t end) {
+      for (int64_t m = begin; m < end; ++m) recurrence(m, m);
     });
+    const Tensor dg2 = dgx.view({M, 3 * H, TB});
+    at::bmm_out(dw_ih, dg2, xt.view({M, D, TB}).transpose(1, 2));
+    if (T > 1) {
+      at::bmm_out(dw_hh, dq.view({M, 3 * H, TB}).narrow(2, B, TB - B),
+                  states.view({M, H, TB}).narrow(2, 0, TB - B).transpose(1, 2));
+    } else {
+      dw_hh.zero_();
+    }
+    Tensor dx2 = dxt.view({M, D, TB});
+    at::bmm_out(dx2, w_ih.transpose(1, 2), dg2);
+    at::sum_out(db_ih, dg2, 2);
+    at::sum_out(db_hn, dq.view({M, 3 * H, TB}).narrow(1, 2 * H, H), 2);
+  } else {  // member by member, each member's gradients straight from the cache
+    for (int64_t m = 0; m < M; ++m) {
+      recurrence(m, 0);
+      weight_gradients(m, 0);
+    }
   }
-  // dW_hh = sum over t >= 1 of dq_t h_{t-1}^T, as one matmul over the (t, b) columns.
-  Tensor dw_hh = T > 1 ? at::bmm(dq.narrow(2, 1, T - 1).reshape({M, 3 * H, (T - 1) * B}),
-                                 states.narrow(2, 0, T - 1).reshape({M, H, (T - 1) * B})
-                                     .transpose(1, 2))
-                       : at::zeros_like(w_hh);
-  const Tensor dg2 = dgx.view({M, 3 * H, TB});
-  Tensor dx = at::bmm(w_ih.transpose(1, 2), dg2).view({M, D, T, B}).permute({0, 3, 2, 1});
-  Tensor dw_ih = at::bmm(dg2, xt.view({M, D, TB}).transpose(1, 2));
-  Tensor db_ih = dg2.sum(2);
-  Tensor db_hh = at::cat({db_ih.narrow(1, 0, 2 * H), dq.narrow(1, 2 * H, H).sum({2, 3})}, 1);
-  return {dx, dw_ih, dw_hh, db_ih, db_hh};
+  Tensor db_hh = at::cat({db_ih.narrow(1, 0, 2 * H), db_hn}, 1);
+  return {dxt.permute({0, 3, 2, 1}), dw_ih, dw_hh, db_ih, db_hh};
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
