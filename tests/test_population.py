@@ -384,6 +384,7 @@ def test_seed_lists_and_ranges() -> None:
         ({"benchmark__dims": 3}, "benchmark.dims"),
         ({"model__hidden_sizes": [16]}, "model.hidden_sizes"),
         ({"sac__update_order": "sequential"}, "sac.update_order"),
+        ({"sac__compile": True}, "sac.compile"),
     ],
 )
 def test_configs_that_cannot_share_a_population_are_refused_by_name(
@@ -404,3 +405,29 @@ def test_every_method_trains_as_a_population_of_mixed_members(method: str) -> No
     ]
     results = run_population(configs, progress=False)
     assert [r.summary["status"] for r in results] == ["completed", "completed"]
+
+
+@pytest.mark.parametrize(
+    "method",
+    ["er", pytest.param("3rl", marks=pytest.mark.slow)],  # 3RL compiles for ~40 s
+)
+def test_a_compiled_population(method: str) -> None:
+    """``sac.compile`` in a population compiles its vmapped gradients (3RL with the written-out
+    GRU): deterministic (the same configs give the same numbers), and the members agree with
+    the eager population over the first updates to rounding."""
+    changes: dict[str, Any] = {"model__gru_kernel": "python"} if method == "3rl" else {}
+    graphs_before = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    runs = {}
+    for name, compile_loss in (("eager", False), ("compiled", True), ("again", True)):
+        configs = [_config(method, seed, sac__compile=compile_loss, **changes) for seed in (0, 1)]
+        runs[name] = run_population(configs, progress=False)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > graphs_before
+    for k in range(2):
+        _assert_same(runs["compiled"][k].metrics, runs["again"][k].metrics)
+        first = runs["eager"][k].train["critic_loss"].iloc[0]
+        assert abs(runs["compiled"][k].train["critic_loss"].iloc[0] - first) <= 1e-5 * abs(first)
+
+
+def test_a_population_refuses_to_compile_the_fused_gru_kernel() -> None:
+    with pytest.raises(ConfigError, match=r"model\.gru_kernel: python"):
+        Population([_config("3rl", seed, sac__compile=True) for seed in (0, 1)])

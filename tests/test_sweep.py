@@ -91,10 +91,12 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
     assert all(len(u.run_ids) == 1 for u in tight)
     with pytest.raises(ConfigError, match="population-size"):
         group_units(_runs(configs), configs, max_size=0)
-    # Runs with the compiled loss never share a population (it takes vmap of the eager loss).
+    # Compiled runs share populations apart from eager ones; with the fused GRU kernel, which
+    # a population cannot compile, they train alone.
     compiled = [_config("er", sac__compile=True) for _ in range(3)] + [_config("er")] * 2
+    compiled += [_config("3rl", sac__compile=True) for _ in range(2)]
     units = group_units(_runs(compiled), compiled, max_size=32)
-    assert sorted(len(u.run_ids) for u in units) == [1, 1, 1, 2]
+    assert sorted(len(u.run_ids) for u in units) == [1, 1, 2, 3]
 
 
 def _sweep(args: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:

@@ -19,7 +19,7 @@ replay cap and strategy, total steps, and also batch size and hidden sizes: a sm
 padded with zero-weight samples, narrower layers are zero-padded units that start and stay
 exactly zero (:class:`~tacrl.agents.sac.SAC` ``pad_hidden_to``). What must be shared (the
 benchmark's observation and action sizes, the encoder and its sizes, the head and its number of
-heads, the number of hidden layers, the update order, the device) is checked by
+heads, the number of hidden layers, the update order, the device, ``sac.compile``) is checked by
 :func:`check_compatible` with an error naming the field. Finished and diverged members leave the
 batch.
 
@@ -31,7 +31,10 @@ members with a smaller batch or narrower layers differ by float rounding (sums o
 zeros are associated differently), which is tested to stay within a stated tolerance over a
 short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from the
 global RNG for all members at once, so TX members with ``tx_dropout > 0`` are statistically,
-not numerically, equivalent to single runs.
+not numerically, equivalent to single runs. With ``sac.compile`` (every member or none) the
+population compiles its ``vmap(grad(...))``: deterministic, but rounded differently from the
+eager loss and from a compiled single run, so members then agree with single runs to float
+rounding, not bit for bit.
 
 Each member writes its own run directory and checkpoints exactly like a single run, so
 ``tacrl metrics`` and every analysis work unchanged, and a population resumes after a kill from
@@ -59,6 +62,7 @@ from tqdm.auto import tqdm
 from tacrl.agents.sac import (
     SAC,
     AgentTable,
+    compiled,
     first_nonfinite,
     functional_loss,
     loss_data,
@@ -91,6 +95,7 @@ SHARED_FIELDS: dict[str, str] = {
     "model.tx_dropout": "tx",
     "model.gru_kernel": "rnn",
     "sac.update_order": "always",
+    "sac.compile": "always",
     "device": "always",
 }
 
@@ -116,18 +121,28 @@ def get_field(config: RunConfig, path: str) -> Any:
     return value
 
 
+def compiles_fused_gru(config: RunConfig) -> bool:
+    """Whether ``config`` asks for the compiled loss of a GRU encoder that may take the fused
+    kernel (``model.gru_kernel`` other than ``python``), which a population cannot compile.
+    Decided from the config alone, so a config is accepted or refused alike on every machine."""
+    return (
+        config.sac.compile and config.model.encoder == "rnn" and config.model.gru_kernel != "python"
+    )
+
+
 def check_compatible(configs: Sequence[RunConfig]) -> None:
     """Raise :class:`ConfigError` naming the first field that keeps ``configs`` (resolved)
     from sharing a population."""
     if not configs:
         raise ConfigError("population: no member configs given")
     first = configs[0]
-    for index, cfg in enumerate(configs):
-        if cfg.sac.compile:
-            raise ConfigError(
-                f"sac.compile: member {index} asks for the compiled loss, but a population "
-                "takes torch.func.vmap of the eager loss; set sac.compile: false (or run it alone)"
-            )
+    if compiles_fused_gru(first):
+        raise ConfigError(
+            f"sac.compile: a population compiles torch.func.vmap of its loss, which the fused "
+            f"GRU kernel (model.gru_kernel={first.model.gru_kernel!r}) cannot enter (torch.func."
+            "grad of a custom op, pytorch#168393); set model.gru_kernel: python (compiled, the "
+            "written-out GRU ran as fast as the eager kernel) or sac.compile: false"
+        )
     for index, cfg in enumerate(configs[1:], start=1):
         for path, condition in SHARED_FIELDS.items():
             if shared_field_applies(condition, first) and get_field(cfg, path) != get_field(
@@ -187,6 +202,10 @@ class PopulationLearner:
             )
             for part in (("critic", "actor") if self.sequential else ("joint",))
         }
+        if first.config.compile:
+            # Inductor fuses the vmapped loss's elementwise chains over [K, B, width] (at K 32
+            # memory-bound one op at a time). A population of another size compiles again.
+            self._grads = {part: compiled(fn) for part, fn in self._grads.items()}
 
     def replace(self, k: int, agent: SAC) -> None:
         """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""

@@ -88,7 +88,7 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--alpha", "0", "--auto-entropy", "on"], "sac.alpha: the initial entropy coefficient"),
         (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
         (["--method", "3rl", "--gru-kernel", "cuda"], "model.gru_kernel"),
-        (["--method", "finetuning", "--compile", "--seeds", "0,1"], "sac.compile: member 0"),
+        (["--method", "3rl", "--compile", "--seeds", "0,1"], "sac.compile: a population"),
     ],
 )
 def test_bad_input_is_one_line_error_before_work(

@@ -30,7 +30,7 @@ import functools
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -472,6 +472,19 @@ def sac_gradients(
     }, aux
 
 
+LossFn = TypeVar("LossFn", bound=Callable[..., Any])
+
+
+def compiled(loss: LossFn) -> LossFn:
+    """``loss`` through ``torch.compile`` (``sac.compile``): a lone agent's loss module, or a
+    population's ``vmap(grad(...))`` of it. Compiled on first call, once per input shape;
+    AOTAutograd compiles the backward pass too."""
+    # The GRU encoder keeps its parameters in an nn.GRU (their names are the layout's) but
+    # never calls it; dynamo would split the graph at the module unless allowed.
+    torch._dynamo.config.allow_rnn = True
+    return torch.compile(loss, dynamic=False)  # type: ignore[return-value]
+
+
 def functional_loss(
     nets: SACNetworks,
     part: str,
@@ -523,10 +536,7 @@ class SAC:
         # compiled forward, whose backward AOTAutograd compiles too. Compiled on first use.
         self._loss: Callable[..., tuple[Tensor, dict[str, Tensor]]] = self.nets
         if config.compile:
-            # The GRU encoder keeps its parameters in an nn.GRU (their names are the layout's)
-            # but never calls it; dynamo would split the graph at the module unless allowed.
-            torch._dynamo.config.allow_rnn = True
-            self._loss = torch.compile(self.nets, dynamic=False)
+            self._loss = compiled(self.nets)
         if generator is None:
             generator = torch.Generator(device=self.device)
             generator.manual_seed(int(torch.randint(0, 2**62, (1,))))

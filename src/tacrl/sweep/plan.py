@@ -35,7 +35,7 @@ from tacrl import __version__
 from tacrl.config import RunConfig
 from tacrl.errors import ConfigError, RunDirectoryError
 from tacrl.io import write_json
-from tacrl.population import SHARED_FIELDS, get_field, shared_field_applies
+from tacrl.population import SHARED_FIELDS, compiles_fused_gru, get_field, shared_field_applies
 from tacrl.registry import resolve
 
 MANIFEST = "manifest.json"
@@ -221,7 +221,6 @@ def population_key(config: RunConfig, by_width: bool = True) -> tuple[Any, ...]:
     if config.model.encoder == "taskid" or config.model.head in ("multi", "tamh"):
         key.append(("num_tasks", config.benchmark.num_tasks))
     key.append(("total_steps", config.total_steps))
-    key.append(("compile", config.sac.compile))  # compiled runs train alone (no population)
     if by_width:
         key.append(("hidden_sizes", tuple(config.model.hidden_sizes)))
     return tuple(key)
@@ -263,8 +262,8 @@ def group_units(
     units: list[Unit] = []
     for members in groups.values():
         members.sort(key=lambda m: (m[1].model.hidden_sizes, m[1].sac.batch_size, m[0].index))
-        # A population takes vmap of the eager loss: runs with sac.compile are units of one.
-        size = 1 if members[0][1].sac.compile else max_size
+        # A population cannot compile the fused GRU kernel's loss: such runs are units of one.
+        size = 1 if compiles_fused_gru(members[0][1]) else max_size
         current: list[tuple[PlannedRun, RunConfig]] = []
         used = 0
         for member in members:
