@@ -64,8 +64,13 @@ def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:
     return dataclasses.replace(benchmark, tasks=tasks)
 
 
-def config(method: str, dims: int, seed: int, steps: int, hidden: int = 64) -> RunConfig:
+def config(
+    method: str, dims: int, seed: int, steps: int, hidden: int = 64, compiled: bool = False
+) -> RunConfig:
     cfg = RunConfig(method=method, total_steps=steps, seed=seed, torch_threads=1)
+    cfg.sac.compile = compiled
+    if compiled and method == "3rl":
+        cfg.model.gru_kernel = "python"  # a population cannot compile the fused kernel
     cfg.benchmark.num_tasks, cfg.benchmark.dims = 2, dims
     cfg.model.hidden_sizes = [hidden, hidden]
     cfg.model.history_length = 8
@@ -76,9 +81,14 @@ def config(method: str, dims: int, seed: int, steps: int, hidden: int = 64) -> R
     return cfg
 
 
-def _rate(times: list[float], steps: int, members: int = 1) -> float:
-    """Member-steps per second between the end of the burn-in and the last training step."""
-    window = times[BURNIN - 1 :: 1]
+# A compiled loss compiles at its first update (the end of the burn-in): its rate starts later.
+COMPILE_STEPS = 20
+
+
+def _rate(times: list[float], steps: int, members: int = 1, skip: int = 0) -> float:
+    """Member-steps per second between the end of the burn-in (plus ``skip`` steps) and the
+    last training step."""
+    window = times[BURNIN - 1 + skip :: 1]
     return members * (len(window) - 1) / (window[-1] - window[0])
 
 
@@ -90,14 +100,16 @@ def time_single(method: str, dims: int, steps: int, hidden: int = 64) -> float:
     return _rate(times, steps)
 
 
-def time_population(method: str, dims: int, size: int, steps: int) -> float:
-    population = Population([config(method, dims, s, steps) for s in range(size)], progress=False)
+def time_population(method: str, dims: int, size: int, steps: int, compiled: bool = False) -> float:
+    configs = [config(method, dims, s, steps, compiled=compiled) for s in range(size)]
+    population = Population(configs, progress=False)
     clocks: list[list[float]] = []
     for runner in population.runners.values():
         clocks.append([])
         runner.benchmark = _clocked(runner.benchmark, clocks[-1])
     population.run()
-    return _rate(clocks[0], steps, size)  # member 0 steps once per lockstep step
+    # member 0 steps once per lockstep step
+    return _rate(clocks[0], steps, size, COMPILE_STEPS if compiled else 0)
 
 
 def time_sb3(dims: int, steps: int) -> float:
@@ -313,7 +325,8 @@ def main() -> None:
         saved = json.loads(args.study_from.read_text())
         measured: dict[tuple[str, int], dict[int | str, float]] = defaultdict(dict)
         for row in saved["rows"]:
-            if isinstance(row["K"], int) or row["K"] == "single run":
+            eager = not row.get("compiled")  # the projection is of the eager default
+            if eager and (isinstance(row["K"], int) or row["K"] == "single run"):
                 size = row["K"] if isinstance(row["K"], int) else "single"
                 measured[(row["method"], row["dims"])][size] = row["member_steps_per_s"]
         widths = {m: {int(h): r for h, r in v.items()} for m, v in saved["single_by_width"].items()}
@@ -370,6 +383,27 @@ def main() -> None:
                     "member_steps_per_s": round(single, 1),
                 }
             )
+            # sac.compile: the population's vmap(grad(loss)) compiled (3RL's with the
+            # written-out GRU); against the same eager single run.
+            for size in (8, 32, 128) if method == "er" else (32,):
+                if size not in sizes:
+                    continue
+                n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+                rate = time_population(method, dims, size, n + COMPILE_STEPS, compiled=True)
+                rows.append(
+                    {
+                        "model": "MLP, compiled" if method == "er" else "RNN, compiled",
+                        "method": method,
+                        "dims": dims,
+                        "K": size,
+                        "compiled": True,
+                        "member_steps_per_s": round(rate, 1),
+                        "x_tacrl_single": round(rate / single, 2),
+                        "x_sb3": round(rate / sb3, 2) if method == "er" else None,
+                        "update_gflops_per_s": round(rate * flops / 1e9, 2),
+                        "share_of_matmul_peak": round(rate * flops / peak, 3),
+                    }
+                )
         rows.append(
             {
                 "model": "MLP",
