@@ -140,8 +140,8 @@ def check_compatible(configs: Sequence[RunConfig]) -> None:
         raise ConfigError(
             f"sac.compile: a population compiles torch.func.vmap of its loss, which the fused "
             f"GRU kernel (model.gru_kernel={first.model.gru_kernel!r}) cannot enter (torch.func."
-            "grad of a custom op, pytorch#168393); set model.gru_kernel: python (compiled, the "
-            "written-out GRU ran as fast as the eager kernel) or sac.compile: false"
+            "grad of a custom op, pytorch#168393); set sac.compile: false (for RNN populations "
+            "the eager kernel is the faster choice) or model.gru_kernel: python"
         )
     for index, cfg in enumerate(configs[1:], start=1):
         for path, condition in SHARED_FIELDS.items():
