@@ -138,9 +138,9 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
 // grad_states: [M, H, T, B] (dL/d states) and grad_last: [M, B, H] (dL/d last state), either
 // may be absent. Returns the gradients of x ([M, B, T, D]), w_ih, w_hh, b_ih and b_hh.
 //
-// Member by member: the recurrence writes a member's gate gradients into per-thread scratch,
-// and the member's weight gradients are computed from it at once, while it is still in the
-// core's cache. Over all members at once (every time step of every member, then one batched
+// Member by member: the recurrence writes a member's gate gradients into scratch, and the
+// member's weight gradients are computed from it at once, while it is still in the core's
+// cache (members split over threads: see below). Over all members at once (every time step of every member, then one batched
 // matmul of each weight gradient) a 32-member population (B 128, H 30, T 8) wrote about
 // 24 MB of gate gradients and read them back, and its backward pass took 2x what 32 lone
 // members' took. The matmuls are the same per member, so a member's gradients are those of
