@@ -55,14 +55,17 @@ def _probe(**env: str) -> dict:
 
 
 def test_a_runner_keeps_freed_memory_in_the_process() -> None:
-    default = _probe(TACRL_KEEP_FREED_MEMORY="0")
-    assert default["outcome"] == "disabled"
-    # The probe must fault without the settings (about 41,000 faults per step here: the whole
-    # 160 MiB again), or it would show nothing.
-    assert default["faults"] >= 1000, default
+    # Without the settings the probe faults, by how much depends on where small allocations
+    # land in the heap (glibc trims the heap's top only above the highest block in use): about
+    # 41,000 faults per step in most processes (the whole 160 MiB again), 683 in one CI run.
+    # The most of three processes must show it, or the probe would show nothing.
+    defaults = [_probe(TACRL_KEEP_FREED_MEMORY="0") for _ in range(3)]
+    assert all(d["outcome"] == "disabled" for d in defaults)
+    default = max(d["faults"] for d in defaults)
+    assert default >= 300, defaults
     kept = _probe()
     assert kept["outcome"] == "applied"
-    assert kept["faults"] <= 0.1 * default["faults"], (kept, default)
+    assert kept["faults"] <= 0.1 * default, (kept, defaults)
 
 
 def test_the_users_own_malloc_settings_stand() -> None:
