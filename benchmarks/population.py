@@ -304,6 +304,34 @@ def project_study(
     }
 
 
+def population_row(
+    method: str,
+    dims: int,
+    size: int,
+    rate: float,
+    single: float,
+    sb3: float,
+    flops: float,
+    peak: float,
+    compiled: bool = False,
+) -> dict[str, Any]:
+    """A population's table row: its rate against the single run and SB3 of the same dims,
+    and the update's matmul FLOP/s against the peak."""
+    model = "MLP" if method == "er" else "RNN"
+    return {
+        "model": f"{model}, compiled" if compiled else model,
+        "method": method,
+        "dims": dims,
+        "K": size,
+        **({"compiled": True} if compiled else {}),
+        "member_steps_per_s": round(rate, 1),
+        "x_tacrl_single": round(rate / single, 2),
+        "x_sb3": round(rate / sb3, 2) if method == "er" else None,
+        "update_gflops_per_s": round(rate * flops / 1e9, 2),
+        "share_of_matmul_peak": round(rate * flops / peak, 3),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
@@ -356,24 +384,13 @@ def main() -> None:
             single = time_single(method, dims, steps)
             measured[(method, dims)]["single"] = single
             flops = update_flops(method, dims)
+
             for size in sizes:
                 # Fewer lockstep steps for the largest populations: the rate is steady.
                 n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
                 rate = time_population(method, dims, size, n)
                 measured[(method, dims)][size] = rate
-                rows.append(
-                    {
-                        "model": "MLP" if method == "er" else "RNN",
-                        "method": method,
-                        "dims": dims,
-                        "K": size,
-                        "member_steps_per_s": round(rate, 1),
-                        "x_tacrl_single": round(rate / single, 2),
-                        "x_sb3": round(rate / sb3, 2) if method == "er" else None,
-                        "update_gflops_per_s": round(rate * flops / 1e9, 2),
-                        "share_of_matmul_peak": round(rate * flops / peak, 3),
-                    }
-                )
+                rows.append(population_row(method, dims, size, rate, single, sb3, flops, peak))
             rows.append(
                 {
                     "model": "MLP" if method == "er" else "RNN",
@@ -391,18 +408,7 @@ def main() -> None:
                 n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
                 rate = time_population(method, dims, size, n + COMPILE_STEPS, compiled=True)
                 rows.append(
-                    {
-                        "model": "MLP, compiled" if method == "er" else "RNN, compiled",
-                        "method": method,
-                        "dims": dims,
-                        "K": size,
-                        "compiled": True,
-                        "member_steps_per_s": round(rate, 1),
-                        "x_tacrl_single": round(rate / single, 2),
-                        "x_sb3": round(rate / sb3, 2) if method == "er" else None,
-                        "update_gflops_per_s": round(rate * flops / 1e9, 2),
-                        "share_of_matmul_peak": round(rate * flops / peak, 3),
-                    }
+                    population_row(method, dims, size, rate, single, sb3, flops, peak, True)
                 )
         rows.append(
             {

@@ -10,6 +10,22 @@ from tacrl.models import fused_gru
 from tacrl.models.encoders import GRUEncoder
 
 
+def _population_gradients(
+    members: list[GRUEncoder], windows: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Each member's gradients of the squared context on its windows, as a population computes
+    them: ``vmap(grad(...))`` over the members' stacked parameters."""
+    stacked = {
+        name: torch.stack([dict(m.named_parameters())[name] for m in members])
+        for name, _ in members[0].named_parameters()
+    }
+
+    def loss(params: dict[str, torch.Tensor], window: torch.Tensor) -> torch.Tensor:
+        return functional_call(members[0], params, (None, window)).square().sum()
+
+    return vmap(grad(loss))(stacked, windows)
+
+
 @pytest.mark.parametrize("layers", [1, 2])
 def test_gru_encoder_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
     torch.manual_seed(0)
@@ -34,15 +50,7 @@ def test_gru_encoder_under_vmap_gives_each_members_numbers(kernel: str) -> None:
     torch.manual_seed(0)
     members = [GRUEncoder(7, 12, kernel=kernel) for _ in range(3)]
     windows = torch.randn(3, 16, 5, 7)
-    stacked = {
-        name: torch.stack([dict(m.named_parameters())[name] for m in members])
-        for name, _ in members[0].named_parameters()
-    }
-
-    def loss(params: dict[str, torch.Tensor], window: torch.Tensor) -> torch.Tensor:
-        return functional_call(members[0], params, (None, window)).square().sum()
-
-    batched = vmap(grad(loss))(stacked, windows)
+    batched = _population_gradients(members, windows)
     for k, member in enumerate(members):
         alone = torch.autograd.grad(
             member(None, windows[k]).square().sum(), list(member.parameters())
@@ -162,15 +170,7 @@ def test_fused_kernel_population_backward_matches_nn_gru(threads: int) -> None:
         torch.manual_seed(6)
         members = [GRUEncoder(5, 30, num_layers=2, kernel="fused") for _ in range(8)]
         windows = torch.randn(8, 128, 8, 5)
-        stacked = {
-            name: torch.stack([dict(m.named_parameters())[name] for m in members])
-            for name, _ in members[0].named_parameters()
-        }
-
-        def loss(params: dict[str, torch.Tensor], window: torch.Tensor) -> torch.Tensor:
-            return functional_call(members[0], params, (None, window)).square().sum()
-
-        batched = vmap(grad(loss))(stacked, windows)
+        batched = _population_gradients(members, windows)
         assert torch.get_num_threads() == threads
         for k, member in enumerate(members):
             reference = member.gru(windows[k])[1][-1].square().sum()
