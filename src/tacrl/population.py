@@ -252,7 +252,9 @@ class PopulationLearner:
             params = self.layout.views(self.table.params)
             grads, aux = self._grads[part](params, target, data, hyper, frozen)
             flat = self.layout.flatten(grads, K)
-            finite = torch.isfinite(flat).all(dim=1) & torch.isfinite(aux["loss"])
+            # Divergence guard, the single run's rule: a member's gradient sum plus its loss is
+            # finite only if all of them are (or it overflows, at gradients near 1e38).
+            finite = torch.isfinite(flat.sum(dim=1) + aux["loss"])
             active = present & finite
             present = active  # a member refused in the critic part takes no actor step
             all_active = bool(active.all())  # one host sync per update, as a single run
@@ -274,31 +276,40 @@ class PopulationLearner:
 
     def _stack(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
         """The members' batches as ``[K, B, ...]`` loss data: each padded to ``B`` samples
-        with weight 0 (zeros for members without a batch), with its own noise draws."""
+        with weight 0 (zeros for members without a batch), with its own noise draws.
+
+        One ``torch.stack`` per field over the members (not a write per member and field: at
+        K 32 that was about 300 small copies per update)."""
         K = len(self.agents)
-        some = next(iter(batches.values()))
-        act_dim = self.agents[0].act_dim
-        weight = torch.zeros(K, B, device=self.device)
-        noise_next = torch.zeros(K, B, act_dim, device=self.device)
-        noise = torch.zeros(K, B, act_dim, device=self.device)
-        template = loss_data(
-            some, weight[0, : len(some)], noise[0, : len(some)], noise[0, : len(some)]
-        )
-        data = {
-            name: torch.zeros(K, B, *value.shape[1:], dtype=value.dtype, device=self.device)
-            for name, value in template.items()
-            if name not in ("weight", "noise_next", "noise")
-        }
-        for k, batch in batches.items():
+        columns: dict[str, list[Tensor | None]] = {}
+        counts = []
+        blank: dict[str, Tensor] | None = None  # a member's zero fields, [B, ...] each
+        for k in range(K):
+            batch = batches.get(k)
+            if batch is None:
+                counts.append(0)
+                continue
             n = len(batch)
-            weight[k, :n] = 1.0
             agent = self.agents[k]
-            noise_next[k, :n] = agent.draw_noise(n)  # the order of a single run's update
-            noise[k, :n] = agent.draw_noise(n)
-            for name, value in loss_data(batch, weight[k, :n], noise[k, :n], noise[k, :n]).items():
-                if name in data:
-                    data[name][k, :n] = value
-        data.update(weight=weight, noise_next=noise_next, noise=noise)
+            noise_next = agent.draw_noise(n)  # the order of a single run's update
+            noise = agent.draw_noise(n)
+            fields = loss_data(batch, None, noise_next, noise)
+            if blank is None:
+                blank = {
+                    name: value.new_zeros(B, *value.shape[1:]) for name, value in fields.items()
+                }
+            for name, value in fields.items():
+                if n < B:
+                    value = torch.cat([value, blank[name][n:]])
+                columns.setdefault(name, [None] * K)[k] = value
+            counts.append(n)
+        assert blank is not None, "no member has a batch"
+        data = {
+            name: torch.stack([blank[name] if v is None else v for v in values])
+            for name, values in columns.items()
+        }
+        sizes = torch.tensor(counts, device=self.device)
+        data["weight"] = (torch.arange(B, device=self.device) < sizes.unsqueeze(1)).float()
         return data
 
 
