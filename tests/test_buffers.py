@@ -459,16 +459,21 @@ def _check_against_reference(
     assert torch.equal(batch.reward, rewards)
 
 
+@pytest.mark.parametrize("numpy_writes", [True, False], ids=["numpy-writes", "tensor-writes"])
 @pytest.mark.parametrize("continuous", [True, False])
 @pytest.mark.parametrize("seed", range(12))
 def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
-    seed: int, continuous: bool
+    seed: int, continuous: bool, numpy_writes: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Random episode lengths (some longer than the stores), episodes cut by task switches,
     ring eviction, balanced FIFO absorbs and state round trips: every stored row's obs,
     next_obs, windows, task, reward and terminated are those of the transition as added.
     ``continuous``: each transition starts where the previous one of its episode ended (as in a
-    run); otherwise some do not, and the store must keep what the neighbours cannot give."""
+    run); otherwise some do not, and the store must keep what the neighbours cannot give.
+    ``numpy_writes``: ``add`` writes through numpy views (the CPU's path) or through the
+    tensors (any other device's path, taken here on the CPU)."""
+    if not numpy_writes:
+        monkeypatch.setattr(ReplayStore, "_on_host", lambda self: False)
     rng = random.Random(seed)
     gen = torch.Generator().manual_seed(seed)
     h = rng.choice([1, 3, 6])
@@ -513,7 +518,7 @@ def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
         _check_against_reference(current, log, h)
         if continuous:  # one slot per stored episode (its last row) and at most one more
             episodes = set(current.episode[current.chronological_rows()].tolist())
-            assert int((current.side >= 0).sum()) <= len(episodes) + 1
+            assert current.slot_count() <= len(episodes) + 1
         old.absorb(current)
         _check_against_reference(old, log, h)
         old = _round_trip(old)

@@ -19,26 +19,35 @@ Each observation is stored once. A row keeps ``obs``, ``action``, ``reward``, ``
 ``task``, ``episode`` and ``step``; its next observation and its previous action and reward are
 *derived* from its neighbours in the ring: ``next_obs`` of row ``j`` is ``obs`` of row ``j + 1``
 and ``prev_action`` / ``prev_reward`` are ``action`` / ``reward`` of row ``j - 1`` (zero at step
-0). A row where a neighbour cannot give them exactly has a *slot* in a small side table that
-holds its ``(next_obs, prev_action, prev_reward)``: the newest row (its successor is not known
-yet), the last stored row of every episode (terminated, truncated, or cut by a task switch), a
-row whose successor or predecessor in the ring is not its next or previous step, and the first
-kept row of a partly evicted episode. Whether a neighbour gives the value is decided when the
-row's successor arrives, by comparing bits (the successor's ``obs`` with the row's
-``next_obs``, its ``prev_action`` / ``prev_reward`` with the row's ``action`` / ``reward``), so
+0). A row where a neighbour cannot give them exactly has a *slot* that holds its
+``(next_obs, prev_action, prev_reward)``: the newest row (its successor is not known yet), the
+last stored row of every episode (terminated, truncated, or cut by a task switch), a row whose
+successor or predecessor in the ring is not its next or previous step, and the first kept row
+of a partly evicted episode. Whether a neighbour gives the value is decided when the row's
+successor arrives, by comparing bits (the successor's ``obs`` with the row's ``next_obs``, its
+``prev_action`` / ``prev_reward`` with the row's ``action`` / ``reward``), so
 :meth:`ReplayStore.gather` returns exactly the numbers of the transitions as added, whatever the
 caller passes; the only rule imposed is that the previous action and reward of a step-0
-transition are zero (as :mod:`tacrl.models.history` defines them). The side table holds about
-one slot per stored episode; it doubles when full and never shrinks.
+transition are zero (as :mod:`tacrl.models.history` defines them). There are about as many
+slots as stored episodes; their rows double when all are taken and never shrink.
 
-Bytes per row (``O``/``A``: observation/action dims): ``4 * (2 * O + 2 * A + 3) + 24`` before
-(obs, next_obs, action, prev_action, three float32 and three int64 scalars) and
-``4 * (O + A) + 21`` now (float32 reward, one-byte ``terminated``, int32 ``task``, ``episode``,
-``step`` and slot index) plus ``4 * (O + A + 1)`` per allocated slot. At ``O = A = 32`` that
-is 548 bytes before and 277 now, about 280 with the slots of 100-step episodes; only one-step
-episodes (a slot for every row) would bring it back near the old size. Episode ids and steps
-fit int32: both are bounded by the environment steps of one run, orders of magnitude below
-2**31 (2.1e9).
+Layout, for cheap sampling: ``obs``, ``action`` and ``reward`` of a row are one float32 row of
+:attr:`ReplayStore.rows`, and the slots are further rows of the same tensor (after one row of
+zeros, the previous action and reward of every step 0), so a row's values are one gather and
+each derived value one more, through the row's :attr:`~ReplayStore.next_src` /
+:attr:`~ReplayStore.prev_src` (the row that holds it: a neighbour, the zero row or the slot).
+On the CPU, ``add`` writes through numpy views of the same memory (a row write well under a
+microsecond, against about 1.5 for a tensor's): 10 us per transition instead of 42, and a
+batch of 128 in 18 us instead of 39 (109 instead of 194 with windows of 8; ``O`` = ``A`` = 8).
+
+Bytes per row (``O``/``A``: observation/action dims): ``4 * (2 * O + 2 * A + 3) + 24`` in the
+first store (obs, next_obs, action, prev_action, three float32 and three int64 scalars) and
+``4 * (O + A) + 25`` now (float32 reward, one-byte ``terminated``, int32 ``task``, ``episode``,
+``step``, ``next_src`` and ``prev_src``) plus ``4 * (O + A + 1)`` per allocated slot. At
+``O = A = 32`` that is 548 bytes before and 281 now, about 284 with the slots of 100-step
+episodes; only one-step episodes (a slot for every row) would bring it back near the old size.
+Episode ids, steps and row indices fit int32: all are bounded by the environment steps of one
+run, orders of magnitude below 2**31 (2.1e9).
 """
 
 from __future__ import annotations
@@ -46,7 +55,9 @@ from __future__ import annotations
 import heapq
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -57,7 +68,7 @@ UNKNOWN_TASK = -1
 """The ``task`` column of rows whose task was not given to the strategy."""
 
 _COLUMNS = ("obs", "action", "reward", "terminated", "task", "episode", "step")
-"""The per-row tensors (the side table and the slot column are kept apart)."""
+"""The per-row values as added (a checkpoint's columns; the slots are kept apart)."""
 
 _DERIVED = ("next_obs", "prev_action", "prev_reward")
 """Per-row values taken from a neighbouring row or from the row's slot."""
@@ -91,48 +102,20 @@ class _Newest:
     head: bool  # its previous action/reward live in its slot only (no predecessor gives them)
 
 
-class _SideTable:
-    """``(next_obs, prev_action, prev_reward)`` of the rows that cannot derive them, in slots
-    handed out from a free list; the tensors double when every slot is taken."""
-
-    def __init__(self, obs_dim: int, act_dim: int, device: torch.device) -> None:
-        self.next_obs = torch.zeros(_MIN_SLOTS, obs_dim, device=device)
-        self.prev_action = torch.zeros(_MIN_SLOTS, act_dim, device=device)
-        self.prev_reward = torch.zeros(_MIN_SLOTS, device=device)
-        self.free: list[int] = []
-        self.reset(0)
-
-    def __len__(self) -> int:
-        return int(self.prev_reward.shape[0])
-
-    def reset(self, used: int) -> None:
-        """Mark slots ``[0, used)`` taken and all others free (grows to hold ``used``)."""
-        while len(self) < used:
-            self._grow()
-        self.free = list(range(len(self) - 1, used - 1, -1))  # pop() hands out low slots first
-
-    def alloc(self) -> int:
-        if not self.free:
-            self._grow()
-        return self.free.pop()
-
-    def release(self, slots: list[int]) -> None:
-        self.free.extend(slots)
-
-    def _grow(self) -> None:
-        n = len(self)
-        for name in _DERIVED:
-            old = getattr(self, name)
-            setattr(self, name, torch.cat([old, torch.zeros_like(old)]))
-        self.free.extend(range(2 * n - 1, n - 1, -1))
-
-    def nbytes(self) -> int:
-        return sum(getattr(self, name).nbytes for name in _DERIVED)
-
-
 def _bits(x: Tensor) -> Tensor:
     """The float32 bit patterns of ``x`` (so -0.0 != 0.0 and a NaN equals itself)."""
     return x.view(torch.int32)
+
+
+def _same_bits(a: Tensor | np.ndarray, b: Tensor | np.ndarray) -> bool:
+    """Whether two float32 arrays hold the same bits (numpy views on the CPU: no torch op)."""
+    if isinstance(a, np.ndarray):
+        return a.tobytes() == b.tobytes()  # type: ignore[union-attr]
+    return torch.equal(_bits(a), _bits(b))  # type: ignore[arg-type]
+
+
+def _host(x: Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
 
 
 def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
@@ -153,36 +136,129 @@ def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
     return next_ok, prev_ok
 
 
+def _take(values: Tensor, index: Tensor) -> Tensor:
+    """``values[index]`` for an index tensor of any shape, by ``index_select`` (about half the
+    cost of advanced indexing at replay-batch sizes)."""
+    if index.dim() == 1:
+        return values.index_select(0, index)
+    return values.index_select(0, index.reshape(-1)).view(*index.shape, *values.shape[1:])
+
+
 class ReplayStore:
     """A ring buffer of at most ``capacity`` transitions that evicts whole episodes, oldest first.
 
     The stored rows are the ring positions ``tail, tail + 1, ..., pos - 1`` (mod ``capacity``),
     ``size`` of them. When a row arrives at a full store, the oldest *episode* is dropped as a
     whole (its rows become free), so between ``capacity - L + 1`` and ``capacity`` rows are
-    kept with episodes of length ``L``. ``side[j]`` is the slot of row ``j`` in the side table
-    (-1: none, its derived values come from rows ``j - 1`` and ``j + 1``).
+    kept with episodes of length ``L``.
+
+    Layout: one float32 tensor :attr:`rows` of ``[obs | action | reward]`` per row, so that a
+    sample is one gather. Rows ``[0, capacity)`` are the ring; row ``capacity`` is all zeros
+    (the previous action and reward of a step 0); the rows after it are the slots, holding
+    ``[next_obs | prev_action | prev_reward]`` in the same columns. Per ring row,
+    :attr:`next_src` is the row whose observation is its next one (``j + 1``, or its slot) and
+    :attr:`prev_src` the row whose action and reward are its previous ones (``j - 1``, the zero
+    row, or its slot): every derived value is one more gather, whichever way it is held.
     """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.capacity = capacity
         self.device = device
-        self.obs = torch.zeros(capacity, obs_dim, device=device)
-        self.action = torch.zeros(capacity, act_dim, device=device)
-        self.reward = torch.zeros(capacity, device=device)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        # The columns of a row of ``rows``.
+        self._obs = slice(0, obs_dim)
+        self._act = slice(obs_dim, obs_dim + act_dim)
+        self._rew = obs_dim + act_dim
+        self._after_obs = slice(obs_dim, None)  # [action | reward], or a slot's previous ones
+        self._zero_row = capacity
+        self.rows = torch.zeros(capacity + 1 + _MIN_SLOTS, obs_dim + act_dim + 1, device=device)
         self.terminated = torch.zeros(capacity, dtype=torch.bool, device=device)
         self.task = torch.zeros(capacity, dtype=torch.int32, device=device)
         # -1 marks rows never written, so they never match a real episode in a window.
         self.episode = torch.full((capacity,), -1, dtype=torch.int32, device=device)
         self.step = torch.zeros(capacity, dtype=torch.int32, device=device)
-        self.side = torch.full((capacity,), -1, dtype=torch.int32, device=device)
-        self._table = _SideTable(obs_dim, act_dim, device)
+        self.next_src = torch.zeros(capacity, dtype=torch.int32, device=device)
+        self.prev_src = torch.zeros(capacity, dtype=torch.int32, device=device)
+        self._free: list[int] = []
+        self._reset_slots(0)
         self._newest: _Newest | None = None
         self.size = 0
         self.pos = 0  # next row to write
         self.tail = 0  # oldest stored row
+        self._offsets: dict[int, Tensor] = {}
 
     def __len__(self) -> int:
         return self.size
+
+    # --- columns and slots -----------------------------------------------------------------
+
+    @property
+    def obs(self) -> Tensor:
+        """``[capacity, O]`` view of the ring's observations."""
+        return self.rows[: self.capacity, : self.obs_dim]
+
+    @property
+    def action(self) -> Tensor:
+        """``[capacity, A]`` view of the ring's actions."""
+        return self.rows[: self.capacity, self.obs_dim : self.obs_dim + self.act_dim]
+
+    @property
+    def reward(self) -> Tensor:
+        """``[capacity]`` view of the ring's rewards."""
+        return self.rows[: self.capacity, -1]
+
+    def _on_host(self) -> bool:
+        return self.device.type == "cpu"
+
+    def _refresh_views(self) -> None:
+        """What ``add`` writes through: numpy views of the tensors on the CPU (a row write is
+        then well under a microsecond, against 1.5-2 for a tensor's), else the tensors."""
+        names = ("rows", "terminated", "task", "episode", "step", "next_src", "prev_src")
+        tensors = {name: getattr(self, name) for name in names}
+        if self._on_host():
+            self._write: dict[str, Any] = {name: t.numpy() for name, t in tensors.items()}
+        else:
+            self._write = dict(tensors)
+
+    def _slot_row(self, slot: int) -> int:
+        return self.capacity + 1 + slot
+
+    def _slots(self) -> int:
+        return int(self.rows.shape[0]) - self.capacity - 1
+
+    def _reset_slots(self, used: int) -> None:
+        """Mark slots ``[0, used)`` taken and all others free (grows to hold ``used``)."""
+        while self._slots() < used:
+            self._grow_slots()
+        self._free = list(range(self._slots() - 1, used - 1, -1))  # pop() hands out low first
+        self._refresh_views()
+
+    def _alloc_slot(self) -> int:
+        if not self._free:
+            self._grow_slots()
+            self._refresh_views()
+        return self._free.pop()
+
+    def _grow_slots(self) -> None:
+        """Double the slot rows (the whole tensor is copied: rare, about log2 of the stored
+        episodes' count times over a run)."""
+        n = self._slots()
+        self.rows = torch.cat([self.rows, self.rows.new_zeros(n, self.rows.shape[1])])
+        self._free.extend(range(2 * n - 1, n - 1, -1))
+
+    def slot_count(self) -> int:
+        """Ring rows that hold a slot (rows whose neighbours cannot give their derived values)."""
+        return int((self.next_src > self.capacity).sum())
+
+    def _plain_links(self, rows: Tensor) -> None:
+        """``rows`` take their derived values from their neighbours (no slot)."""
+        cap = self.capacity
+        self.next_src[rows] = ((rows + 1) % cap).int()
+        self.prev_src[rows] = torch.where(
+            self.step[rows] == 0, self._zero_row, (rows - 1) % cap
+        ).int()
+
+    # --- writing ----------------------------------------------------------------------------
 
     def add(self, t: Transition) -> None:
         """Write one transition; a full store first drops its oldest episode.
@@ -191,41 +267,40 @@ class ReplayStore:
         the previous row gives its slot back when ``t`` continues it bit for bit."""
         if self.size == self.capacity:
             self._evict_oldest_episode()
-        i = self.pos
-        self.obs[i] = t.obs
-        self.action[i] = t.action
-        self.reward[i] = t.reward
-        self.terminated[i] = bool(t.terminated)
-        self.task[i] = UNKNOWN_TASK if t.task is None else t.task
-        self.episode[i] = t.episode
-        self.step[i] = t.step
-        slot = self._table.alloc()
-        self.side[i] = slot
-        table = self._table
-        table.next_obs[slot] = t.next_obs
+        i, cap = self.pos, self.capacity
+        slot = self._alloc_slot()
+        s = self._slot_row(slot)
+        w = self._write
+        convert = _host if self._on_host() else (lambda x: x)
+        rows = w["rows"]
+        rows[i, self._obs] = convert(t.obs)
+        rows[i, self._act] = convert(t.action)
+        rows[i, self._rew] = t.reward
+        w["terminated"][i] = bool(t.terminated)
+        w["task"][i] = UNKNOWN_TASK if t.task is None else t.task
+        w["episode"][i] = t.episode
+        w["step"][i] = t.step
+        rows[s, self._obs] = convert(t.next_obs)
         if t.step == 0:
-            table.prev_action[slot] = 0.0
-            table.prev_reward[slot] = 0.0
+            rows[s, self._after_obs] = 0.0
         else:
-            table.prev_action[slot] = t.prev_action
-            table.prev_reward[slot] = t.prev_reward
+            rows[s, self._act] = convert(t.prev_action)
+            rows[s, self._rew] = t.prev_reward
+        w["next_src"][i] = s
+        w["prev_src"][i] = s
         last = self._newest
         head = t.step != 0
         if last is not None and last.episode == t.episode and last.step == t.step - 1:
-            p = (i - 1) % self.capacity
-            next_ok, prev_ok = torch.stack(
-                [
-                    (_bits(self.obs[i]) == _bits(table.next_obs[last.slot])).all(),
-                    (_bits(table.prev_action[slot]) == _bits(self.action[p])).all()
-                    & (_bits(table.prev_reward[slot]) == _bits(self.reward[p])),
-                ]
-            ).tolist()
+            p = (i - 1) % cap
+            next_ok = _same_bits(rows[i, self._obs], rows[self._slot_row(last.slot), self._obs])
+            prev_ok = _same_bits(rows[s, self._after_obs], rows[p, self._after_obs])
             head = not prev_ok
             if next_ok and not last.head:
-                self.side[p] = -1
-                table.release([last.slot])
+                w["next_src"][p] = i
+                w["prev_src"][p] = self._zero_row if last.step == 0 else (p - 1) % cap
+                self._free.append(last.slot)
         self._newest = _Newest(t.episode, t.step, slot, head)
-        self.pos = (i + 1) % self.capacity
+        self.pos = (i + 1) % cap
         self.size += 1
 
     def _evict_oldest_episode(self) -> None:
@@ -248,21 +323,22 @@ class ReplayStore:
     def _keep_prev_of_next(self, row: int) -> None:
         """``row`` goes but its successor (same episode) stays: the successor's previous action
         and reward must then come from its slot, which it gets if it has none."""
-        nxt = (row + 1) % self.capacity
-        if int(self.side[nxt]) < 0:
-            slot = self._table.alloc()
-            self.side[nxt] = slot
-            self._table.next_obs[slot] = self.obs[(nxt + 1) % self.capacity]
-            self._table.prev_action[slot] = self.action[row]
-            self._table.prev_reward[slot] = self.reward[row]
+        cap = self.capacity
+        nxt = (row + 1) % cap
+        if int(self.next_src[nxt]) <= cap:
+            s = self._slot_row(self._alloc_slot())
+            self.rows[s, self._obs] = self.rows[(nxt + 1) % cap, self._obs]
+            self.rows[s, self._after_obs] = self.rows[row, self._after_obs]
+            self.next_src[nxt] = s
+            self.prev_src[nxt] = s
         elif self._newest is not None and self.size == 2:  # the successor is the newest row
             self._newest.head = True
 
     def _release_rows(self, rows: Tensor) -> None:
-        """Give back the slots of ``rows``."""
-        slots = self.side[rows]
-        self._table.release(slots[slots >= 0].tolist())
-        self.side[rows] = -1
+        """Give back the slots of ``rows``; they hold none afterwards."""
+        src = self.next_src[rows]
+        self._free.extend((src[src > self.capacity] - self.capacity - 1).tolist())
+        self._plain_links(rows)
 
     def _oldest_episode_length(self) -> int:
         """Stored rows of the oldest episode (episodes are contiguous in ring order)."""
@@ -279,12 +355,15 @@ class ReplayStore:
 
     def clear(self) -> None:
         self.episode.fill_(-1)
-        self.side.fill_(-1)
-        self._table.reset(0)
+        self.next_src.zero_()  # no slots: every row's sources are data rows
+        self.prev_src.zero_()
+        self._reset_slots(0)
         self._newest = None
         self.size = 0
         self.pos = 0
         self.tail = 0
+
+    # --- sampling ---------------------------------------------------------------------------
 
     def sample_rows(self, n: int, generator: torch.Generator) -> Tensor:
         """``n`` (physical) row indices drawn uniformly, with replacement, from the stored rows."""
@@ -304,24 +383,12 @@ class ReplayStore:
         return (draw.to(self.device) + (self.pos - count)) % self.capacity
 
     def _next_obs(self, rows: Tensor) -> Tensor:
-        """Next observations of stored ``rows`` (any shape): from the slot, else row + 1."""
-        slot = self.side[rows].long()
-        from_slot = self._table.next_obs[slot.clamp(min=0)]
-        from_next = self.obs[(rows + 1) % self.capacity]
-        return torch.where((slot >= 0).unsqueeze(-1), from_slot, from_next)
+        """Next observations of stored ``rows`` (any shape)."""
+        return _take(self.rows, _take(self.next_src, rows))[..., : self.obs_dim]
 
-    def _prev(self, rows: Tensor) -> tuple[Tensor, Tensor]:
-        """Previous actions and rewards of stored ``rows`` (any shape): from the slot, else zero
-        at step 0, else row - 1's action and reward."""
-        slot = self.side[rows].long()
-        has, idx = slot >= 0, slot.clamp(min=0)
-        before = (rows - 1) % self.capacity
-        first = self.step[rows] == 0
-        action = torch.where(first.unsqueeze(-1), 0.0, self.action[before])
-        action = torch.where(has.unsqueeze(-1), self._table.prev_action[idx], action)
-        reward = torch.where(first, 0.0, self.reward[before])
-        reward = torch.where(has, self._table.prev_reward[idx], reward)
-        return action, reward
+    def _prev(self, rows: Tensor) -> Tensor:
+        """``[prev_action | prev_reward]`` of stored ``rows`` (any shape)."""
+        return _take(self.rows, _take(self.prev_src, rows))[..., self.obs_dim :]
 
     def gather(self, rows: Tensor, history_length: int | None, with_task: bool) -> Batch:
         """The batch of ``rows``, with history windows of ``history_length`` when asked.
@@ -331,29 +398,35 @@ class ReplayStore:
         zeros. The next window is the same window shifted by one with ``(s', a, r)`` of row ``j``
         appended.
         """
+        packed = _take(self.rows, rows)  # [B, O + A + 1]
+        next_obs = self._next_obs(rows)
         batch = Batch(
-            obs=self.obs[rows],
-            action=self.action[rows],
-            reward=self.reward[rows],
-            next_obs=self._next_obs(rows),
-            terminated=self.terminated[rows].float(),
-            task=self.task[rows].long() if with_task else None,
+            obs=packed[:, self._obs],
+            action=packed[:, self._act],
+            reward=packed[:, self._rew],
+            next_obs=next_obs,
+            terminated=_take(self.terminated, rows).float(),
+            task=_take(self.task, rows).long() if with_task else None,
         )
         if history_length is not None:
-            offsets = torch.arange(history_length - 1, -1, -1, device=self.device)  # [h]
+            offsets = self._offsets.get(history_length)
+            if offsets is None:
+                offsets = torch.arange(history_length - 1, -1, -1, device=self.device)  # [h]
+                self._offsets[history_length] = offsets
             window_rows = (rows.unsqueeze(1) - offsets) % self.capacity  # [B, h]
             # A window row is used only if it holds the same episode at exactly the expected
             # step: an episode id alone is not enough once the ring (or an absorb) has kept
             # only part of an episode longer than the capacity, where row j - k may hold a
             # *later* step of the same episode.
-            valid = (self.episode[window_rows] == self.episode[rows].unsqueeze(1)) & (
-                self.step[window_rows] == self.step[rows].unsqueeze(1) - offsets
+            valid = (_take(self.episode, window_rows) == _take(self.episode, rows).unsqueeze(1)) & (
+                _take(self.step, window_rows) == _take(self.step, rows).unsqueeze(1) - offsets
             )
-            prev_action, prev_reward = self._prev(window_rows)
-            tuples = make_tuples(self.obs[window_rows], prev_action, prev_reward) * valid.unsqueeze(
-                -1
-            )
-            newest = make_tuples(batch.next_obs, batch.action, batch.reward).unsqueeze(1)
+            # The tuples of make_tuples, [obs | prev_action | prev_reward], as one cat: a
+            # slot or a neighbour holds the previous action and reward side by side.
+            window_obs = _take(self.rows, window_rows)[..., self._obs]
+            tuples = torch.cat([window_obs, self._prev(window_rows)], dim=-1)
+            tuples = tuples * valid.unsqueeze(-1)
+            newest = make_tuples(next_obs, batch.action, batch.reward).unsqueeze(1)
             batch.history = tuples
             batch.next_history = torch.cat([tuples[:, 1:], newest], dim=1)
         return batch
@@ -364,10 +437,19 @@ class ReplayStore:
 
     def _resolved(self, rows: Tensor) -> dict[str, Tensor]:
         """Every column of ``rows``, the derived ones included."""
-        out = {name: getattr(self, name)[rows] for name in _COLUMNS}
-        out["next_obs"] = self._next_obs(rows)
-        out["prev_action"], out["prev_reward"] = self._prev(rows)
-        return out
+        packed, prev = self.rows[rows], self._prev(rows)
+        return {
+            "obs": packed[:, self._obs],
+            "action": packed[:, self._act],
+            "reward": packed[:, self._rew],
+            **{name: getattr(self, name)[rows] for name in ("terminated", "task", "episode")},
+            "step": self.step[rows],
+            "next_obs": self._next_obs(rows),
+            "prev_action": prev[:, : self.act_dim],
+            "prev_reward": prev[:, self.act_dim],
+        }
+
+    # --- moving whole stores ----------------------------------------------------------------
 
     def absorb(self, other: ReplayStore) -> None:
         """Append all rows of ``other`` (oldest first), then evict down to capacity.
@@ -383,20 +465,36 @@ class ReplayStore:
         parts = {name: torch.cat([mine[name], theirs[name].to(self.device)]) for name in mine}
         keep = _balanced_fifo_keep(parts["episode"], parts["task"], self.capacity)
         kept = {name: values[keep] for name, values in parts.items()}
-        n = int(keep.numel())
-        self.clear()
-        for name in _COLUMNS:
-            getattr(self, name)[:n] = kept[name]
         next_ok, prev_ok = _links(kept)
         needs = torch.nonzero(~(next_ok & prev_ok)).flatten()
-        m = int(needs.numel())
-        self._table.reset(m)
-        self.side[needs] = torch.arange(m, dtype=torch.int32, device=self.device)
-        for name in _DERIVED:
-            getattr(self._table, name)[:m] = kept[name][needs]
+        self._load_compact(kept, needs, {name: kept[name][needs] for name in _DERIVED})
+        self._refresh_newest()
+
+    def _load_compact(
+        self, columns: dict[str, Tensor], slot_rows: Tensor, derived: dict[str, Tensor]
+    ) -> None:
+        """Become the store whose rows ``[0, n)`` hold ``columns`` (chronological from
+        ``tail = 0`` unless set afterwards) and whose ``slot_rows`` hold the ``derived``
+        values in slots ``0, 1, ...``."""
+        n = len(columns["episode"])
+        self.clear()
+        self.rows[:n, self._obs] = columns["obs"].to(self.device)
+        self.rows[:n, self._act] = columns["action"].to(self.device)
+        self.rows[:n, self._rew] = columns["reward"].to(self.device)
+        for name in ("terminated", "task", "episode", "step"):
+            getattr(self, name)[:n] = columns[name].to(self.device)
+        self._plain_links(torch.arange(n, device=self.device))
+        m = int(slot_rows.numel())
+        self._reset_slots(m)
+        slot_index = torch.arange(m, device=self.device) + self._slot_row(0)
+        self.rows[slot_index, self._obs] = derived["next_obs"].to(self.device)
+        self.rows[slot_index, self._act] = derived["prev_action"].to(self.device)
+        self.rows[slot_index, self._rew] = derived["prev_reward"].to(self.device)
+        slot_rows = slot_rows.to(self.device)
+        self.next_src[slot_rows] = slot_index.int()
+        self.prev_src[slot_rows] = slot_index.int()
         self.size = n
         self.pos = n % self.capacity
-        self._refresh_newest()
 
     def _refresh_newest(self) -> None:
         """Rebuild :attr:`_newest` from the tensors (after ``absorb`` or a load)."""
@@ -409,7 +507,7 @@ class ReplayStore:
         self._newest = _Newest(
             episode=int(self.episode[p]),
             step=int(self.step[p]),
-            slot=int(self.side[p]),
+            slot=int(self.next_src[p]) - self._slot_row(0),
             head=not bool(prev_ok[-1]),
         )
 
@@ -422,42 +520,34 @@ class ReplayStore:
         exact resume needs the same layout), the rows that have a slot with its values (in row
         order), the write position and the oldest row."""
         written = self._written_rows()
+        # clone: a slice would drag the whole preallocated storage into the file
         state: dict[str, Tensor | int] = {
-            # clone: a slice would drag the whole preallocated storage into the file
-            name: getattr(self, name)[:written].detach().cpu().clone()
-            for name in _COLUMNS
+            name: getattr(self, name)[:written].detach().cpu().clone() for name in _COLUMNS
         }
-        slot_rows = torch.nonzero(self.side[:written] >= 0).flatten()
-        slots = self.side[slot_rows].long()
+        slot_rows = torch.nonzero(self.next_src[:written] > self.capacity).flatten()
+        resolved = self._resolved(slot_rows)
         state["slot_rows"] = slot_rows.cpu()
         for name in _DERIVED:
-            state[name] = getattr(self._table, name)[slots].detach().cpu()
+            state[name] = resolved[name].detach().cpu().clone()
         state["size"] = self.size
         state["pos"] = self.pos
         state["tail"] = self.tail
         return state
 
     def load_state_dict(self, state: dict[str, Tensor | int]) -> None:
-        self.clear()
-        for name in _COLUMNS:
-            rows = state[name]
-            getattr(self, name)[: len(rows)] = rows.to(self.device)  # type: ignore[union-attr,arg-type]
-        slot_rows = state["slot_rows"].to(self.device)  # type: ignore[union-attr]
-        m = int(slot_rows.numel())
-        self._table.reset(m)
-        self.side[slot_rows] = torch.arange(m, dtype=torch.int32, device=self.device)
-        for name in _DERIVED:
-            getattr(self._table, name)[:m] = state[name].to(self.device)  # type: ignore[union-attr]
+        columns = {name: state[name] for name in _COLUMNS}
+        derived = {name: state[name] for name in _DERIVED}
+        self._load_compact(columns, state["slot_rows"], derived)  # type: ignore[arg-type]
         self.size = int(state["size"])
         self.pos = int(state["pos"])
         self.tail = int(state["tail"])
         self._refresh_newest()
 
     def nbytes(self) -> int:
-        """Bytes held by the row tensors and the side table as allocated now (the upper bound
-        of a checkpoint's share until the table grows, by about one slot per episode)."""
-        rows = sum(getattr(self, name).nbytes for name in (*_COLUMNS, "side"))
-        return rows + self._table.nbytes()
+        """Bytes held by the tensors as allocated now (the upper bound of a checkpoint's share
+        until the slots grow, by about one per episode)."""
+        names = ("rows", "terminated", "task", "episode", "step", "next_src", "prev_src")
+        return sum(getattr(self, name).nbytes for name in names)
 
 
 def _balanced_fifo_keep(episode: Tensor, task: Tensor, capacity: int) -> Tensor:
