@@ -203,33 +203,41 @@ class TrainingDiagnostics:
         # more in allocation (page faults) than in arithmetic.
         self._moment: Tensor | None = None
         self._scratch: Tensor | None = None
-        self._moment_saved = False
+        self._tracking = False  # an update is under way whose movement is to be summed
         self._pending: dict[str, Tensor] | None = None
 
-    def before_update(self, agent: SAC, batch: Batch, step: int) -> None:
-        """Called with the batch of the update of (1-based) step ``step``, before it."""
+    def before_update(self, agent: SAC, batch: Batch, step: int, keep_moment: bool = True) -> None:
+        """Called with the batch of the update of (1-based) step ``step``, before it.
+
+        ``keep_moment=False``: the caller computes the update's applied gradient itself and
+        passes it to :meth:`after_update` (a population, for all its members in one pass)."""
         if not self.every:
             return
         if self._agent is not None and agent is not self._agent:
             self.abs_grad_sum = None
         self._agent = agent
-        moment = agent.table.adam_m[agent.row]
-        if self._moment is None or self._moment.shape != moment.shape:
-            self._moment = torch.empty_like(moment)
-            self._scratch = torch.empty_like(moment)
-        self._moment.copy_(moment)
-        self._moment_saved = True
+        if keep_moment:
+            moment = agent.table.adam_m[agent.row]
+            if self._moment is None or self._moment.shape != moment.shape:
+                self._moment = torch.empty_like(moment)
+                self._scratch = torch.empty_like(moment)
+            self._moment.copy_(moment)
+        self._tracking = True
         if step % self.every == 0:
             self._pending = gradient_std(agent, batch, counts=self.counts)
 
-    def after_update(self, agent: SAC) -> dict[str, Tensor]:
+    def after_update(self, agent: SAC, moved: Tensor | None = None) -> dict[str, Tensor]:
         """Called after the update: the diagnostics columns of this step's ``train.csv`` row
-        (0-d tensors; empty but at diagnostics steps)."""
-        if not self._moment_saved:
+        (0-d tensors; empty but at diagnostics steps). ``moved``: the absolute applied
+        gradient of the update (``[size]``), when the caller computed it (see
+        :meth:`before_update`); the same numbers as computed here from the saved moment."""
+        if not self._tracking:
             return {}
-        self._moment_saved = False
-        moved = applied_gradient(self._moment, agent.table.adam_m[agent.row], self._scratch)
-        moved.abs_()
+        self._tracking = False
+        if moved is None:
+            assert self._moment is not None and self._scratch is not None
+            moment = agent.table.adam_m[agent.row]
+            moved = applied_gradient(self._moment, moment, self._scratch).abs_()
         if self.abs_grad_sum is None:
             self.abs_grad_sum = moved.clone()
         else:

@@ -71,6 +71,7 @@ from tacrl.agents.sac import (
 )
 from tacrl.batch import Batch
 from tacrl.config import RunConfig
+from tacrl.diagnostics import applied_gradient
 from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
 from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
@@ -231,12 +232,18 @@ class PopulationLearner:
         """
         return {k: self.agents[k].act(*request)[0] for k, request in requests.items()}
 
-    def update(self, batches: dict[int, Batch]) -> dict[int, dict[str, Tensor] | DivergenceError]:
+    def update(
+        self, batches: dict[int, Batch], movement: bool = False
+    ) -> tuple[dict[int, dict[str, Tensor] | DivergenceError], Tensor | None]:
         """One SAC update of every member in ``batches`` (member -> its batch); the other
         members' rows do not move. Returns each updated member's diagnostics, or the
-        :class:`DivergenceError` that refused its step (its row is left as it was)."""
+        :class:`DivergenceError` that refused its step (its row is left as it was), and with
+        ``movement`` the absolute applied gradient of the update, ``[K, size]``
+        (:func:`~tacrl.diagnostics.applied_gradient`; meaningful in the updated rows): the
+        parameter-movement bookkeeping of every member in one pass over the table."""
         if not batches:
-            return {}
+            return {}, None
+        before = self.table.adam_m.clone() if movement else None
         K, B = len(self.agents), self.batch_size
         data = self._stack(batches, B)
         hyper = self.table.hyper
@@ -268,11 +275,15 @@ class PopulationLearner:
             norms = self.table.step(flat, part, None if all_active else active, first_part=i == 0)
             merged.update(aux)
             merged.update(own_norms(norms, part))
+        # Each member's diagnostics as views of the [K] tensors: one unbind per quantity.
+        logged = {name: value.unbind(0) for name, value in summarise(merged, True).items()}
         for k in batches:
             if k not in results:
-                member = {name: value[k] for name, value in merged.items()}
+                member = {name: values[k] for name, values in logged.items()}
                 results[k] = summarise(member, self.agents[k].config.auto_entropy)
-        return results
+        if before is None:
+            return results, None
+        return results, applied_gradient(before, self.table.adam_m, out=before).abs_()
 
     def _stack(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
         """The members' batches as ``[K, B, ...]`` loss data: each padded to ``B`` samples
@@ -431,19 +442,26 @@ class Population:
                             self._guard(m, m.runner.finish_step, action, outcome)
                 batches = {}
                 for k, m in enumerate(running):
+                    # keep_moment=False: the learner computes every member's parameter
+                    # movement in one pass (passed to record_update)
                     batch = (
-                        None if m.result is not None else self._guard(m, m.runner.training_batch)
+                        None
+                        if m.result is not None
+                        else self._guard(m, m.runner.training_batch, False)
                     )
                     if batch is not None:
                         batches[k] = batch
-                for k, outcome in learner.update(batches).items():
+                tracked = any(running[k].runner.diagnostics.every for k in batches)
+                outcomes, moved = learner.update(batches, movement=tracked)
+                for k, outcome in outcomes.items():
                     m = running[k]
                     if isinstance(outcome, DivergenceError):
                         m.result = m.runner.fail(
                             outcome, time.perf_counter() - m.started, m.start_step
                         )
                     else:
-                        self._guard(m, m.runner.record_update, outcome)
+                        own = None if moved is None else moved[k]
+                        self._guard(m, m.runner.record_update, outcome, own)
                 stop = self._stop_signal is not None
                 done = 0
                 for m in running:

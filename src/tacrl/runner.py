@@ -336,12 +336,14 @@ class Runner:
             self.episode_rows.append(_episode_row(episode, step + 1, cut_by_task_switch=False))
             self.episode = None
 
-    def training_batch(self) -> Batch | None:
-        """The batch of this step's update, or None before the burn-in has passed."""
+    def training_batch(self, keep_moment: bool = True) -> Batch | None:
+        """The batch of this step's update, or None before the burn-in has passed.
+        ``keep_moment=False``: :meth:`record_update` will be given the update's movement (see
+        :meth:`~tacrl.diagnostics.TrainingDiagnostics.before_update`)."""
         if self.agent_step < self.config.sac.burnin_steps:
             return None
         batch = self.strategy.sample_batch(self.config.sac.batch_size)
-        self.diagnostics.before_update(self.strategy.agent, batch, self.step + 1)
+        self.diagnostics.before_update(self.strategy.agent, batch, self.step + 1, keep_moment)
         return batch
 
     def logs_update(self) -> bool:
@@ -350,10 +352,13 @@ class Runner:
         step, every = self.step + 1, self.diagnostics.every
         return step % self.config.log_every == 0 or bool(every and step % every == 0)
 
-    def record_update(self, diagnostics: dict[str, torch.Tensor]) -> None:
+    def record_update(
+        self, diagnostics: dict[str, torch.Tensor], moved: torch.Tensor | None = None
+    ) -> None:
         """Log an update's diagnostics every ``log_every`` steps (and check the parameters),
-        with the gradient-conflict and parameter-entropy columns every ``diagnostics_every``."""
-        extra = self.diagnostics.after_update(self.strategy.agent)
+        with the gradient-conflict and parameter-entropy columns every ``diagnostics_every``
+        (``moved``: see :meth:`training_batch`)."""
+        extra = self.diagnostics.after_update(self.strategy.agent, moved)
         if (self.step + 1) % self.config.log_every == 0 or extra:
             self.strategy.agent.check_parameters()
             values = {**diagnostics, **extra}
