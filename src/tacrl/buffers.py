@@ -38,7 +38,8 @@ each derived value one more, through the row's :attr:`~ReplayStore.next_src` /
 :attr:`~ReplayStore.prev_src` (the row that holds it: a neighbour, the zero row or the slot).
 On the CPU, ``add`` writes through numpy views of the same memory (a row write well under a
 microsecond, against about 1.5 for a tensor's): 10 us per transition instead of 42, and a
-batch of 128 in 18 us instead of 39 (109 instead of 194 with windows of 8; ``O`` = ``A`` = 8).
+batch of 128 in 17-18 us instead of 39 (104-109 instead of 194 with windows of 8; ``O`` =
+``A`` = 8).
 
 Bytes per row (``O``/``A``: observation/action dims): ``4 * (2 * O + 2 * A + 3) + 24`` in the
 first store (obs, next_obs, action, prev_action, three float32 and three int64 scalars) and
@@ -421,11 +422,9 @@ class ReplayStore:
             valid = (_take(self.episode, window_rows) == _take(self.episode, rows).unsqueeze(1)) & (
                 _take(self.step, window_rows) == _take(self.step, rows).unsqueeze(1) - offsets
             )
-            # The tuples of make_tuples, [obs | prev_action | prev_reward], as one cat: a
-            # slot or a neighbour holds the previous action and reward side by side.
+            prev, a = self._prev(window_rows), self.act_dim
             window_obs = _take(self.rows, window_rows)[..., self._obs]
-            tuples = torch.cat([window_obs, self._prev(window_rows)], dim=-1)
-            tuples = tuples * valid.unsqueeze(-1)
+            tuples = make_tuples(window_obs, prev[..., :a], prev[..., a]) * valid.unsqueeze(-1)
             newest = make_tuples(next_obs, batch.action, batch.reward).unsqueeze(1)
             batch.history = tuples
             batch.next_history = torch.cat([tuples[:, 1:], newest], dim=1)
