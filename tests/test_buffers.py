@@ -162,6 +162,23 @@ def test_add_stores_every_field() -> None:
     assert batch.terminated[0].item() == 1.0 and batch.task.dtype == torch.long
 
 
+def test_slot_rows_grow_and_writes_go_to_the_grown_tensor() -> None:
+    """One-step episodes need a slot per row: the slot rows double several times (the row
+    tensor is reallocated, and the CPU's numpy views with it), and every transition written
+    before and after a growth gathers back exactly."""
+    store = ReplayStore(100, OBS, ACT, CPU)
+    start = store.rows.shape[0]
+    gen = torch.Generator().manual_seed(5)
+    log = {}
+    for episode in range(100):
+        t = _transition(0, episode, 0, gen)
+        log[(episode, 0)] = t
+        store.add(t)
+    assert store.rows.shape[0] > start and store.slot_count() == 100
+    _check_against_reference(store, log, 2)
+    assert torch.equal(store.gather(torch.arange(100), None, False).next_obs[-1], t.next_obs)
+
+
 def test_sample_rows_is_uniform_over_stored_rows_and_seeded() -> None:
     store = ReplayStore(50, OBS, ACT, CPU)
     _fill(store, [(0, 0, 10)])
