@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import heapq
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,6 +74,9 @@ _COLUMNS = ("obs", "action", "reward", "terminated", "task", "episode", "step")
 
 _DERIVED = ("next_obs", "prev_action", "prev_reward")
 """Per-row values taken from a neighbouring row or from the row's slot."""
+
+_TENSORS = ("rows", "terminated", "task", "episode", "step", "next_src", "prev_src")
+"""Every tensor a store holds (what ``add`` writes through, what ``nbytes`` counts)."""
 
 _MIN_SLOTS = 16
 
@@ -117,6 +121,10 @@ def _same_bits(a: Tensor | np.ndarray, b: Tensor | np.ndarray) -> bool:
 
 def _host(x: Tensor) -> np.ndarray:
     return x.detach().cpu().numpy()
+
+
+def _same(x: Tensor) -> Tensor:
+    return x
 
 
 def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
@@ -214,12 +222,13 @@ class ReplayStore:
     def _refresh_views(self) -> None:
         """What ``add`` writes through: numpy views of the tensors on the CPU (a row write is
         then well under a microsecond, against 1.5-2 for a tensor's), else the tensors."""
-        names = ("rows", "terminated", "task", "episode", "step", "next_src", "prev_src")
-        tensors = {name: getattr(self, name) for name in names}
+        tensors = {name: getattr(self, name) for name in _TENSORS}
         if self._on_host():
             self._write: dict[str, Any] = {name: t.numpy() for name, t in tensors.items()}
+            self._convert: Callable[[Tensor], Any] = _host  # a transition's tensors, to numpy
         else:
-            self._write = dict(tensors)
+            self._write = tensors
+            self._convert = _same
 
     def _slot_row(self, slot: int) -> int:
         return self.capacity + 1 + slot
@@ -272,7 +281,7 @@ class ReplayStore:
         slot = self._alloc_slot()
         s = self._slot_row(slot)
         w = self._write
-        convert = _host if self._on_host() else (lambda x: x)
+        convert = self._convert
         rows = w["rows"]
         rows[i, self._obs] = convert(t.obs)
         rows[i, self._act] = convert(t.action)
@@ -441,8 +450,7 @@ class ReplayStore:
             "obs": packed[:, self._obs],
             "action": packed[:, self._act],
             "reward": packed[:, self._rew],
-            **{name: getattr(self, name)[rows] for name in ("terminated", "task", "episode")},
-            "step": self.step[rows],
+            **{name: getattr(self, name)[rows] for name in _COLUMNS[3:]},  # those beside rows
             "next_obs": self._next_obs(rows),
             "prev_action": prev[:, : self.act_dim],
             "prev_reward": prev[:, self.act_dim],
@@ -480,7 +488,7 @@ class ReplayStore:
         self.rows[:n, self._obs] = columns["obs"].to(self.device)
         self.rows[:n, self._act] = columns["action"].to(self.device)
         self.rows[:n, self._rew] = columns["reward"].to(self.device)
-        for name in ("terminated", "task", "episode", "step"):
+        for name in _COLUMNS[3:]:
             getattr(self, name)[:n] = columns[name].to(self.device)
         self._plain_links(torch.arange(n, device=self.device))
         m = int(slot_rows.numel())
@@ -545,8 +553,7 @@ class ReplayStore:
     def nbytes(self) -> int:
         """Bytes held by the tensors as allocated now (the upper bound of a checkpoint's share
         until the slots grow, by about one per episode)."""
-        names = ("rows", "terminated", "task", "episode", "step", "next_src", "prev_src")
-        return sum(getattr(self, name).nbytes for name in names)
+        return sum(getattr(self, name).nbytes for name in _TENSORS)
 
 
 def _balanced_fifo_keep(episode: Tensor, task: Tensor, capacity: int) -> Tensor:
