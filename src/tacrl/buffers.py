@@ -204,17 +204,17 @@ class ReplayStore:
     @property
     def obs(self) -> Tensor:
         """``[capacity, O]`` view of the ring's observations."""
-        return self.rows[: self.capacity, : self.obs_dim]
+        return self.rows[: self.capacity, self._obs]
 
     @property
     def action(self) -> Tensor:
         """``[capacity, A]`` view of the ring's actions."""
-        return self.rows[: self.capacity, self.obs_dim : self.obs_dim + self.act_dim]
+        return self.rows[: self.capacity, self._act]
 
     @property
     def reward(self) -> Tensor:
         """``[capacity]`` view of the ring's rewards."""
-        return self.rows[: self.capacity, -1]
+        return self.rows[: self.capacity, self._rew]
 
     def _on_host(self) -> bool:
         return self.device.type == "cpu"
@@ -394,11 +394,11 @@ class ReplayStore:
 
     def _next_obs(self, rows: Tensor) -> Tensor:
         """Next observations of stored ``rows`` (any shape)."""
-        return _take(self.rows, _take(self.next_src, rows))[..., : self.obs_dim]
+        return _take(self.rows, _take(self.next_src, rows))[..., self._obs]
 
     def _prev(self, rows: Tensor) -> Tensor:
         """``[prev_action | prev_reward]`` of stored ``rows`` (any shape)."""
-        return _take(self.rows, _take(self.prev_src, rows))[..., self.obs_dim :]
+        return _take(self.rows, _take(self.prev_src, rows))[..., self._after_obs]
 
     def gather(self, rows: Tensor, history_length: int | None, with_task: bool) -> Batch:
         """The batch of ``rows``, with history windows of ``history_length`` when asked.
