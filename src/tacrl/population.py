@@ -26,15 +26,21 @@ batch.
 Equivalence with single runs: every random draw of a member comes from its own generators and
 every member computes the loss of a single run, so a member gives the same numbers as the same
 config run alone. On CPU they are bit-identical for members whose batch and hidden sizes are the
-population's (vmap of these ops computes each member's matrices exactly as the unbatched ops);
-members with a smaller batch or narrower layers differ by float rounding (sums over padded
-zeros are associated differently), which is tested to stay within a stated tolerance over a
-short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from the
-global RNG for all members at once, so TX members with ``tx_dropout > 0`` are statistically,
-not numerically, equivalent to single runs. With ``sac.compile`` (every member or none) the
-population compiles its ``vmap(grad(...))``: deterministic, but rounded differently from the
-eager loss and from a compiled single run, so members then agree with single runs to float
-rounding, not bit for bit.
+population's where the CPU's BLAS computes a batched matmul per matrix as the unbatched one:
+the ensemble (critic) layers that torch's ``vmap`` would round differently are found by a probe
+and fold the members into one ``baddbmm``
+(:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), acting is batched only
+where a probe finds it exact (:meth:`PopulationLearner.act`); the actor's ``F.linear`` under
+``vmap`` can still round differently on some CPUs (AVX2 MKL: one-unit outputs, products
+below torch's small-matmul threshold), where members then agree to float rounding
+(``docs/population.md``). Members with a smaller batch or narrower layers differ by
+float rounding (sums over padded zeros are associated differently), which is tested to stay
+within a stated tolerance over a short run. The transformer's dropout is the exception: under
+``vmap`` it is drawn from the global RNG for all members at once, so TX members with
+``tx_dropout > 0`` are statistically, not numerically, equivalent to single runs. With
+``sac.compile`` (every member or none) the population compiles its ``vmap(grad(...))``:
+deterministic, but rounded differently from the eager loss and from a compiled single run, so
+members then agree with single runs to float rounding, not bit for bit.
 
 Each member writes its own run directory and checkpoints exactly like a single run, so
 ``tacrl metrics`` and every analysis work unchanged, and a population resumes after a kill from
@@ -47,7 +53,7 @@ from __future__ import annotations
 import copy
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -55,8 +61,8 @@ from typing import Any
 
 import pandas as pd
 import torch
-from torch import Tensor
-from torch.func import grad, vmap
+from torch import Tensor, nn
+from torch.func import functional_call, grad, vmap
 from tqdm.auto import tqdm
 
 from tacrl.agents.sac import (
@@ -75,8 +81,13 @@ from tacrl.diagnostics import applied_gradient
 from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
 from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
+from tacrl.models.layers import fold_where_vmap_rounds_differently
 from tacrl.registry import resolve
 from tacrl.runner import ActRequest, Runner, RunResult, install_stop_handlers, restore_handlers
+
+# Random inputs on which batched acting is compared with the members' own passes (once per
+# learner) before it is used.
+ACTING_PROBES = 8
 
 # Config fields every member of a population must share (the network shapes and how an update
 # is computed), and when each matters; the check names the first that differs.
@@ -191,7 +202,13 @@ class PopulationLearner:
         self.table = AgentTable(self.layout, len(agents), self.device)
         for k, agent in enumerate(agents):
             agent.move_to(self.table, k)
-        self.template = first.nets
+        # The loss runs on a copy of the networks whose parameters are the table's rows. Its
+        # ensemble layers fold the members into their batch of matrices (a single run's
+        # arithmetic exactly, at some cost in Python) where torch's own vmap of them rounds
+        # differently on this CPU; not under compile, whose loss rounds differently anyway.
+        self.template = copy.deepcopy(first.nets)
+        if not first.config.compile:
+            fold_where_vmap_rounds_differently(self.template, batch_size)
         self.sequential = first.config.update_order == "sequential"
         # Transformer dropout draws inside the loss: vmap must allow (and batch) random ops.
         randomness = "different" if first.model.encoder == "tx" else "error"
@@ -203,6 +220,14 @@ class PopulationLearner:
             )
             for part in (("critic", "actor") if self.sequential else ("joint",))
         }
+        self._acting = partial(functional_call, _Acting(self.template.actor))
+        self._actor_views = self.layout.views(
+            self.table.params, [n for n in self.layout.names if n.startswith("actor.")]
+        )
+        # None: not yet checked against the members' own passes (see act); False: never.
+        self._batched_acting: bool | None = (
+            None if first.model.encoder != "tx" or first.model.tx_dropout == 0 else False
+        )
         if first.config.compile:
             # Inductor fuses the vmapped loss's elementwise chains over [K, B, width] (at K 32
             # memory-bound one op at a time). A population of another size compiles again.
@@ -224,20 +249,82 @@ class PopulationLearner:
         """Stochastic actions ``[A]`` for the members in ``requests`` (member -> what it acts
         on; the others are in their warm-up).
 
-        Each member acts through its own modules (views of its table row), one forward pass
-        each: a single row's matmul takes another kernel path when batched over members
-        (measured: actions differ in the last bit), and acting must be bit-identical to a
-        single run for members to follow the same trajectories. The update, batched over
-        members, has no such difference at the batch sizes of training.
+        Each member draws its noise from its own generator, as alone. When every member acts
+        (the common case after the warm-up), the actions are one ``vmap`` of the actor over
+        the table's rows, if that gives every member exactly the action of its own forward
+        pass. Whether it does depends on the layer sizes, not on the values: torch computes a
+        small batched product (``in * out < 400`` for a row) with its own loop, not with the
+        BLAS kernel of the unbatched matmul, and rounds differently. So it is probed once per
+        learner (:meth:`_batched_acting_is_exact`); where it differs, or for a transformer with
+        dropout (drawn from the global generator), every member acts through its own modules,
+        one pass each.
         """
-        return {k: self.agents[k].act(*request)[0] for k, request in requests.items()}
+        K = len(self.agents)
+        if len(requests) < K or self._batched_acting is False:
+            return {k: self.agents[k].act(*request)[0] for k, request in requests.items()}
+        inputs = [
+            None
+            if requests[0][part] is None
+            else torch.stack([requests[k][part] for k in range(K)])
+            for part in range(3)
+        ]
+        if self._batched_acting is None:
+            self._batched_acting = self._batched_acting_is_exact(*inputs)
+            if not self._batched_acting:
+                return self.act(requests)
+        noise = torch.stack([agent.draw_noise(1) for agent in self.agents])
+        return dict(enumerate(self._act_batched(*inputs, noise)[:, 0].unbind(0)))
+
+    def _act_batched(
+        self, obs: Tensor, task: Tensor | None, window: Tensor | None, noise: Tensor
+    ) -> Tensor:
+        """Every member's actor on its ``[K, 1, ...]`` inputs: ``[K, 1, A]`` actions."""
+        dims = (0, None if task is None else 0, None if window is None else 0, 0)
+        batched = vmap(self._acting, in_dims=(0, dims), randomness="error")
+        return batched(self._actor_views, (obs, task, window, noise))
+
+    def _batched_acting_is_exact(
+        self, obs: Tensor, task: Tensor | None, window: Tensor | None
+    ) -> bool:
+        """Whether the batched actor gives every member bit for bit its own pass's action, on
+        :data:`ACTING_PROBES` random inputs shaped as the members' (their own tasks), with the
+        members' current parameters; drawn from a generator of its own, so the members'
+        random streams are untouched. Where the kernels differ, nearly every probe shows it."""
+        generator = torch.Generator(device=self.device).manual_seed(0)
+
+        def normal(like: Tensor) -> Tensor:
+            return torch.randn(like.shape, generator=generator, device=self.device)
+
+        act_dim = self.agents[0].act_dim
+        for _ in range(ACTING_PROBES):
+            probe_obs = normal(obs)
+            probe_window = None if window is None else normal(window)
+            noise = torch.randn(
+                len(self.agents), 1, act_dim, generator=generator, device=self.device
+            )
+            batched = self._act_batched(probe_obs, task, probe_window, noise)
+            for k, agent in enumerate(self.agents):
+                own = agent.actor.act(
+                    probe_obs[k],
+                    None if task is None else task[k],
+                    None if probe_window is None else probe_window[k],
+                    noise[k],
+                )
+                if not torch.equal(own, batched[k]):
+                    return False
+        return True
 
     def update(
-        self, batches: dict[int, Batch], movement: bool = False
+        self,
+        batches: dict[int, Batch],
+        movement: bool = False,
+        logging: Collection[int] | None = None,
     ) -> tuple[dict[int, dict[str, Tensor] | DivergenceError], Tensor | None]:
         """One SAC update of every member in ``batches`` (member -> its batch); the other
-        members' rows do not move. Returns each updated member's diagnostics, or the
-        :class:`DivergenceError` that refused its step (its row is left as it was), and with
+        members' rows do not move. Returns each updated member's diagnostics (empty for a
+        member not in ``logging``, as a single run's update without ``diagnostics``;
+        ``logging`` None: every member), or the :class:`DivergenceError` that refused its step (its row is
+        left as it was), and with
         ``movement`` the absolute applied gradient of the update, ``[K, size]``
         (:func:`~tacrl.diagnostics.applied_gradient`; meaningful in the updated rows): the
         parameter-movement bookkeeping of every member in one pass over the table."""
@@ -275,12 +362,16 @@ class PopulationLearner:
             norms = self.table.step(flat, part, None if all_active else active, first_part=i == 0)
             merged.update(aux)
             merged.update(own_norms(norms, part))
-        # Each member's diagnostics as views of the [K] tensors: one unbind per quantity.
-        logged = {name: value.unbind(0) for name, value in summarise(merged, True).items()}
+        # Each logging member's diagnostics as views of the [K] tensors; the others' are empty
+        # (a view costs about 3 us, and most steps log nothing).
+        logged = summarise(merged, True)
         for k in batches:
             if k not in results:
-                member = {name: values[k] for name, values in logged.items()}
-                results[k] = summarise(member, self.agents[k].config.auto_entropy)
+                if logging is None or k in logging:
+                    member = {name: values[k] for name, values in logged.items()}
+                    results[k] = summarise(member, self.agents[k].config.auto_entropy)
+                else:
+                    results[k] = {}
         if before is None:
             return results, None
         return results, applied_gradient(before, self.table.adam_m, out=before).abs_()
@@ -322,6 +413,20 @@ class PopulationLearner:
         sizes = torch.tensor(counts, device=self.device)
         data["weight"] = (torch.arange(B, device=self.device) < sizes.unsqueeze(1)).float()
         return data
+
+
+class _Acting(nn.Module):
+    """An actor's stochastic action as a module's forward, so that ``functional_call`` runs it
+    on the table's rows under ``vmap`` (parameter names ``actor.*``, as in the layout)."""
+
+    def __init__(self, actor: nn.Module) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(
+        self, obs: Tensor, task: Tensor | None, history: Tensor | None, noise: Tensor
+    ) -> Tensor:
+        return self.actor.act(obs, task, history, noise)
 
 
 @dataclass(eq=False)
@@ -452,7 +557,8 @@ class Population:
                     if batch is not None:
                         batches[k] = batch
                 tracked = any(running[k].runner.diagnostics.every for k in batches)
-                outcomes, moved = learner.update(batches, movement=tracked)
+                logging = {k for k in batches if running[k].runner.logs_update()}
+                outcomes, moved = learner.update(batches, movement=tracked, logging=logging)
                 for k, outcome in outcomes.items():
                     m = running[k]
                     if isinstance(outcome, DivergenceError):

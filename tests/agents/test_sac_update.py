@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 
-from tacrl.agents.sac import SAC, loss_data, sac_gradients
+from tacrl.agents.sac import SAC, AgentTable, loss_data, sac_gradients
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
 from tacrl.models import ModelSpec
@@ -126,6 +126,40 @@ def test_the_table_step_is_torch_adam_with_clipping(max_grad_norm: float) -> Non
                 target.lerp_(online, 5e-3)
         for (name, p), q in zip(agent.nets.named_parameters(), reference.parameters(), strict=True):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+
+
+@pytest.mark.parametrize("part", ["joint", "critic", "actor"])
+def test_a_table_row_steps_the_same_whatever_rows_share_its_optimiser_call(part: str) -> None:
+    """Rows with the same learning rate and step count take one Adam call (``joint``): each
+    must move bit for bit as in a one-row table, also with other rates, step counts and
+    inactive rows beside it."""
+    layout = _agent().layout
+    lrs, steps = [1e-3, 1e-3, 1e-3, 3e-4, 1e-3, 1e-3], [4.0, 4.0, 4.0, 4.0, 4.0, 7.0]
+    generator = torch.Generator().manual_seed(0)
+    shared = AgentTable(layout, len(lrs), torch.device("cpu"))
+    for name in ("params", "target", "adam_m"):
+        getattr(shared, name).copy_(torch.randn(getattr(shared, name).shape, generator=generator))
+    shared.adam_v.copy_(torch.rand(shared.adam_v.shape, generator=generator))
+    alone = []
+    for row, (lr, step) in enumerate(zip(lrs, steps, strict=True)):
+        shared.set_hyper(row, {"lr": lr, "tau": 0.01, "max_grad_norm": 0.0})
+        state = {**shared.row_state(row), "adam_step": torch.tensor(step)}
+        shared.load_row(row, state)
+        table = AgentTable(layout, 1, torch.device("cpu"))
+        table.load_row(0, state)
+        table.set_hyper(0, shared.row_hyper(row))
+        alone.append(table)
+    active = torch.tensor([True, True, False, True, True, True])
+    for update in range(3):
+        grads = torch.randn(len(lrs), layout.size, generator=generator)
+        shared.step(grads.clone(), part, None if update == 0 else active)
+        for row, table in enumerate(alone):
+            if update == 0 or active[row]:
+                table.step(grads[row : row + 1].clone(), part, None)
+    for row, table in enumerate(alone):
+        for name, value in table.row_state(0).items():
+            assert torch.equal(shared.row_state(row)[name], value), (row, name)
+    assert shared.step_values == [float(v) for v in shared.adam_step]
 
 
 def test_joint_gradients_give_each_network_only_its_own_loss() -> None:

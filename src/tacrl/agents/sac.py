@@ -302,6 +302,9 @@ class AgentTable:
         self.adam_m = torch.zeros_like(self.params)
         self.adam_v = torch.zeros_like(self.params)
         self.adam_step = torch.zeros(rows, device=device)
+        # The step counts as Python floats too: rows that share a learning rate and a step
+        # count take one optimiser call, decided without reading the tensor back.
+        self.step_values = [0.0] * rows
         self.hyper = {name: torch.zeros(rows, device=device) for name in HYPER_FIELDS}
         # The same values as Python floats: the optimiser groups rows by learning rate and
         # skips clipping when no row clips, without reading tensors back.
@@ -363,18 +366,17 @@ class AgentTable:
                 self.adam_step += 1.0
             else:
                 self.adam_step.add_(active.float())
-        by_lr: dict[float, list[int]] = {}
-        for row in rows:
-            by_lr.setdefault(self.hyper_values["lr"][row], []).append(row)
+            for row in rows:
+                self.step_values[row] += 1.0
         beta1, beta2 = ADAM_BETAS
-        for lr, group in by_lr.items():
+        for lr, blocks in self._adam_blocks(rows, columns).items():
             torch._fused_adam_(
-                [self.params[r, columns] for r in group],
-                [grads[r, columns] for r in group],
-                [self.adam_m[r, columns] for r in group],
-                [self.adam_v[r, columns] for r in group],
+                [self.params[block] for block in blocks],
+                [grads[block] for block in blocks],
+                [self.adam_m[block] for block in blocks],
+                [self.adam_v[block] for block in blocks],
                 [],
-                [self.adam_step[r : r + 1] for r in group],
+                [self.adam_step[block[0].start : block[0].start + 1] for block in blocks],
                 lr=lr,
                 beta1=beta1,
                 beta2=beta2,
@@ -390,6 +392,37 @@ class AgentTable:
             self.target.lerp_(self.params[:, layout.critic_slice], tau.unsqueeze(1))
         return norms
 
+    def _adam_blocks(
+        self, rows: Iterable[int], columns: slice
+    ) -> dict[float, list[tuple[slice, slice]]]:
+        """The optimiser calls of a step: per learning rate, the (rows, columns) blocks it
+        moves, each a contiguous tensor with one step count. When ``columns`` is the whole row
+        (a ``joint`` update), consecutive rows with the same learning rate and step count form
+        one block; otherwise every row is its own block. The kernel's arithmetic is elementwise
+        (rows are 16-float aligned, so no row ends in a vector's tail): a row moves bit for bit
+        the same in a block as alone, and one call over a population's rows costs half as much
+        as a call with a tensor per row (K 32: 260 against 565 us)."""
+        whole = columns.start == 0 and columns.stop == self.layout.size
+        lrs, steps = self.hyper_values["lr"], self.step_values
+        blocks: dict[float, list[tuple[slice, slice]]] = {}
+        start, previous = -1, -2  # no open block
+        for row in [*rows, -1]:
+            if (
+                whole
+                and row >= 0
+                and row == previous + 1
+                and lrs[row] == lrs[start]
+                and steps[row] == steps[start]
+            ):
+                previous = row
+                continue
+            if start >= 0:
+                blocks.setdefault(lrs[start], []).append(
+                    (slice(start, previous + 1), slice(None) if whole else columns)
+                )
+            start = previous = row
+        return blocks
+
     def row_state(self, row: int) -> dict[str, Tensor]:
         """Copies of one row (for checkpoints)."""
         return {
@@ -404,6 +437,7 @@ class AgentTable:
     def load_row(self, row: int, state: dict[str, Tensor]) -> None:
         for name in ("params", "target", "adam_m", "adam_v", "adam_step"):
             getattr(self, name)[row].copy_(state[name])
+        self.step_values[row] = float(state["adam_step"])
 
 
 def hyperparameters(config: SACConfig, act_dim: int) -> dict[str, float]:

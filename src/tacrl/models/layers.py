@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.func import grad, vmap
 from torch.nn import functional as F
 
 
@@ -37,6 +39,116 @@ class MLP(nn.Module):
         return self.get_submodule(str(index))
 
 
+class _FoldedBaddbmm(torch.autograd.Function):
+    """``torch.baddbmm(bias, x, weight)`` whose ``vmap`` rule folds the vmapped dimension into
+    the batch of matrices: ``K`` members' ``E`` matrices are one ``baddbmm`` of ``K * E``.
+
+    Why: torch's own batching rule for ``baddbmm`` computes a small output (a critic's
+    one-unit Q head, layers of up to about 10 units) with another kernel than the unbatched
+    call, and on some CPUs (seen with MKL on AVX2, not on AVX-512) rounds differently; a
+    ``baddbmm`` over more matrices computes each exactly as over fewer (tested). The
+    backward pass is the formula autograd uses for ``baddbmm`` (with ``alpha = beta = 1``),
+    so a single run's numbers are the same through this function or without it."""
+
+    @staticmethod
+    def forward(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
+        return torch.baddbmm(bias, x, weight)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Tensor, Tensor, Tensor], output: Tensor) -> None:
+        _, x, weight = inputs
+        ctx.save_for_backward(x, weight)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_weight = ctx.needs_input_grad
+        return (
+            grad.sum(1, keepdim=True) if need_bias else None,
+            grad.bmm(weight.transpose(1, 2)) if need_x else None,
+            x.transpose(1, 2).bmm(grad) if need_weight else None,
+        )
+
+    @staticmethod
+    def vmap(
+        info: Any, in_dims: tuple[int | None, ...], bias: Tensor, x: Tensor, weight: Tensor
+    ) -> tuple[Tensor, int]:
+        K = info.batch_size
+
+        def folded(t: Tensor, dim: int | None) -> Tensor:
+            t = t.unsqueeze(0).expand(K, *t.shape) if dim is None else t.movedim(dim, 0)
+            if t.stride(-2) == 1 and t.stride(-1) != 1:  # a transposed view stays one
+                return t.transpose(-1, -2).reshape(-1, t.shape[-1], t.shape[-2]).transpose(-1, -2)
+            return t.reshape(-1, *t.shape[-2:])
+
+        ensemble = x.shape[1 if in_dims[1] is not None else 0]
+        inputs = (folded(t, d) for t, d in zip((bias, x, weight), in_dims, strict=True))
+        out = _FoldedBaddbmm.apply(*inputs)
+        return out.view(K, ensemble, *out.shape[1:]), 0
+
+
+def ensemble_affine(bias: Tensor, x: Tensor, weight: Tensor, fold_vmapped: bool) -> Tensor:
+    """``baddbmm(bias, x, weight)``; with ``fold_vmapped``, through :class:`_FoldedBaddbmm`
+    (a population's loss under ``vmap``: the members compute exactly what they compute
+    alone). A single run calls ``baddbmm`` directly: the function's Python autograd node
+    costs more than the native one, and gives the same numbers."""
+    if fold_vmapped:
+        return _FoldedBaddbmm.apply(bias, x, weight)
+    return torch.baddbmm(bias, x, weight)
+
+
+def fold_where_vmap_rounds_differently(module: nn.Module, batch_size: int) -> int:
+    """Make each ensemble layer of ``module`` (the template network a population calls under
+    ``vmap``) evaluate through :class:`_FoldedBaddbmm` if torch's own ``vmap`` of its
+    ``baddbmm`` does not give every member exactly its unbatched forward pass and gradients
+    at ``batch_size`` samples (:func:`vmaps_exactly`). Returns how many layers fold: on an
+    AVX-512 Xeon none were needed; on an AVX2 EPYC the one-unit Q head folds, and layers of
+    up to about 10 units."""
+    folded = 0
+    for layer in module.modules():
+        if isinstance(layer, EnsembleLinear | EnsembleMultiLinear):
+            weight = layer.weight if isinstance(layer, EnsembleLinear) else layer.weight.mT
+            layer.fold_vmapped = not vmaps_exactly(weight, batch_size)
+            folded += layer.fold_vmapped
+    return folded
+
+
+def vmaps_exactly(weight: Tensor, batch_size: int, members: int = 3) -> bool:
+    """Whether ``vmap`` of ``baddbmm`` with weights shaped (and strided) as ``weight``
+    (``[E, in, out]``) gives each of ``members`` members exactly its unbatched output and
+    gradients, at a batch of ``batch_size``: probed on random inputs from a generator of its
+    own, since which kernel a batched matmul takes depends on sizes, strides and the CPU, not
+    on the values (where kernels differ, nearly every probe shows it)."""
+    generator = torch.Generator().manual_seed(0)
+    ensemble, in_dim, out_dim = weight.shape
+
+    def draw(*shape: int) -> Tensor:
+        return torch.randn(members, *shape, generator=generator)
+
+    def probe_loss(bias: Tensor, x: Tensor, weight: Tensor, upstream: Tensor) -> Tensor:
+        return (torch.relu(torch.baddbmm(bias, x, weight)) * upstream).sum()
+
+    weights = draw(ensemble, in_dim, out_dim)
+    if weight.stride(-2) == 1 and weight.stride(-1) != 1:  # a transposed view, as read
+        weights = draw(ensemble, out_dim, in_dim).mT
+    inputs = (
+        draw(ensemble, 1, out_dim),
+        draw(ensemble, batch_size, in_dim),
+        weights,
+        draw(ensemble, batch_size, out_dim),
+    )
+    gradients = grad(probe_loss, argnums=(0, 1, 2))
+    batched = vmap(gradients)(*inputs)
+    outputs = vmap(torch.baddbmm)(*inputs[:3])
+    for k in range(members):
+        alone = gradients(*(t[k] for t in inputs))
+        if not all(torch.equal(a, b[k]) for a, b in zip(alone, batched, strict=True)):
+            return False
+        if not torch.equal(torch.baddbmm(*(t[k] for t in inputs[:3])), outputs[k]):
+            return False
+    return True
+
+
 class EnsembleLinear(nn.Module):
     """``E`` independent linear layers applied at once: ``x: [E, B, in] -> [E, B, out]``.
 
@@ -52,9 +164,10 @@ class EnsembleLinear(nn.Module):
             torch.empty(ensemble_size, in_dim, out_dim).uniform_(-bound, bound)
         )
         self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_dim).uniform_(-bound, bound))
+        self.fold_vmapped = False  # see fold_where_vmap_rounds_differently
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
+        return ensemble_affine(self.bias, x, self.weight, self.fold_vmapped)
 
 
 class EnsembleMLP(nn.Module):
@@ -70,7 +183,7 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         for layer in self.layers:
-            x = torch.relu(torch.baddbmm(layer.bias, x, layer.weight))
+            x = torch.relu(ensemble_affine(layer.bias, x, layer.weight, layer.fold_vmapped))
         return x
 
     def __getitem__(self, index: int) -> nn.Module:
@@ -138,6 +251,7 @@ class EnsembleMultiLinear(nn.Module):
         self.ensemble_size, self.num_heads, self.in_dim = ensemble_size, num_heads, in_dim
         self.weight = nn.Parameter(torch.empty(ensemble_size, num_heads, in_dim))
         self.bias = nn.Parameter(torch.empty(ensemble_size, num_heads))
+        self.fold_vmapped = False  # see fold_where_vmap_rounds_differently
         for k in range(num_heads):
             self.reset_head(k)
 
@@ -151,7 +265,9 @@ class EnsembleMultiLinear(nn.Module):
     def forward_all(self, x: Tensor) -> Tensor:
         """``x: [E, B, in]`` to every head's output ``[E, B, K]`` (one batched GEMM)."""
         # weight.transpose is a strided view: bmm reads it without a copy.
-        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
+        return ensemble_affine(
+            self.bias.unsqueeze(1), x, self.weight.transpose(1, 2), self.fold_vmapped
+        )
 
     def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
         """``x: [E, B, in]``, ``index: [B]`` (long) to ``[E, B]``: head ``index[b]`` per sample."""
