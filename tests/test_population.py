@@ -63,20 +63,22 @@ def _solo(cfg: RunConfig) -> tuple[pd.DataFrame, pd.DataFrame]:
 
 
 @functools.cache
-def _batched_matmuls_round_as_alone() -> bool:
+def _batched_matmuls_round_as_alone(dims: int = 2, hidden: int = 16) -> bool:
     """Whether this CPU's BLAS computes a population's batched matmuls, at the shapes of these
     tests' configs, exactly as a single run's: one update of three members of ``_config("er")``
     against each one's own update on the same batch. Seen: yes with MKL on an AVX-512 Xeon;
     no on an AVX2 EPYC, where the actor's ``F.linear`` under ``vmap`` rounds differently
     (the critic's ensemble layers fold the members into one ``baddbmm``, exact everywhere)."""
-    agents = [Runner(_config("er", seed), progress=False).strategy.agent for seed in range(3)]
+    changes = {"benchmark__dims": dims, "model__hidden_sizes": [hidden, hidden]}
+    configs = [_config("er", seed, **changes) for seed in range(3)]
+    agents = [Runner(cfg, progress=False).strategy.agent for cfg in configs]
     alone = copy.deepcopy(agents)
     generator = torch.Generator().manual_seed(0)
     batch = Batch(
-        obs=torch.randn(32, 2, generator=generator),
-        action=torch.rand(32, 2, generator=generator) * 2 - 1,
+        obs=torch.randn(32, dims, generator=generator),
+        action=torch.rand(32, dims, generator=generator) * 2 - 1,
         reward=torch.randn(32, generator=generator),
-        next_obs=torch.randn(32, 2, generator=generator),
+        next_obs=torch.randn(32, dims, generator=generator),
         terminated=torch.zeros(32),
     )
     for agent in alone:
@@ -89,10 +91,12 @@ def _batched_matmuls_round_as_alone() -> bool:
     )
 
 
-def _member_atol(exact: float = 0.0) -> float:
+def _member_atol(exact: float = 0.0, dims: int = 2, hidden: int = 16) -> float:
     """The tolerance of a member against its single run: ``exact`` where this CPU's batched
-    matmuls round as the unbatched ones, else float rounding grown over a short run."""
-    return exact if _batched_matmuls_round_as_alone() else max(exact, 1e-3)
+    matmuls round as the unbatched ones (at these sizes), else float rounding grown over a
+    short run. (The probe runs the population's own update; the folding it relies on is
+    tested exact on every CPU by itself, ``tests/models/test_layers.py``.)"""
+    return exact if _batched_matmuls_round_as_alone(dims, hidden) else max(exact, 1e-3)
 
 
 def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
@@ -226,6 +230,33 @@ def test_batched_acting_gives_every_member_its_own_action(dims: int, hidden: lis
     assert learner._batched_acting is not None  # decided at the first step
     for mine, theirs in zip(agents, alone, strict=True):
         assert torch.equal(mine.generator.get_state(), theirs.generator.get_state())
+
+
+def test_members_at_the_benchmark_sizes_act_batched_and_match_their_single_runs() -> None:
+    """At the benchmark's sizes (dims 8, hidden 64) a population decides once whether to act
+    through one vmap (its probe), and its members give their single runs' numbers (bit for
+    bit where this CPU's batched matmuls are exact at these sizes, as on the AVX2 EPYC and
+    the AVX-512 Xeon seen so far, where acting is batched)."""
+    changes = {"benchmark__dims": 8, "model__hidden_sizes": [64, 64]}
+    configs = [_config("er", seed, **changes) for seed in range(2)]
+    for cfg in configs:
+        cfg.total_steps = 120
+    decisions: list[bool | None] = []
+    original = PopulationLearner.act
+
+    def act(learner: PopulationLearner, requests: dict[int, Any]) -> dict[int, torch.Tensor]:
+        actions = original(learner, requests)
+        decisions.append(learner._batched_acting)
+        return actions
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(PopulationLearner, "act", act)
+        results = run_population(configs, progress=False)
+    assert decisions and decisions[-1] is not None  # decided once every member acted
+    for cfg, result in zip(configs, results, strict=True):
+        metrics, train = _solo(cfg)
+        _assert_same(result.metrics, metrics, atol=_member_atol(dims=8, hidden=64))
+        _assert_same(result.train, train, atol=_member_atol(dims=8, hidden=64))
 
 
 def test_members_never_see_each_others_data() -> None:
