@@ -323,8 +323,8 @@ class PopulationLearner:
         """One SAC update of every member in ``batches`` (member -> its batch); the other
         members' rows do not move. Returns each updated member's diagnostics (empty for a
         member not in ``logging``, as a single run's update without ``diagnostics``;
-        ``logging`` None: every member), or the :class:`DivergenceError` that refused its step (its row is
-        left as it was), and with
+        ``logging`` None: every member), or the :class:`DivergenceError` that refused its step
+        (its row is left as it was), and with
         ``movement`` the absolute applied gradient of the update, ``[K, size]``
         (:func:`~tacrl.diagnostics.applied_gradient`; meaningful in the updated rows): the
         parameter-movement bookkeeping of every member in one pass over the table."""
