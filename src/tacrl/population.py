@@ -30,10 +30,9 @@ population's where the CPU's BLAS computes a batched matmul per matrix as the un
 the ensemble (critic) layers that torch's ``vmap`` would round differently are found by a probe
 and fold the members into one ``baddbmm``
 (:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), acting is batched only
-where a probe finds it exact (:meth:`PopulationLearner.act`); the actor's ``F.linear`` under
-``vmap`` can still round differently on some CPUs (AVX2 MKL: one-unit outputs, products
-below torch's small-matmul threshold), where members then agree to float rounding
-(``docs/population.md``). Members with a smaller batch or narrower layers differ by
+where a probe finds it exact (:meth:`PopulationLearner.act`); the actor's gradients can still
+round differently at small sizes on some CPUs (AVX2 MKL, dims 2), where members then agree to
+float rounding (``docs/population.md``). Members with a smaller batch or narrower layers differ by
 float rounding (sums over padded zeros are associated differently), which is tested to stay
 within a stated tolerance over a short run. The transformer's dropout is the exception: under
 ``vmap`` it is drawn from the global RNG for all members at once, so TX members with
