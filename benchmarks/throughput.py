@@ -675,6 +675,34 @@ def update_flops(method: str, hidden: int, s: Settings) -> float:
     return float(counter.get_total_flops())
 
 
+def sb3_update_flops(hidden: int, s: Settings) -> float:
+    """Matmul FLOPs of one stable-baselines3 SAC update (``train(gradient_steps=1)``) of the
+    timed configuration, counted the same way after its warm-up. SB3's actor loss
+    back-propagates into the critic's weights as well, which tacrl's frozen critic does not."""
+    from stable_baselines3 import SAC
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = SAC(
+        "MlpPolicy",
+        gym.make(ENV_ID),
+        policy_kwargs={"net_arch": [hidden, hidden]},
+        buffer_size=BUFFER_SIZE,
+        batch_size=s.batch_size,
+        learning_starts=s.warmup,
+        train_freq=1,
+        gradient_steps=1,
+        ent_coef="auto",
+        device="cpu",
+        seed=s.seed,
+        verbose=0,
+    )
+    model.learn(total_timesteps=s.warmup + 1, progress_bar=False)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model.train(gradient_steps=1, batch_size=s.batch_size)
+    return float(counter.get_total_flops())
+
+
 def sgemm_peak(threads: int) -> float:
     """FLOP/s of a 1024^3 float32 matmul with ``threads`` torch threads (best of 5)."""
     torch.set_num_threads(threads)
@@ -689,15 +717,19 @@ def sgemm_peak(threads: int) -> float:
 
 
 def format_flops(table: list[dict], cases: list[Case], s: Settings) -> str:
-    """Achieved matmul GFLOP/s of each tacrl configuration at its median rate, against the
-    sgemm peak (one update per step, so FLOPs per update x steps/s; the step also holds the
-    env step and acting, so this is a lower bound of the update's own rate)."""
+    """Achieved matmul GFLOP/s of each configuration (stable-baselines3's too) at its median
+    rate, against the sgemm peak (one update per step, so FLOPs per update x steps/s; the
+    step also holds the env step and acting, so this is a lower bound of the update's own
+    rate)."""
     peak = sgemm_peak(s.threads)
     lines = [f"sgemm peak ({s.threads} threads): {peak / 1e9:.1f} GFLOP/s"]
     for case, entry in zip(cases, table, strict=True):
-        if case.impl == SB3 or entry["median"] is None:
+        if entry["median"] is None:
             continue
-        flops = update_flops(METHODS[case.impl], case.hidden, s)
+        if case.impl == SB3:
+            flops = sb3_update_flops(case.hidden, s)
+        else:
+            flops = update_flops(METHODS[case.impl], case.hidden, s)
         achieved = flops * entry["median"]
         lines.append(
             f"{case.label:<22} {flops / 1e6:7.1f} MFLOP/update  {achieved / 1e9:6.1f} GFLOP/s"

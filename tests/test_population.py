@@ -7,7 +7,6 @@ Every test runs whole runs through :class:`tacrl.population.Population` (or the 
 from __future__ import annotations
 
 import copy
-import functools
 import json
 import os
 import signal
@@ -62,43 +61,6 @@ def _solo(cfg: RunConfig) -> tuple[pd.DataFrame, pd.DataFrame]:
     return result.metrics, result.train
 
 
-@functools.cache
-def _batched_matmuls_round_as_alone(dims: int = 2, hidden: int = 16) -> bool:
-    """Whether this CPU's BLAS computes a population's batched matmuls, at the shapes of these
-    tests' configs, exactly as a single run's: one update of three members of ``_config("er")``
-    against each one's own update on the same batch. Seen: yes with MKL on an AVX-512 Xeon;
-    no on an AVX2 EPYC, where the actor's ``F.linear`` under ``vmap`` rounds differently
-    (the critic's ensemble layers fold the members into one ``baddbmm``, exact everywhere)."""
-    changes = {"benchmark__dims": dims, "model__hidden_sizes": [hidden, hidden]}
-    configs = [_config("er", seed, **changes) for seed in range(3)]
-    agents = [Runner(cfg, progress=False).strategy.agent for cfg in configs]
-    alone = copy.deepcopy(agents)
-    generator = torch.Generator().manual_seed(0)
-    batch = Batch(
-        obs=torch.randn(32, dims, generator=generator),
-        action=torch.rand(32, dims, generator=generator) * 2 - 1,
-        reward=torch.randn(32, generator=generator),
-        next_obs=torch.randn(32, dims, generator=generator),
-        terminated=torch.zeros(32),
-    )
-    for agent in alone:
-        agent.update(batch)
-    learner = PopulationLearner(agents, 32)
-    learner.update(dict.fromkeys(range(3), batch))
-    return all(
-        torch.equal(learner.table.params[k], agent.own_table.params[0])
-        for k, agent in enumerate(alone)
-    )
-
-
-def _member_atol(exact: float = 0.0, dims: int = 2, hidden: int = 16) -> float:
-    """The tolerance of a member against its single run: ``exact`` where this CPU's batched
-    matmuls round as the unbatched ones (at these sizes), else float rounding grown over a
-    short run. (The probe runs the population's own update; the folding it relies on is
-    tested exact on every CPU by itself, ``tests/models/test_layers.py``.)"""
-    return exact if _batched_matmuls_round_as_alone(dims, hidden) else max(exact, 1e-3)
-
-
 def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
     assert list(a.columns) == list(b.columns)
     if atol == 0.0:
@@ -143,8 +105,8 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
             _assert_same(result.metrics, metrics, atol=1e-3)
             _assert_same(result.train, train, atol=1e-2)
         else:
-            _assert_same(result.metrics, metrics, atol=_member_atol())
-            _assert_same(result.train, train, atol=_member_atol())
+            _assert_same(result.metrics, metrics)
+            _assert_same(result.train, train)
         assert result.summary["status"] == "completed"
 
 
@@ -182,8 +144,8 @@ def test_the_batched_quadratic_env_gives_the_single_runs_numbers() -> None:
     results = Population(configs, progress=False, batched_env=True).run()
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)
-        _assert_same(result.metrics, metrics, atol=_member_atol(1e-6))
-        _assert_same(result.train, train, atol=_member_atol(1e-6))
+        _assert_same(result.metrics, metrics, atol=1e-6)
+        _assert_same(result.train, train, atol=1e-6)
 
 
 def test_members_record_the_training_diagnostics_of_their_single_runs() -> None:
@@ -196,7 +158,7 @@ def test_members_record_the_training_diagnostics_of_their_single_runs() -> None:
     for cfg, result in zip(configs, results, strict=True):
         _, train = _solo(cfg)
         assert {"actor_grad_std", "critic_param_entropy"} <= set(train.columns)
-        _assert_same(result.train, train, atol=_member_atol())
+        _assert_same(result.train, train)
 
 
 def test_changing_one_member_changes_only_that_member() -> None:
@@ -207,6 +169,45 @@ def test_changing_one_member_changes_only_that_member() -> None:
     _assert_same(base[0].metrics, changed[0].metrics)
     assert not base[1].metrics.equals(changed[1].metrics)
     assert not base[2].metrics.equals(changed[2].metrics)
+
+
+@pytest.mark.parametrize("order", ["joint", "sequential"])
+@pytest.mark.parametrize(("dims", "hidden"), [(2, 16), (3, 8), (8, 64)])
+def test_updates_move_every_member_exactly_as_its_single_run(
+    dims: int, hidden: int, order: str
+) -> None:
+    """Three population updates on a batch give each member's table row bit for bit the row
+    its own ``SAC.update`` gives on the same batch: the member-versus-solo tests below rest on
+    it, and it names the layer sizes when a CPU's batched matmuls round differently (the
+    critic's first layer and Q head on an AVX2 EPYC, before they folded, see
+    ``layers._FoldedBaddbmm``)."""
+    changes = {
+        "benchmark__dims": dims,
+        "model__hidden_sizes": [hidden, hidden],
+        "sac__update_order": order,
+    }
+    configs = [_config("er", seed, **changes) for seed in range(3)]
+    agents = [Runner(cfg, progress=False).strategy.agent for cfg in configs]
+    alone = [Runner(cfg, progress=False).strategy.agent for cfg in configs]
+    generator = torch.Generator().manual_seed(0)
+    batch = Batch(
+        obs=torch.randn(32, dims, generator=generator),
+        action=torch.rand(32, dims, generator=generator) * 2 - 1,
+        reward=torch.randn(32, generator=generator),
+        next_obs=torch.randn(32, dims, generator=generator),
+        terminated=torch.zeros(32),
+    )
+    for agent in alone:
+        for _ in range(3):  # past Adam's first step, which hides small gradient differences
+            agent.update(batch)
+    learner = PopulationLearner(agents, 32)
+    for _ in range(3):
+        learner.update(dict.fromkeys(range(3), batch))
+    layout = learner.layout
+    for k, agent in enumerate(alone):
+        mine = layout.views(learner.table.params[k : k + 1])
+        theirs = layout.views(agent.own_table.params)
+        assert [n for n in layout.names if not torch.equal(mine[n], theirs[n])] == []
 
 
 @pytest.mark.parametrize(("dims", "hidden"), [(2, [16, 16]), (8, [64, 64])])
@@ -234,9 +235,8 @@ def test_batched_acting_gives_every_member_its_own_action(dims: int, hidden: lis
 
 def test_members_at_the_benchmark_sizes_act_batched_and_match_their_single_runs() -> None:
     """At the benchmark's sizes (dims 8, hidden 64) a population decides once whether to act
-    through one vmap (its probe), and its members give their single runs' numbers (bit for
-    bit where this CPU's batched matmuls are exact at these sizes, as on the AVX2 EPYC and
-    the AVX-512 Xeon seen so far, where acting is batched)."""
+    through one vmap (its probe), and its members give their single runs' numbers bit for
+    bit (seen on an AVX2 EPYC and an AVX-512 Xeon: acting batched at these sizes)."""
     changes = {"benchmark__dims": 8, "model__hidden_sizes": [64, 64]}
     configs = [_config("er", seed, **changes) for seed in range(2)]
     for cfg in configs:
@@ -255,8 +255,8 @@ def test_members_at_the_benchmark_sizes_act_batched_and_match_their_single_runs(
     assert decisions and decisions[-1] is not None  # decided once every member acted
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)
-        _assert_same(result.metrics, metrics, atol=_member_atol(dims=8, hidden=64))
-        _assert_same(result.train, train, atol=_member_atol(dims=8, hidden=64))
+        _assert_same(result.metrics, metrics)
+        _assert_same(result.train, train)
 
 
 def test_members_never_see_each_others_data() -> None:
@@ -270,14 +270,8 @@ def test_members_never_see_each_others_data() -> None:
         for name in ("store_", "old_store"):
             mine, theirs = getattr(runner.strategy, name), getattr(alone.strategy, name)
             assert len(mine) == len(theirs)
-            atol = _member_atol()
-            for column in ("obs", "reward"):
-                torch.testing.assert_close(
-                    getattr(mine, column)[: len(mine)],
-                    getattr(theirs, column)[: len(theirs)],
-                    rtol=0.0,
-                    atol=atol,
-                )
+            assert torch.equal(mine.obs[: len(mine)], theirs.obs[: len(theirs)])
+            assert torch.equal(mine.reward[: len(mine)], theirs.reward[: len(theirs)])
 
 
 class _NanRewardAfter(gym.Wrapper):
@@ -314,7 +308,7 @@ def _env_wrapped(wrapper: Callable[[gym.Env], gym.Env]) -> Callable[[Runner], No
 
 def _assert_others_untouched(configs: list[RunConfig], results: list[Any]) -> None:
     for index in (0, 2):
-        _assert_same(results[index].metrics, _solo(configs[index])[0], atol=_member_atol())
+        _assert_same(results[index].metrics, _solo(configs[index])[0])
 
 
 def test_a_diverging_member_stops_alone(tmp_path: Path) -> None:
@@ -450,7 +444,6 @@ def test_cli_seeds_write_one_run_directory_per_member(tmp_path: Path, capsys: An
     _assert_same(
         pd.read_csv(alone / "metrics.csv"),
         pd.read_csv(out / "seed_3" / "metrics.csv"),
-        atol=_member_atol(),
     )
 
 

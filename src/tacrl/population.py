@@ -26,13 +26,13 @@ batch.
 Equivalence with single runs: every random draw of a member comes from its own generators and
 every member computes the loss of a single run, so a member gives the same numbers as the same
 config run alone. On CPU they are bit-identical for members whose batch and hidden sizes are the
-population's where the CPU's BLAS computes a batched matmul per matrix as the unbatched one:
-the ensemble (critic) layers that torch's ``vmap`` would round differently are found by a probe
-and fold the members into one ``baddbmm``
-(:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), acting is batched only
-where a probe finds it exact (:meth:`PopulationLearner.act`); the actor's gradients can still
-round differently at small sizes on some CPUs (AVX2 MKL, dims 2), where members then agree to
-float rounding (``docs/population.md``). Members with a smaller batch or narrower layers differ by
+population's (seen with MKL on AVX-512 and AVX2 CPUs): the ensemble (critic) layers that
+torch's ``vmap`` would compute with other BLAS kernels (a one-unit output; a table row's
+transposed weight copied into another layout) are found by a probe and fold the members into
+one ``baddbmm``, forward and backward
+(:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), and acting is batched only
+where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``).
+Members with a smaller batch or narrower layers differ by
 float rounding (sums over padded zeros are associated differently), which is tested to stay
 within a stated tolerance over a short run. The transformer's dropout is the exception: under
 ``vmap`` it is drawn from the global RNG for all members at once, so TX members with

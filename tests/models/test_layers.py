@@ -23,37 +23,59 @@ def _loss(fold: bool) -> object:
     return loss
 
 
+# (batch, in, out): one-unit heads, a first layer of few inputs, hidden layers, an odd batch.
+SHAPES = [(32, 16, 1), (32, 4, 16), (128, 64, 1), (128, 64, 4), (128, 64, 64), (5, 8, 2)]
+
+
 @pytest.mark.parametrize(
-    ("batch", "in_dim", "out_dim", "transposed"),
-    [
-        (b, i, o, t)
-        for (b, i, o) in [(32, 16, 1), (128, 64, 1), (128, 64, 4), (128, 64, 64), (5, 8, 2)]
-        for t in (False, True)
-    ],
+    ("batch", "in_dim", "out_dim", "transposed", "as_table"),
+    [(b, i, o, t, table) for (b, i, o) in SHAPES for t in (False, True) for table in (False, True)],
 )
 def test_folded_members_get_exactly_their_own_outputs_and_gradients(
-    batch: int, in_dim: int, out_dim: int, transposed: bool
+    batch: int, in_dim: int, out_dim: int, transposed: bool, as_table: bool
 ) -> None:
     """Under ``vmap(grad(...))`` the folded ``baddbmm`` gives each member bit for bit the
     output and gradients of its own unbatched ``baddbmm`` with autograd, on every CPU (torch's
-    own batching rule does not on some: AVX2 MKL, one-unit outputs)."""
+    own batching rule does not on some: AVX2 MKL, one-unit outputs, and the input gradient of
+    a first layer of 4 inputs). ``as_table``: the members' weights and biases are views of the
+    rows of a larger table, as in a population (the member dimension then does not merge as a
+    view), and the input is one ``[B, in]`` per member broadcast over the ensemble, as a
+    critic's first layer reads it."""
     generator = torch.Generator().manual_seed(batch * in_dim + out_dim)
     members, ensemble = 4, 2
 
     def draw(*shape: int) -> Tensor:
         return torch.randn(members, ensemble, *shape, generator=generator)
 
-    weight = draw(out_dim, in_dim).mT if transposed else draw(in_dim, out_dim)
-    bias, x, upstream = draw(1, out_dim), draw(batch, in_dim), draw(batch, out_dim)
-    batched = vmap(grad(_loss(True), argnums=(0, 1, 2)))(bias, x, weight, upstream)
-    outputs = vmap(lambda b, x, w: ensemble_affine(b, x, w, True))(bias, x, weight)
+    if as_table:
+        size = ensemble * in_dim * out_dim
+        rows = torch.randn(members, size + ensemble * out_dim + 16, generator=generator)
+        shape = (out_dim, in_dim) if transposed else (in_dim, out_dim)
+        weight = rows[:, :size].view(members, ensemble, *shape)
+        weight = weight.mT if transposed else weight
+        bias = rows[:, size : size + ensemble * out_dim].view(members, ensemble, 1, out_dim)
+        shared = torch.randn(members, batch, in_dim, generator=generator)
+    else:
+        weight = draw(out_dim, in_dim).mT if transposed else draw(in_dim, out_dim)
+        bias, shared = draw(1, out_dim), None
+    x = draw(batch, in_dim) if shared is None else shared
+    upstream = draw(batch, out_dim)
+
+    def spread(x: Tensor) -> Tensor:  # a shared input, read by every ensemble member
+        return x if x.dim() == 3 else x.unsqueeze(0).expand(ensemble, -1, -1)
+
+    def loss(bias: Tensor, x: Tensor, weight: Tensor, upstream: Tensor) -> Tensor:
+        return _loss(True)(bias, spread(x), weight, upstream)
+
+    batched = vmap(grad(loss, argnums=(0, 1, 2)))(bias, x, weight, upstream)
+    outputs = vmap(lambda b, x, w: ensemble_affine(b, spread(x), w, True))(bias, x, weight)
     for k in range(members):
         leaves = [t[k].clone().requires_grad_() for t in (bias, x)]
         own_weight = weight[k].detach().clone()
         if transposed:
             own_weight = own_weight.mT.contiguous().mT
         own_weight.requires_grad_()
-        out = torch.baddbmm(leaves[0], leaves[1], own_weight)
+        out = torch.baddbmm(leaves[0], spread(leaves[1]), own_weight)
         assert torch.equal(out, outputs[k])
         alone = torch.autograd.grad(
             (torch.relu(out) * upstream[k]).sum(), [leaves[0], leaves[1], own_weight]

@@ -39,16 +39,66 @@ class MLP(nn.Module):
         return self.get_submodule(str(index))
 
 
+def _fold_members(t: Tensor, dim: int | None, members: int) -> Tensor:
+    """``t``'s vmapped dimension ``dim`` (None: not vmapped, broadcast) folded into its batch of
+    matrices: ``[K, N, r, c]`` to ``[K * N, r, c]``. A transposed view stays one: merging the
+    member dimension of a table's rows copies them, and a copy in the other layout would send
+    the matmul to another BLAS kernel than the single run's (see :class:`_FoldedBaddbmm`)."""
+    t = t.unsqueeze(0).expand(members, *t.shape) if dim is None else t.movedim(dim, 0)
+    if t.stride(-2) == 1 and t.stride(-1) != 1:
+        return t.transpose(-1, -2).reshape(-1, t.shape[-1], t.shape[-2]).transpose(-1, -2)
+    return t.reshape(-1, *t.shape[-2:])
+
+
+class _FoldedBmm(torch.autograd.Function):
+    """``torch.bmm(a, b)`` whose ``vmap`` rule folds the members into the batch of matrices,
+    keeping each operand's layout (:func:`_fold_members`): the products of
+    :class:`_FoldedBaddbmm`'s backward pass, which ``vmap`` batches too."""
+
+    @staticmethod
+    def forward(a: Tensor, b: Tensor) -> Tensor:
+        return torch.bmm(a, b)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
+        ctx.save_for_backward(*inputs)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        a, b = ctx.saved_tensors
+        need_a, need_b = ctx.needs_input_grad
+        return (
+            _FoldedBmm.apply(grad, b.transpose(1, 2)) if need_a else None,
+            _FoldedBmm.apply(a.transpose(1, 2), grad) if need_b else None,
+        )
+
+    @staticmethod
+    def vmap(
+        info: Any, in_dims: tuple[int | None, ...], a: Tensor, b: Tensor
+    ) -> tuple[Tensor, int]:
+        K = info.batch_size
+        matrices = a.shape[1 if in_dims[0] is not None else 0]
+        out = _FoldedBmm.apply(
+            *(_fold_members(t, d, K) for t, d in zip((a, b), in_dims, strict=True))
+        )
+        return out.view(K, matrices, *out.shape[1:]), 0
+
+
 class _FoldedBaddbmm(torch.autograd.Function):
     """``torch.baddbmm(bias, x, weight)`` whose ``vmap`` rule folds the vmapped dimension into
     the batch of matrices: ``K`` members' ``E`` matrices are one ``baddbmm`` of ``K * E``.
 
-    Why: torch's own batching rule for ``baddbmm`` computes a small output (a critic's
-    one-unit Q head, layers of up to about 10 units) with another kernel than the unbatched
-    call, and on some CPUs (seen with MKL on AVX2, not on AVX-512) rounds differently; a
-    ``baddbmm`` over more matrices computes each exactly as over fewer (tested). The
-    backward pass is the formula autograd uses for ``baddbmm`` (with ``alpha = beta = 1``),
-    so a single run's numbers are the same through this function or without it."""
+    Why: torch's batching rules merge the member dimension into the batch of matrices with a
+    ``reshape``, which copies a table row's weights (members are rows of a larger table, so
+    the dimensions do not merge as a view) and turns the transposed view of the backward
+    pass (``grad @ weight^T``) into a plain matrix; for some sizes (the one-unit Q head, the
+    input gradient of a first layer of a few units) the BLAS then takes another kernel than
+    the single run's, and on some CPUs (seen with MKL on AVX2, not on AVX-512) rounds
+    differently. Here every operand keeps its layout and a ``baddbmm`` over more matrices
+    computes each exactly as over fewer (tested). The backward pass is the formula autograd
+    uses for ``baddbmm`` (with ``alpha = beta = 1``), its products folded the same way
+    (:class:`_FoldedBmm`, as ``vmap`` batches the backward pass too), so a single run's
+    numbers are the same through this function or without it."""
 
     @staticmethod
     def forward(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
@@ -65,8 +115,8 @@ class _FoldedBaddbmm(torch.autograd.Function):
         need_bias, need_x, need_weight = ctx.needs_input_grad
         return (
             grad.sum(1, keepdim=True) if need_bias else None,
-            grad.bmm(weight.transpose(1, 2)) if need_x else None,
-            x.transpose(1, 2).bmm(grad) if need_weight else None,
+            _FoldedBmm.apply(grad, weight.transpose(1, 2)) if need_x else None,
+            _FoldedBmm.apply(x.transpose(1, 2), grad) if need_weight else None,
         )
 
     @staticmethod
@@ -74,15 +124,8 @@ class _FoldedBaddbmm(torch.autograd.Function):
         info: Any, in_dims: tuple[int | None, ...], bias: Tensor, x: Tensor, weight: Tensor
     ) -> tuple[Tensor, int]:
         K = info.batch_size
-
-        def folded(t: Tensor, dim: int | None) -> Tensor:
-            t = t.unsqueeze(0).expand(K, *t.shape) if dim is None else t.movedim(dim, 0)
-            if t.stride(-2) == 1 and t.stride(-1) != 1:  # a transposed view stays one
-                return t.transpose(-1, -2).reshape(-1, t.shape[-1], t.shape[-2]).transpose(-1, -2)
-            return t.reshape(-1, *t.shape[-2:])
-
         ensemble = x.shape[1 if in_dims[1] is not None else 0]
-        inputs = (folded(t, d) for t, d in zip((bias, x, weight), in_dims, strict=True))
+        inputs = (_fold_members(t, d, K) for t, d in zip((bias, x, weight), in_dims, strict=True))
         out = _FoldedBaddbmm.apply(*inputs)
         return out.view(K, ensemble, *out.shape[1:]), 0
 
@@ -102,8 +145,8 @@ def fold_where_vmap_rounds_differently(module: nn.Module, batch_size: int) -> in
     ``vmap``) evaluate through :class:`_FoldedBaddbmm` if torch's own ``vmap`` of its
     ``baddbmm`` does not give every member exactly its unbatched forward pass and gradients
     at ``batch_size`` samples (:func:`vmaps_exactly`). Returns how many layers fold: on an
-    AVX-512 Xeon none were needed; on an AVX2 EPYC the one-unit Q head folds, and layers of
-    up to about 10 units."""
+    AVX-512 Xeon none were needed (with the earlier, contiguous probe); on an AVX2 EPYC the
+    one-unit Q heads fold, and at 4 inputs (dims 2) the critics' first layers."""
     folded = 0
     for layer in module.modules():
         if isinstance(layer, EnsembleLinear | EnsembleMultiLinear):
@@ -118,34 +161,46 @@ def vmaps_exactly(weight: Tensor, batch_size: int, members: int = 3) -> bool:
     (``[E, in, out]``) gives each of ``members`` members exactly its unbatched output and
     gradients, at a batch of ``batch_size``: probed on random inputs from a generator of its
     own, since which kernel a batched matmul takes depends on sizes, strides and the CPU, not
-    on the values (where kernels differ, nearly every probe shows it)."""
+    on the values (where kernels differ, nearly every probe shows it).
+
+    The probe's members are laid out as a population's: each member's weight and bias are a
+    view of its own row of a larger table (so merging the member dimension copies them), and
+    the input is one ``[B, in]`` per member, broadcast over the ensemble as a critic's first
+    layer reads it, or ``[E, B, in]`` as a hidden layer's."""
     generator = torch.Generator().manual_seed(0)
     ensemble, in_dim, out_dim = weight.shape
+    transposed = weight.stride(-2) == 1 and weight.stride(-1) != 1  # a transposed view, as read
+    weight_size, bias_size = ensemble * in_dim * out_dim, ensemble * out_dim
 
     def draw(*shape: int) -> Tensor:
         return torch.randn(members, *shape, generator=generator)
 
+    # One table row per member, a little longer than its weight and bias (as a member's row
+    # holds its other parameters too).
+    rows = draw(weight_size + bias_size + 16)
+    if transposed:
+        weights = rows[:, :weight_size].view(members, ensemble, out_dim, in_dim).mT
+    else:
+        weights = rows[:, :weight_size].view(members, ensemble, in_dim, out_dim)
+    bias = rows[:, weight_size : weight_size + bias_size].view(members, ensemble, 1, out_dim)
+    upstream = draw(ensemble, batch_size, out_dim)
+
     def probe_loss(bias: Tensor, x: Tensor, weight: Tensor, upstream: Tensor) -> Tensor:
+        if x.dim() == 2:  # one input for the whole ensemble
+            x = x.unsqueeze(0).expand(ensemble, -1, -1)
         return (torch.relu(torch.baddbmm(bias, x, weight)) * upstream).sum()
 
-    weights = draw(ensemble, in_dim, out_dim)
-    if weight.stride(-2) == 1 and weight.stride(-1) != 1:  # a transposed view, as read
-        weights = draw(ensemble, out_dim, in_dim).mT
-    inputs = (
-        draw(ensemble, 1, out_dim),
-        draw(ensemble, batch_size, in_dim),
-        weights,
-        draw(ensemble, batch_size, out_dim),
-    )
     gradients = grad(probe_loss, argnums=(0, 1, 2))
-    batched = vmap(gradients)(*inputs)
-    outputs = vmap(torch.baddbmm)(*inputs[:3])
-    for k in range(members):
-        alone = gradients(*(t[k] for t in inputs))
-        if not all(torch.equal(a, b[k]) for a, b in zip(alone, batched, strict=True)):
-            return False
-        if not torch.equal(torch.baddbmm(*(t[k] for t in inputs[:3])), outputs[k]):
-            return False
+    for x in (draw(batch_size, in_dim), draw(ensemble, batch_size, in_dim)):
+        inputs = (bias, x, weights, upstream)
+        batched = vmap(gradients)(*inputs)
+        outputs = vmap(probe_loss)(*inputs)
+        for k in range(members):
+            own = tuple(t[k] for t in inputs)
+            if not all(torch.equal(a, b[k]) for a, b in zip(gradients(*own), batched, strict=True)):
+                return False
+            if not torch.equal(probe_loss(*own), outputs[k]):
+                return False
     return True
 
 
