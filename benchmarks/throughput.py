@@ -148,15 +148,13 @@ class RunTiming:
     step_times: list[float]
 
 
-def time_sb3(hidden: int, s: Settings) -> RunTiming:
-    """Time ``SAC.learn(steps)`` of stable-baselines3 (construction excluded)."""
+def sb3_sac(env: gym.Env, hidden: int, s: Settings) -> Any:
+    """The stable-baselines3 SAC of the comparison (see the module docstring) on ``env``."""
     from stable_baselines3 import SAC
 
-    torch.set_num_threads(s.threads)
-    times: list[float] = []
-    model = SAC(
+    return SAC(
         "MlpPolicy",
-        StepClock(gym.make(ENV_ID), times),
+        env,
         policy_kwargs={"net_arch": [hidden, hidden]},
         buffer_size=BUFFER_SIZE,
         batch_size=s.batch_size,
@@ -168,6 +166,13 @@ def time_sb3(hidden: int, s: Settings) -> RunTiming:
         seed=s.seed,
         verbose=0,
     )
+
+
+def time_sb3(hidden: int, s: Settings) -> RunTiming:
+    """Time ``SAC.learn(steps)`` of stable-baselines3 (construction excluded)."""
+    torch.set_num_threads(s.threads)
+    times: list[float] = []
+    model = sb3_sac(StepClock(gym.make(ENV_ID), times), hidden, s)
     start = time.perf_counter()
     model.learn(total_timesteps=s.steps, progress_bar=False)
     return RunTiming(start, time.perf_counter(), times)
@@ -679,23 +684,9 @@ def sb3_update_flops(hidden: int, s: Settings) -> float:
     """Matmul FLOPs of one stable-baselines3 SAC update (``train(gradient_steps=1)``) of the
     timed configuration, counted the same way after its warm-up. SB3's actor loss
     back-propagates into the critic's weights as well, which tacrl's frozen critic does not."""
-    from stable_baselines3 import SAC
     from torch.utils.flop_counter import FlopCounterMode
 
-    model = SAC(
-        "MlpPolicy",
-        gym.make(ENV_ID),
-        policy_kwargs={"net_arch": [hidden, hidden]},
-        buffer_size=BUFFER_SIZE,
-        batch_size=s.batch_size,
-        learning_starts=s.warmup,
-        train_freq=1,
-        gradient_steps=1,
-        ent_coef="auto",
-        device="cpu",
-        seed=s.seed,
-        verbose=0,
-    )
+    model = sb3_sac(gym.make(ENV_ID), hidden, s)
     model.learn(total_timesteps=s.warmup + 1, progress_bar=False)
     counter = FlopCounterMode(display=False)
     with counter:
