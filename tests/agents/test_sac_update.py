@@ -210,3 +210,24 @@ def test_the_compiled_loss_steps_like_the_eager_one(order: str) -> None:
         eager.update(_batch(seed))
         compiled.update(_batch(seed))
     torch.testing.assert_close(_flat(compiled.nets), _flat(eager.nets), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("order", ["joint", "sequential"])
+def test_a_deep_copy_trains_exactly_as_its_original_and_apart_from_it(order: str) -> None:
+    """``copy.deepcopy`` of a trained agent (a snapshot kept per task, say) is an agent of its
+    own: updated alike, it stays bit for bit equal to its original over several updates,
+    and updating it leaves the original as it was. (A copied ``nn.Parameter`` no longer views
+    its table row; before the copy re-attached, its second update read stale parameters.)"""
+    agent = _agent(update_order=order)
+    agent.update(_batch(0))
+    snapshot = copy.deepcopy(agent)
+    original_state = _flat(agent.nets)
+    for seed in range(1, 4):
+        snapshot.update(_batch(seed))
+    assert torch.equal(_flat(agent.nets), original_state)  # the copy trained alone
+    for seed in range(1, 4):
+        agent.update(_batch(seed))
+    assert torch.equal(_flat(agent.nets), _flat(snapshot.nets))
+    assert torch.equal(agent.table.params, snapshot.table.params)
+    assert torch.equal(agent.table.adam_v, snapshot.table.adam_v)
+    assert torch.equal(agent.generator.get_state(), snapshot.generator.get_state())

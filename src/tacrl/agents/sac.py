@@ -611,6 +611,23 @@ class SAC:
         self._hyper = {name: value[row] for name, value in table.hyper.items()}
         self.__dict__.pop("_part_gradients", None)  # built for the old leaves
 
+    def __deepcopy__(self, memo: dict[int, Any]) -> SAC:
+        """An independent agent in the same state, training exactly as this one would.
+
+        ``copy.deepcopy`` of a module clones each ``nn.Parameter``'s data, so the copy's
+        modules would no longer be views of its (copied) table: its optimiser would move the
+        table while its loss kept reading the modules' old values. The copy is therefore
+        re-attached to its table, and its loss rebuilt for its own modules (a compiled loss is
+        compiled again, at its first call)."""
+        clone = object.__new__(type(self))
+        memo[id(self)] = clone
+        for key, value in self.__dict__.items():
+            if key not in ("_loss", "_part_gradients"):  # rebuilt below, for the copy's leaves
+                clone.__dict__[key] = copy.deepcopy(value, memo)
+        clone._loss = compiled(clone.nets) if clone.config.compile else clone.nets
+        clone.attach(clone.table, clone.row)
+        return clone
+
     @torch.no_grad()
     def move_to(self, table: AgentTable, row: int) -> None:
         """Copy this agent's whole state into ``table`` row ``row`` and attach to it."""
