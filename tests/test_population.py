@@ -100,13 +100,8 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     results = run_population(configs, progress=False)
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)
-        if method.endswith("tx"):
-            # The transformer's attention under vmap rounds differently (last bits).
-            _assert_same(result.metrics, metrics, atol=1e-3)
-            _assert_same(result.train, train, atol=1e-2)
-        else:
-            _assert_same(result.metrics, metrics)
-            _assert_same(result.train, train)
+        _assert_same(result.metrics, metrics)
+        _assert_same(result.train, train)
         assert result.summary["status"] == "completed"
 
 

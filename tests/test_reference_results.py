@@ -13,9 +13,21 @@ matrix kernels may take other code paths and round differently, which a few hund
 amplify; there the tables must agree to ``rtol=1e-3`` (a real change of the computation, such
 as a wrong gradient, moves them by far more).
 
+The two transformer cases were re-recorded (on an AVX2 EPYC, so they carry that machine's
+fingerprint) when the encoder's layers were written out for ``vmap``: without dropout the
+numbers moved by float rounding only (the written-out layer agrees with
+``nn.TransformerEncoder`` to about 4e-7 on its output); with dropout the masks are drawn in
+another order (the last layer draws them for the newest token alone), so that case's random
+stream changed.
+
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 
     TACRL_RECORD_REFERENCE=1 .venv/bin/python -m pytest tests/test_reference_results.py
+
+or only some cases, which then carry this machine's fingerprint of their own::
+
+    TACRL_RECORD_REFERENCE=er-tx,er-tx-no-dropout .venv/bin/python -m pytest \
+        tests/test_reference_results.py
 """
 
 from __future__ import annotations
@@ -36,7 +48,8 @@ from tacrl.config import RunConfig
 from tacrl.runner import Runner
 
 REFERENCE = Path(__file__).parent / "data" / "reference_results.json"
-RECORD = os.environ.get("TACRL_RECORD_REFERENCE") == "1"
+# "1": record every case; a comma-separated list of case names: record only those.
+RECORD = os.environ.get("TACRL_RECORD_REFERENCE", "")
 
 # name: (method, config changes "section.field" or "field": value)
 CASES: dict[str, tuple[str, dict[str, Any]]] = {
@@ -119,8 +132,16 @@ def _reference() -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def recorded() -> dict[str, Any]:
-    if RECORD:
+    if RECORD == "1":
         data = {"fingerprint": fingerprint(), "cases": {name: _tables(name) for name in CASES}}
+        REFERENCE.write_text(json.dumps(data, indent=1) + "\n")
+    elif RECORD:
+        data = _reference()
+        for name in RECORD.split(","):
+            if name not in CASES:
+                raise ValueError(f"TACRL_RECORD_REFERENCE: unknown case {name!r}")
+            data["cases"][name] = _tables(name)
+            data.setdefault("case_fingerprints", {})[name] = fingerprint()
         REFERENCE.write_text(json.dumps(data, indent=1) + "\n")
     return _reference()
 
@@ -129,7 +150,10 @@ def recorded() -> dict[str, Any]:
 def test_short_runs_give_the_recorded_numbers(name: str, recorded: dict[str, Any]) -> None:
     expected = recorded["cases"][name]
     actual = _tables(name)
-    exact = recorded["fingerprint"] == fingerprint()
+    # A case re-recorded alone carries the fingerprint of the machine that recorded it.
+    exact = (
+        recorded.get("case_fingerprints", {}).get(name, recorded["fingerprint"]) == fingerprint()
+    )
     for table_name, columns in expected.items():
         assert list(actual[table_name]) == list(columns), f"{table_name} columns changed"
         for col, values in columns.items():

@@ -4,7 +4,8 @@ Guarantees checked: the context width matches the RNN's; leading padding is invi
 and its valid suffix with less or more zero padding give the same context, because padded keys
 are masked and positions count back from the newest step); positions are used; the option
 variants are really different models; dropout acts only in training with gradients enabled, so
-acting and evaluation are deterministic; SAC trains through it.
+acting and evaluation are deterministic; SAC trains through it; the written-out layers compute
+what ``nn.TransformerEncoder`` computes.
 """
 
 from __future__ import annotations
@@ -55,6 +56,42 @@ def test_context_shape_and_padding_invariance(positional: str, token: str, heads
     # Same valid suffix, less leading padding: same context (every row has <= 3 valid steps).
     for length in (3, 5):
         torch.testing.assert_close(encoder(None, window[:, -length:]), z, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("token", "heads", "layers"), [("learned", 1, 1), ("learned", 2, 2), ("none", 2, 2)]
+)
+def test_the_written_out_layers_compute_what_nn_transformer_encoder_computes(
+    token: str, heads: int, layers: int
+) -> None:
+    """The encoder's own layer forward pass (attention as matmuls, layer norm as plain ops,
+    the last layer for the newest token alone) gives ``nn.TransformerEncoder``'s context and
+    gradients, on padded windows, to float rounding."""
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(2)
+    encoder = _encoder(token_embedding=token, num_heads=heads, num_layers=layers).eval()
+    window = _windows(16, [1, 2, 3, 5, 8, 8, 8, 4] * 2, gen)
+
+    def through_nn(window: torch.Tensor) -> torch.Tensor:
+        valid = window.ne(0).any(dim=-1).cumsum(dim=1) > 0
+        valid[:, -1] = True
+        if encoder.token is not None:
+            tokens = encoder.token(window) * encoder.d_model**0.5
+        else:
+            tokens = torch.nn.functional.pad(window, (0, encoder.d_model - D))
+        tokens = tokens + encoder.position[: window.shape[1]].flip(0)
+        return encoder.output(encoder.layers(tokens, src_key_padding_mask=~valid)[:, -1])
+
+    mine, theirs = encoder(None, window), through_nn(window)
+    torch.testing.assert_close(mine, theirs, atol=1e-6, rtol=1e-5)
+    params = list(encoder.parameters())
+    grads_mine = torch.autograd.grad(mine.pow(2).sum(), params, allow_unused=True)
+    grads_theirs = torch.autograd.grad(theirs.pow(2).sum(), params, allow_unused=True)
+    for a, b in zip(grads_mine, grads_theirs, strict=True):
+        if a is None or b is None:
+            assert a is None and b is None
+        else:
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
 
 
 def test_padding_would_matter_without_the_mask() -> None:

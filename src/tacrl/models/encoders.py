@@ -205,7 +205,13 @@ class TransformerEncoder(ContextEncoder):
       to switch modes; ``eval()`` also turns it off. The reference code forgot to turn it off
       at evaluation.
     - Layers: ``nn.TransformerEncoderLayer`` (post-norm, GELU, ``batch_first``), as the
-      reference. The context is ``Linear(d_model, context_size)`` of the newest token.
+      reference, holding the parameters (names and initialisation unchanged). The forward
+      pass is written out here (:meth:`_layer`): attention as two matmuls and a softmax, so
+      that ``vmap`` batches it for populations (torch 2.13 has no batching rule for the CPU
+      flash attention ``nn.MultiheadAttention`` calls, and would loop over members), and the
+      last layer computes only the newest token, the only one the context reads. The
+      numbers equal ``nn.TransformerEncoder``'s to float rounding (tested).
+      The context is ``Linear(d_model, context_size)`` of the newest token.
     """
 
     needs_history = True
@@ -280,10 +286,6 @@ class TransformerEncoder(ContextEncoder):
                 f"{self.history_length}"
             )
         stochastic = self.training and torch.is_grad_enabled()
-        if self.layers.training != stochastic:
-            # The layers read their own ``training`` flag for dropout; keep it in step with the
-            # rule above (cheap: only flips when the grad mode or module mode changed).
-            self.layers.train(stochastic)
 
         # Padding = the all-zero prefix of the window; the newest step always counts as valid.
         nonzero = history.ne(0).any(dim=-1)  # [B, L]
@@ -297,8 +299,62 @@ class TransformerEncoder(ContextEncoder):
         # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
         tokens = tokens + self.position[:length].flip(0)
         tokens = F.dropout(tokens, self.dropout, training=stochastic)
-        encoded = self.layers(tokens, src_key_padding_mask=~valid)
-        return self.output(encoded[:, -1])
+        padding = ~valid
+        layers = self.layers.layers
+        for i, layer in enumerate(layers):
+            tokens = self._layer(
+                layer, tokens, padding, stochastic, newest_only=i == len(layers) - 1
+            )
+        return self.output(tokens[:, -1])
+
+    def _layer(
+        self,
+        layer: nn.TransformerEncoderLayer,
+        x: Tensor,
+        padding: Tensor,
+        stochastic: bool,
+        newest_only: bool,
+    ) -> Tensor:
+        """``nn.TransformerEncoderLayer``'s post-norm forward pass on ``x: [B, L, d_model]``
+        with key padding ``padding: [B, L]`` (True: ignored), dropout where it applies it
+        (attention weights, both residual branches, inside the feed-forward block);
+        ``newest_only``: for the newest token alone (``[B, 1, d_model]``)."""
+        attention = layer.self_attn
+        heads, width = attention.num_heads, self.d_model
+        head_width = width // heads
+        batch, length = x.shape[0], x.shape[1]
+        weight, bias = attention.in_proj_weight, attention.in_proj_bias
+        key_value = F.linear(x, weight[width:], bias[width:])  # [B, L, 2 * d_model]
+        if newest_only:
+            x = x[:, -1:]
+        query = F.linear(x, weight[:width], bias[:width])
+        queries = x.shape[1]
+
+        def split_heads(t: Tensor, n: int) -> Tensor:  # [B, n, d_model] -> [B, H, n, d_head]
+            return t.reshape(batch, n, heads, head_width).transpose(1, 2)
+
+        key, value = key_value.chunk(2, dim=-1)
+        scores = split_heads(query, queries) @ split_heads(key, length).transpose(-1, -2)
+        scores = (scores / math.sqrt(head_width)).masked_fill(padding[:, None, None, :], -math.inf)
+        weights = F.dropout(scores.softmax(dim=-1), self.dropout, training=stochastic)
+        mixed = (
+            (weights @ split_heads(value, length)).transpose(1, 2).reshape(batch, queries, width)
+        )
+        mixed = F.linear(mixed, attention.out_proj.weight, attention.out_proj.bias)
+        x = _layer_norm(x + F.dropout(mixed, self.dropout, training=stochastic), layer.norm1)
+        hidden = F.dropout(F.gelu(layer.linear1(x)), self.dropout, training=stochastic)
+        out = layer.linear2(hidden)
+        return _layer_norm(x + F.dropout(out, self.dropout, training=stochastic), layer.norm2)
+
+
+def _layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
+    """``norm(x)`` written out: the fused kernel's backward pass sums its weight and bias
+    gradients in another order than ``vmap``'s batching rule of it does, so a population's
+    members would differ from their single runs in the last bits; these ops sum alike."""
+    mean = x.mean(dim=-1, keepdim=True)
+    centred = x - mean
+    variance = centred.pow(2).mean(dim=-1, keepdim=True)
+    return centred * torch.rsqrt(variance + norm.eps) * norm.weight + norm.bias
 
 
 def concat_context(x: Tensor, z: Tensor | None) -> Tensor:

@@ -32,7 +32,6 @@ import signal
 import socket
 import time
 import traceback
-import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -108,8 +107,6 @@ def run_unit(
             "workers write their runs there, so it must be on storage every node shares"
         )
     torch.set_num_threads(threads)
-    # Said once in docs/population.md rather than by every TX population's process.
-    warnings.filterwarnings("ignore", message="There is a performance drop because we have not")
     inflight = mark_inflight(sweep_dir, unit)
     started = time.time()
     progress = _Throttle(on_steps, inflight)
