@@ -267,7 +267,8 @@ class TransformerEncoder(ContextEncoder):
             activation="gelu",
             batch_first=True,
         )
-        # No nested tensors: they only apply in inference mode and change nothing we read.
+        # Holds the layers' parameters (their names are the checkpoints' and the layout's);
+        # its forward pass is not called: see _layer. (No nested tensors: nothing to build.)
         self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.output = nn.Linear(self.d_model, context_size)
 
