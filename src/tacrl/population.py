@@ -223,10 +223,9 @@ class PopulationLearner:
         self._actor_views = self.layout.views(
             self.table.params, [n for n in self.layout.names if n.startswith("actor.")]
         )
-        # None: not yet checked against the members' own passes (see act); False: never.
-        self._batched_acting: bool | None = (
-            None if first.model.encoder != "tx" or first.model.tx_dropout == 0 else False
-        )
+        # None: not yet checked against the members' own passes (see act). Acting never draws
+        # dropout (the transformer's applies only with gradients on), so no model is excluded.
+        self._batched_acting: bool | None = None
         if first.config.compile:
             # Inductor fuses the vmapped loss's elementwise chains over [K, B, width] (at K 32
             # memory-bound one op at a time). A population of another size compiles again.
@@ -254,9 +253,8 @@ class PopulationLearner:
         pass. Whether it does depends on the layer sizes, not on the values: torch computes a
         small batched product (``in * out < 400`` for a row) with its own loop, not with the
         BLAS kernel of the unbatched matmul, and rounds differently. So it is probed once per
-        learner (:meth:`_batched_acting_is_exact`); where it differs, or for a transformer with
-        dropout (drawn from the global generator), every member acts through its own modules,
-        one pass each.
+        learner (:meth:`_batched_acting_is_exact`); where it differs, every member acts through
+        its own modules, one pass each.
         """
         K = len(self.agents)
         if len(requests) < K or self._batched_acting is False:
