@@ -93,6 +93,50 @@ def test_fused_kernel_leaves_the_thread_count_as_it_found_it(batch: int) -> None
         torch.set_num_threads(previous)
 
 
+def test_fused_kernel_runs_on_the_threads_torch_has() -> None:
+    """The kernel's parallel_for is compiled into it (OpenMP): built without OpenMP it would
+    run every member and column chunk on one thread, whatever torch's thread count."""
+    previous = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            assert fused_gru._kernel().parallel_threads(8) == threads
+    finally:
+        torch.set_num_threads(previous)
+
+
+@pytest.mark.parametrize("members", [1, 3])
+@pytest.mark.parametrize("batch", [64, 129, 200, 256])
+def test_fused_kernel_gives_the_same_bits_on_one_thread_and_on_two(
+    members: int, batch: int
+) -> None:
+    """With fewer members than threads the kernel splits each member's windows into column
+    chunks on separate threads; a window's arithmetic must not depend on the chunk that holds
+    it. At these sizes the kernel's ATen matmuls run on one thread either way, so every output
+    and gradient, of the windows too, must be the same bits."""
+    g = torch.Generator().manual_seed(batch + members)
+    H, T, D = 30, 8, 5
+    x = torch.randn(members, batch, T, D, generator=g)
+    w_ih = torch.randn(members, 3 * H, D, generator=g) * 0.3
+    w_hh = torch.randn(members, 3 * H, H, generator=g) * 0.3
+    b_ih, b_hh = (torch.randn(members, 3 * H, generator=g) * 0.1 for _ in range(2))
+    grad_states = torch.randn(members, H, T, batch, generator=g)
+    grad_last = torch.randn(members, batch, H, generator=g)
+    kernel = fused_gru._kernel()
+    previous = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            states, saved, xt, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh)
+            grads = kernel.backward(grad_states, grad_last, w_ih, w_hh, states, saved, xt, True)
+            results.append([states, saved, last, *grads])
+    finally:
+        torch.set_num_threads(previous)
+    for one, two in zip(*results, strict=True):
+        assert torch.equal(one, two)
+
+
 @pytest.mark.parametrize("layers", [1, 2])
 def test_fused_kernel_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
     torch.manual_seed(1)

@@ -10,7 +10,10 @@ What it computes: ``nn.GRU``'s equations (gates r, z, n; ``b_hn`` inside ``r * (
 from a zero state, to rounding (about 1e-7; ``tanh`` is evaluated as ``1 - 2 / (1 + e^{2a})``
 and the exponentials by the kernel's own vectorised polynomial, saturated beyond float's range,
 NaN-propagating; tested against ``nn.GRU`` to 1e-5, for inputs up to 1e30). Results
-are deterministic: no atomics, members split over threads never share outputs.
+are deterministic: no atomics, members split over threads never share outputs. With fewer
+members than threads (a single run), each member's windows are split into column chunks on
+separate threads where that pays (from about 128 windows at context 30); a window's arithmetic
+is the same whatever chunk holds it, so the bits do not depend on the thread count (tested).
 
 How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run calls
 it with ``M = 1``; under ``torch.func.vmap`` (populations, per-sample gradients) the
@@ -77,8 +80,11 @@ def _cache_root() -> Path:
 def _build_flags() -> list[str]:
     # IEEE arithmetic (no -ffast-math; the kernel's own exp vectorises without it), except that
     # floating-point exceptions may not trap, which lets gcc turn the exp's clamps into blends.
+    # -fopenmp: at::parallel_for is a header template whose "#pragma omp parallel" is compiled
+    # into the kernel itself, so without the flag it runs on one thread (the binary then links
+    # the libgomp.so.1 that torch has already loaded).
     capability = torch.backends.cpu.get_cpu_capability()
-    return ["-O3", "-fno-trapping-math", *_ARCH_FLAGS.get(capability, [])]
+    return ["-O3", "-fno-trapping-math", "-fopenmp", *_ARCH_FLAGS.get(capability, [])]
 
 
 def _build_key(flags: list[str]) -> str:
@@ -127,6 +133,7 @@ def _build() -> ModuleType | str:
                     sources=[str(_SOURCES / "gru.cpp"), str(_SOURCES / "gru_cells.cpp")],
                     extra_include_paths=[str(_SOURCES)],
                     extra_cflags=flags,
+                    extra_ldflags=["-fopenmp"],
                     build_directory=folder,
                     verbose=False,
                 )
@@ -203,15 +210,17 @@ def _wrapped(*tensors: Tensor | None) -> bool:
 
 
 def _kernel_backward(
-    grad_states: Tensor | None, grad_last: Tensor | None, saved: tuple[Tensor, ...]
+    grad_states: Tensor | None, grad_last: Tensor | None, saved: tuple[Tensor, ...], need_dx: bool
 ) -> tuple[Tensor | None, ...]:
     """The gradients of ``(x, w_ih, w_hh, b_ih, b_hh)`` from those of the states and of the last
-    state (``saved``: the forward pass's ``w_ih, w_hh, states, saved gates, xt``)."""
+    state (``saved``: the forward pass's ``w_ih, w_hh, states, saved gates, xt``); that of ``x``
+    only if ``need_dx`` (a window of data needs none; a second layer's input does)."""
     if grad_states is None and grad_last is None:
         return None, None, None, None, None
     if _wrapped(grad_states, grad_last, *saved):
-        return _Backward.apply(grad_states, grad_last, *saved)
-    return tuple(_kernel().backward(grad_states, grad_last, *saved))
+        return _Backward.apply(grad_states, grad_last, *saved, need_dx)
+    dx, *weights = _kernel().backward(grad_states, grad_last, *saved, need_dx)
+    return (dx if need_dx else None, *weights)
 
 
 class _Forward(torch.autograd.Function):
@@ -238,7 +247,7 @@ class _Forward(torch.autograd.Function):
     def backward(
         ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
     ) -> Any:
-        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors)
+        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors, ctx.needs_input_grad[0])
 
 
 class _Backward(torch.autograd.Function):
@@ -254,8 +263,12 @@ class _Backward(torch.autograd.Function):
         states: Tensor,
         saved: Tensor,
         xt: Tensor,
-    ) -> tuple[Tensor, ...]:
-        return tuple(_kernel().backward(grad_states, grad_last, w_ih, w_hh, states, saved, xt))
+        need_dx: bool,
+    ) -> tuple[Tensor | None, ...]:
+        dx, *weights = _kernel().backward(
+            grad_states, grad_last, w_ih, w_hh, states, saved, xt, need_dx
+        )
+        return (dx if need_dx else None, *weights)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: Any, output: Any) -> None:
@@ -266,13 +279,16 @@ class _Backward(torch.autograd.Function):
         raise RuntimeError("the fused GRU kernel has no second derivative")
 
     @staticmethod
-    def vmap(info: Any, in_dims: Any, *args: Tensor | None) -> Any:
+    def vmap(info: Any, in_dims: Any, *args: Any) -> Any:
         folded = [
-            None if a is None else _fold(a, d, info.batch_size)
+            a if not isinstance(a, Tensor) else _fold(a, d, info.batch_size)
             for a, d in zip(args, in_dims, strict=True)
         ]
         outs = _Backward.apply(*folded)
-        return tuple(_unfold(o, info.batch_size) for o in outs), (0,) * len(outs)
+        return (
+            tuple(None if o is None else _unfold(o, info.batch_size) for o in outs),
+            tuple(None if o is None else 0 for o in outs),
+        )
 
 
 class _TransformableForward(torch.autograd.Function):
@@ -298,7 +314,7 @@ class _TransformableForward(torch.autograd.Function):
     def backward(
         ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
     ) -> Any:
-        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors)
+        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors, ctx.needs_input_grad[0])
 
     @staticmethod
     def vmap(info: Any, in_dims: Any, *args: Tensor) -> Any:
@@ -342,11 +358,14 @@ def _backward_op(
     states: Tensor,
     saved: Tensor,
     xt: Tensor,
+    need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The kernel's backward pass; without ``need_dx``, an empty tensor in place of ``dx`` (a
+    custom op's outputs are tensors)."""
     dx, dw_ih, dw_hh, db_ih, db_hh = _kernel().backward(
-        grad_states, grad_last, w_ih, w_hh, states, saved, xt
+        grad_states, grad_last, w_ih, w_hh, states, saved, xt, need_dx
     )
-    return dx, dw_ih, dw_hh, db_ih, db_hh
+    return dx if need_dx else xt.new_empty(0), dw_ih, dw_hh, db_ih, db_hh
 
 
 @_backward_op.register_fake
@@ -358,10 +377,11 @@ def _backward_shapes(
     states: Tensor,
     saved: Tensor,
     xt: Tensor,
+    need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     M, D, T, B = xt.shape
     return (
-        xt.new_empty(M, B, T, D),
+        xt.new_empty(M, B, T, D) if need_dx else xt.new_empty(0),
         torch.empty_like(w_ih),
         torch.empty_like(w_hh),
         w_ih.new_empty(M, w_ih.shape[1]),
@@ -377,8 +397,10 @@ def _op_setup_context(ctx: Any, inputs: Any, output: Any) -> None:
 
 def _op_backward(
     ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
-) -> tuple[Tensor, ...]:
-    return _backward_op(grad_states, grad_last, *ctx.saved_tensors)
+) -> tuple[Tensor | None, ...]:
+    need_dx = ctx.needs_input_grad[0]
+    dx, *weights = _backward_op(grad_states, grad_last, *ctx.saved_tensors, need_dx)
+    return (dx if need_dx else None, *weights)
 
 
 _forward_op.register_autograd(_op_backward, setup_context=_op_setup_context)

@@ -5,6 +5,8 @@
 // over contiguous rows; torch's matmuls do only the input projection and the weight gradients.
 #include <torch/extension.h>
 
+#include <ATen/Parallel.h>
+
 #include <algorithm>
 #include <vector>
 
@@ -34,6 +36,34 @@ void check_inputs(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh, const
 int64_t member_grain(int64_t M, int64_t work_per_member) {
   const int64_t min_work = 16384;
   return std::max<int64_t>(1, std::min<int64_t>(M, (min_work + work_per_member - 1) / work_per_member));
+}
+
+// Column chunks. With fewer members than threads (a single run: M = 1), each member's B windows
+// are split into chunks of columns that run on separate threads through the whole window: the
+// windows are independent, and a window's arithmetic does not depend on the chunk that holds it
+// (the row kernels and the matmul of gru_cells.cpp treat every column alone, in the same order,
+// and chunks start at multiples of kChunkAlign, so a column keeps its place in the matmul's
+// register blocks too), so the results are the same bits whatever the split (tested). Only
+// where a chunk has enough work to pay for a second thread: W_hh's multiply-adds of a step.
+constexpr int64_t kChunkAlign = 64;
+constexpr int64_t kMinChunkWork = 120'000;
+
+struct Chunks {
+  int64_t count, width;  // chunks per member, columns per chunk (the last may be narrower)
+};
+
+Chunks column_chunks(int64_t M, int64_t B, int64_t H) {
+  const int64_t threads = at::get_num_threads();
+  int64_t count = 1;
+  if (M < threads && !at::in_parallel_region()) {
+    const int64_t wanted = (threads + M - 1) / M;
+    const int64_t by_width = B / kChunkAlign;
+    const int64_t by_work = B * 3 * H * H / kMinChunkWork;
+    count = std::max<int64_t>(1, std::min({wanted, by_width, by_work}));
+  }
+  if (count == 1) return {1, B};
+  const int64_t width = ((B + count - 1) / count + kChunkAlign - 1) / kChunkAlign * kChunkAlign;
+  return {(B + width - 1) / width, width};
 }
 
 // Runs the enclosed ATen calls (the projections and weight gradients) on one thread when the
@@ -74,15 +104,20 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   const Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
   const int64_t M = x_in.size(0), B = x_in.size(1), T = x_in.size(2), D = x_in.size(3);
   const int64_t H = w_hh.size(2);
-  const SmallLayerOnOneThread threads(M, B, T, H);
-  const Tensor xt = x_in.permute({0, 3, 2, 1}).contiguous();           // [M, D, T, B]
-  const Tensor gx = at::bmm(w_ih, xt.view({M, D, T * B}));             // [M, 3H, T*B]
+  const Chunks chunks = column_chunks(M, B, H);  // before the projection takes threads away
+  const int64_t units = M * chunks.count, W = chunks.width;
+  const Tensor xt = x_in.permute({0, 3, 2, 1}).contiguous();  // [M, D, T, B]
+  Tensor gx;
+  {
+    const SmallLayerOnOneThread threads(M, B, T, H);
+    gx = at::bmm(w_ih, xt.view({M, D, T * B}));  // [M, 3H, T*B]
+  }
   Tensor states = at::empty({M, H, T, B}, x_in.options());
   Tensor saved = at::empty({M, 4 * H, T, B}, x_in.options());
-  Tensor q = at::empty({M, 3 * H, B}, x_in.options());  // per step: W_hh h_{t-1}
+  Tensor q = at::empty({units, 3 * H, W}, x_in.options());  // per step: W_hh h_{t-1}
   // h_{t-1} again, contiguous: rows of the states are T * B apart, a multiple of 4 KiB for
   // T * B = 1024, where a matmul reading 30 such rows thrashes the L1 cache.
-  Tensor h_step = at::empty({M, H, B}, x_in.options());
+  Tensor h_step = at::empty({units, H, W}, x_in.options());
   const Tensor zero = at::zeros({B}, x_in.options());
   const float* gxp = gx.data_ptr<float>();
   float* qp = q.data_ptr<float>();
@@ -94,87 +129,95 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   float* sp = states.data_ptr<float>();
   float* svp = saved.data_ptr<float>();
   const int64_t TB = T * B;
-  for (int64_t t = 0; t < T; ++t) {
-    at::parallel_for(0, M, member_grain(M, 3 * H * B), [&](int64_t begin, int64_t end) {
-      for (int64_t m = begin; m < end; ++m) {
-        const float* g = gxp + m * 3 * H * TB + t * B;
-        float* qm = qp + m * 3 * H * B;
-        const float* bi = bip + m * 3 * H;
-        const float* bh = bhp + m * 3 * H;
-        float* s = sp + m * H * TB + t * B;
-        float* sv = svp + m * 4 * H * TB + t * B;
-        float* hs = hsp + m * H * B;
-        // q = W_hh h_{t-1}: [3H, H] x [H, B]
-        if (t > 0) rows_matmul(B, 3 * H, H, whp + m * 3 * H * H, H, 1, hs, B, nullptr, qm);
-        for (int64_t j = 0; j < H; ++j) {
-          GruRowIn in;
-          in.gx_r = g + j * TB;
-          in.gx_z = g + (H + j) * TB;
-          in.gx_n = g + (2 * H + j) * TB;
-          in.q_r = t > 0 ? qm + j * B : zp;
-          in.q_z = t > 0 ? qm + (H + j) * B : zp;
-          in.q_n = t > 0 ? qm + (2 * H + j) * B : zp;
-          in.h_prev = t > 0 ? s - B + j * TB : zp;
-          in.bias_r = bi[j] + bh[j];
-          in.bias_z = bi[H + j] + bh[H + j];
-          in.bias_in = bi[2 * H + j];
-          in.bias_hn = bh[2 * H + j];
-          GruRowOut out;
-          out.r = sv + j * TB;
-          out.z = sv + (H + j) * TB;
-          out.n = sv + (2 * H + j) * TB;
-          out.hn = sv + (3 * H + j) * TB;
-          out.h = s + j * TB;
-          out.h_next = hs + j * B;
-          gru_row_forward(B, in, out);
-        }
+  // Unit u: member u / chunks.count, its columns [b0, b1), through every time step.
+  auto run_unit = [&](int64_t u) {
+    const int64_t m = u / chunks.count, b0 = (u % chunks.count) * W;
+    const int64_t w = std::min(B, b0 + W) - b0;
+    float* qm = qp + u * 3 * H * W;
+    float* hs = hsp + u * H * W;
+    const float* bi = bip + m * 3 * H;
+    const float* bh = bhp + m * 3 * H;
+    for (int64_t t = 0; t < T; ++t) {
+      const float* g = gxp + m * 3 * H * TB + t * B + b0;
+      float* s = sp + m * H * TB + t * B + b0;
+      float* sv = svp + m * 4 * H * TB + t * B + b0;
+      // q = W_hh h_{t-1}: [3H, H] x [H, w]
+      if (t > 0) rows_matmul(w, 3 * H, H, whp + m * 3 * H * H, H, 1, hs, w, nullptr, qm);
+      for (int64_t j = 0; j < H; ++j) {
+        GruRowIn in;
+        in.gx_r = g + j * TB;
+        in.gx_z = g + (H + j) * TB;
+        in.gx_n = g + (2 * H + j) * TB;
+        in.q_r = t > 0 ? qm + j * w : zp;
+        in.q_z = t > 0 ? qm + (H + j) * w : zp;
+        in.q_n = t > 0 ? qm + (2 * H + j) * w : zp;
+        in.h_prev = t > 0 ? s - B + j * TB : zp;
+        in.bias_r = bi[j] + bh[j];
+        in.bias_z = bi[H + j] + bh[H + j];
+        in.bias_in = bi[2 * H + j];
+        in.bias_hn = bh[2 * H + j];
+        GruRowOut out;
+        out.r = sv + j * TB;
+        out.z = sv + (H + j) * TB;
+        out.n = sv + (2 * H + j) * TB;
+        out.hn = sv + (3 * H + j) * TB;
+        out.h = s + j * TB;
+        out.h_next = hs + j * w;
+        gru_row_forward(w, in, out);
       }
-    });
-  }
+    }
+  };
+  const int64_t grain = chunks.count > 1 ? 1 : member_grain(M, 3 * H * B);
+  at::parallel_for(0, units, grain, [&](int64_t begin, int64_t end) {
+    for (int64_t u = begin; u < end; ++u) run_unit(u);
+  });
   Tensor last = states.select(2, T - 1).transpose(1, 2).contiguous();
   return {states, saved, xt, last};
 }
 
 // grad_states: [M, H, T, B] (dL/d states) and grad_last: [M, B, H] (dL/d last state), either
-// may be absent. Returns the gradients of x ([M, B, T, D]), w_ih, w_hh, b_ih and b_hh.
+// may be absent. Returns the gradients of x ([M, B, T, D]; undefined unless need_dx: a window
+// of data needs none, and at the Meta-World preset's 44 features it is a fifth of the pass),
+// w_ih, w_hh, b_ih and b_hh.
 //
-// Member by member: the recurrence writes a member's gate gradients into scratch, and the
-// member's weight gradients are computed from it at once, while it is still in the core's
-// cache (members split over threads: see below). Over all members at once (every time step of every member, then one batched
-// matmul of each weight gradient) a 32-member population (B 128, H 30, T 8) wrote about
-// 24 MB of gate gradients and read them back, and its backward pass took 2x what 32 lone
-// members' took. The matmuls are the same per member, so a member's gradients are those of
-// a single run.
+// Member by member: the recurrence writes a member's gate gradients into scratch (its column
+// chunks on separate threads, see column_chunks), and the member's weight gradients are
+// computed from it at once, while it is still in the cache (members split over threads: see
+// below). Over all members at once (every time step of every member, then one batched matmul
+// of each weight gradient) a 32-member population (B 128, H 30, T 8) wrote about 24 MB of gate
+// gradients and read them back, and its backward pass took 2x what 32 lone members' took.
+// The matmuls are the same per member, so a member's gradients are those of a single run.
 std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
                                  const c10::optional<Tensor>& grad_last_in, const Tensor& w_ih_in,
                                  const Tensor& w_hh_in, const Tensor& states, const Tensor& saved,
-                                 const Tensor& xt) {
+                                 const Tensor& xt, bool need_dx) {
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const int64_t M = states.size(0), H = states.size(1), T = states.size(2), B = states.size(3);
   const int64_t D = xt.size(1), TB = T * B;
-  const SmallLayerOnOneThread threads(M, B, T, H);
+  const Chunks chunks = column_chunks(M, B, H);
+  const int64_t W = chunks.width;
   const bool has_states = grad_states_in.has_value() && grad_states_in->defined();
   const bool has_last = grad_last_in.has_value() && grad_last_in->defined();
   const auto options = states.options();
   const Tensor grad_states = has_states ? grad_states_in->contiguous() : Tensor();
   const Tensor grad_last = has_last ? grad_last_in->contiguous() : Tensor();
-  Tensor dxt = at::empty({M, D, T, B}, options);
+  Tensor dxt = need_dx ? at::empty({M, D, T, B}, options) : Tensor();
   Tensor dw_ih = at::empty({M, 3 * H, D}, options);
   Tensor dw_hh = at::empty({M, 3 * H, H}, options);
   Tensor db_ih = at::empty({M, 3 * H}, options);
   Tensor db_hn = at::empty({M, H}, options);
-  // A member's gate gradients [3H, T, B] (input side, and hidden side for dW_hh); per step
-  // dL/dh_t through h_{t+1} (the carry), the part through h_t = n + z (h_{t-1} - n), and dq_t
-  // again in contiguous rows (for this step's matmul). One slot for members one after another;
-  // one per member when parallel_for splits them over threads.
+  // A member's gate gradients [3H, T, B] (input side, and hidden side for dW_hh); per step and
+  // column chunk, dL/dh_t through h_{t+1} (the carry), the part through h_t = n + z (h_{t-1} - n),
+  // and dq_t again in contiguous rows (for this step's matmul). One slot for members one after
+  // another; one per member when parallel_for splits them over threads.
   const int64_t grain = member_grain(M, 3 * H * B);
   const bool split = grain < M && at::get_num_threads() > 1;
   const int64_t slots = split ? M : 1;
   Tensor dgx = at::empty({slots, 3 * H, T, B}, options);
   Tensor dq = at::empty({slots, 3 * H, T, B}, options);
-  Tensor carry = at::empty({slots, H, B}, options);
-  Tensor direct = at::empty({slots, H, B}, options);
-  Tensor dq_step = at::empty({slots, 3 * H, B}, options);
+  Tensor carry = at::empty({slots * chunks.count, H, W}, options);
+  Tensor direct = at::empty({slots * chunks.count, H, W}, options);
+  Tensor dq_step = at::empty({slots * chunks.count, 3 * H, W}, options);
   const Tensor zero = at::zeros({B}, options);
   const float* gsp = has_states ? grad_states.data_ptr<float>() : nullptr;
   const float* glp = has_last ? grad_last.data_ptr<float>() : nullptr;
@@ -182,21 +225,24 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   const float* svp = saved.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
   const float* zp = zero.data_ptr<float>();
-  auto recurrence = [&](int64_t m, int64_t slot) {
-    float* dg = dgx.data_ptr<float>() + slot * 3 * H * TB;
-    float* dqm = dq.data_ptr<float>() + slot * 3 * H * TB;
-    float* c = carry.data_ptr<float>() + slot * H * B;
-    float* dir = direct.data_ptr<float>() + slot * H * B;
-    float* dqs = dq_step.data_ptr<float>() + slot * 3 * H * B;
+  // Member m's columns [b0, b0 + w) of chunk c, every step from the last back.
+  auto recurrence = [&](int64_t m, int64_t slot, int64_t c) {
+    const int64_t b0 = c * W, w = std::min(B, b0 + W) - b0;
+    const int64_t scratch = slot * chunks.count + c;
+    float* dg = dgx.data_ptr<float>() + slot * 3 * H * TB + b0;
+    float* dqm = dq.data_ptr<float>() + slot * 3 * H * TB + b0;
+    float* cr = carry.data_ptr<float>() + scratch * H * W;
+    float* dir = direct.data_ptr<float>() + scratch * H * W;
+    float* dqs = dq_step.data_ptr<float>() + scratch * 3 * H * W;
     if (has_last) {  // dL/dh_{T-1} from the last state, as if carried from a step T
       const float* gl = glp + m * B * H;
       for (int64_t j = 0; j < H; ++j)
-        for (int64_t b = 0; b < B; ++b) c[j * B + b] = gl[b * H + j];
+        for (int64_t b = 0; b < w; ++b) cr[j * w + b] = gl[(b0 + b) * H + j];
     }
     for (int64_t t = T - 1; t >= 0; --t) {
-      const float* s = sp + m * H * TB + t * B;
-      const float* sv = svp + m * 4 * H * TB + t * B;
-      const float* gs = has_states ? gsp + m * H * TB + t * B : nullptr;
+      const float* s = sp + m * H * TB + t * B + b0;
+      const float* sv = svp + m * 4 * H * TB + t * B + b0;
+      const float* gs = has_states ? gsp + m * H * TB + t * B + b0 : nullptr;
       const bool carried = t < T - 1 || has_last;
       for (int64_t j = 0; j < H; ++j) {
         GruRowGradIn in;
@@ -206,7 +252,7 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
         in.hn = sv + (3 * H + j) * TB;
         in.h_prev = t > 0 ? s - B + j * TB : zp;
         in.grad_state = has_states ? gs + j * TB : zp;
-        in.grad_carry = carried ? c + j * B : zp;
+        in.grad_carry = carried ? cr + j * w : zp;
         GruRowGradOut out;
         out.dgx_r = dg + j * TB + t * B;
         out.dgx_z = dg + (H + j) * TB + t * B;
@@ -214,22 +260,22 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
         out.dq_r = dqm + j * TB + t * B;
         out.dq_z = dqm + (H + j) * TB + t * B;
         out.dq_n = dqm + (2 * H + j) * TB + t * B;
-        out.dq_r_step = dqs + j * B;
-        out.dq_z_step = dqs + (H + j) * B;
-        out.dq_n_step = dqs + (2 * H + j) * B;
-        out.direct = dir + j * B;
-        gru_row_backward(B, in, out);
+        out.dq_r_step = dqs + j * w;
+        out.dq_z_step = dqs + (H + j) * w;
+        out.dq_n_step = dqs + (2 * H + j) * w;
+        out.direct = dir + j * w;
+        gru_row_backward(w, in, out);
       }
-      // dL/dh_{t-1} = direct + W_hh^T dq_t: [H, 3H] x [3H, B]
-      if (t > 0) rows_matmul(B, H, 3 * H, whp + m * 3 * H * H, 1, H, dqs, B, dir, c);
+      // dL/dh_{t-1} = direct + W_hh^T dq_t: [H, 3H] x [3H, w]
+      if (t > 0) rows_matmul(w, H, 3 * H, whp + m * 3 * H * H, 1, H, dqs, w, dir, cr);
     }
   };
   // The weight gradients of member m, each one matmul over its (t, b) columns.
   auto weight_gradients = [&](int64_t m, int64_t slot) {
+    const SmallLayerOnOneThread threads(M, B, T, H);
     const Tensor dg2 = dgx[slot].view({3 * H, TB});
     const Tensor dq2 = dq[slot].view({3 * H, TB});
     Tensor dw_ih_m = dw_ih[m], dw_hh_m = dw_hh[m], db_ih_m = db_ih[m], db_hn_m = db_hn[m];
-    Tensor dx_m = dxt[m].view({D, TB});
     at::mm_out(dw_ih_m, dg2, xt[m].view({D, TB}).t());
     if (T > 1) {  // dW_hh = sum over t >= 1 of dq_t h_{t-1}^T
       at::mm_out(dw_hh_m, dq2.narrow(1, B, TB - B),
@@ -237,14 +283,21 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
     } else {
       dw_hh_m.zero_();
     }
-    at::mm_out(dx_m, w_ih[m].t(), dg2);
+    if (need_dx) {
+      Tensor dx_m = dxt[m].view({D, TB});
+      at::mm_out(dx_m, w_ih[m].t(), dg2);
+    }
     at::sum_out(db_ih_m, dg2, 1);
     at::sum_out(db_hn_m, dq2.narrow(0, 2 * H, H), 1);
   };
   if (split) {  // the recurrences on all threads, then each weight gradient as one bmm (per
                 // member matmuls on two threads were slower: M 8, 2.1 vs 3.0 ms a pass)
-    at::parallel_for(0, M, grain, [&](int64_t begin, int64_t end) {
-      for (int64_t m = begin; m < end; ++m) recurrence(m, m);
+    const int64_t units = M * chunks.count;
+    at::parallel_for(0, units, chunks.count > 1 ? 1 : grain, [&](int64_t begin, int64_t end) {
+      for (int64_t u = begin; u < end; ++u) {
+        const int64_t m = u / chunks.count;
+        recurrence(m, m, u % chunks.count);
+      }
     });
     const Tensor dg2 = dgx.view({M, 3 * H, TB});
     at::bmm_out(dw_ih, dg2, xt.view({M, D, TB}).transpose(1, 2));
@@ -254,21 +307,40 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
     } else {
       dw_hh.zero_();
     }
-    Tensor dx2 = dxt.view({M, D, TB});
-    at::bmm_out(dx2, w_ih.transpose(1, 2), dg2);
+    if (need_dx) {
+      Tensor dx2 = dxt.view({M, D, TB});
+      at::bmm_out(dx2, w_ih.transpose(1, 2), dg2);
+    }
     at::sum_out(db_ih, dg2, 2);
     at::sum_out(db_hn, dq.view({M, 3 * H, TB}).narrow(1, 2 * H, H), 2);
   } else {  // member by member, each member's gradients straight from the cache
     for (int64_t m = 0; m < M; ++m) {
-      recurrence(m, 0);
+      at::parallel_for(0, chunks.count, 1, [&](int64_t begin, int64_t end) {
+        for (int64_t c = begin; c < end; ++c) recurrence(m, 0, c);
+      });
       weight_gradients(m, 0);
     }
   }
   Tensor db_hh = at::cat({db_ih.narrow(1, 0, 2 * H), db_hn}, 1);
-  return {dxt.permute({0, 3, 2, 1}), dw_ih, dw_hh, db_ih, db_hh};
+  Tensor dx = need_dx ? dxt.permute({0, 3, 2, 1}) : Tensor();
+  return {dx, dw_ih, dw_hh, db_ih, db_hh};
+}
+
+// How many threads the kernel's at::parallel_for runs on, for `units` units of one each: what
+// the layers get. 1 when the kernel was built without OpenMP, whose pragma parallel_for is.
+int64_t parallel_threads(int64_t units) {
+  std::vector<int> ran(static_cast<size_t>(at::get_num_threads()), 0);
+  at::parallel_for(0, units, 1, [&](int64_t, int64_t) {
+    const int thread = at::get_thread_num();
+    if (thread < static_cast<int>(ran.size())) ran[thread] = 1;
+  });
+  int64_t count = 0;
+  for (int r : ran) count += r;
+  return count;
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &gru_forward, "fused GRU layer, forward");
   m.def("backward", &gru_backward, "fused GRU layer, backward");
+  m.def("parallel_threads", &parallel_threads, "threads the kernel's parallel_for runs on");
 }
