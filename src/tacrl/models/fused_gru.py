@@ -327,7 +327,10 @@ class _TransformableForward(torch.autograd.Function):
 # and a graph break at every layer made the compiled 3RL loss slower than the eager one. As
 # torch.library custom ops the kernel is one opaque node of the compiled graph (forward and,
 # through register_autograd, backward); their fake implementations give the output shapes.
-@torch.library.custom_op("tacrl::fused_gru_forward", mutates_args=())
+# The names carry a version: torch's on-disk compile caches (Inductor's, AOTAutograd's) know a
+# custom op by its name only, so a graph cached before a change of an op's arguments or output
+# layout would call the new op as the old one; a new version makes new names.
+@torch.library.custom_op("tacrl::fused_gru_forward_v2", mutates_args=())
 def _forward_op(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -349,7 +352,7 @@ def _forward_shapes(
     )
 
 
-@torch.library.custom_op("tacrl::fused_gru_backward", mutates_args=())
+@torch.library.custom_op("tacrl::fused_gru_backward_v2", mutates_args=())
 def _backward_op(
     grad_states: Tensor | None,
     grad_last: Tensor | None,
