@@ -42,10 +42,9 @@ int64_t member_grain(int64_t M, int64_t work_per_member) {
 // are split into chunks of columns that run on separate threads through the whole window: the
 // windows are independent, and a window's arithmetic does not depend on the chunk that holds it
 // (the row kernels and the matmul of gru_cells.cpp treat every column alone, in the same order,
-// and chunks start at multiples of kChunkAlign, so a column keeps its place in the matmul's
+// and chunks start at multiples of the matmul's block width, so a column keeps its place in its
 // register blocks too), so the results are the same bits whatever the split (tested). Only
 // where a chunk has enough work to pay for a second thread: W_hh's multiply-adds of a step.
-constexpr int64_t kChunkAlign = 64;
 constexpr int64_t kMinChunkWork = 120'000;
 
 struct Chunks {
@@ -57,12 +56,13 @@ Chunks column_chunks(int64_t M, int64_t B, int64_t H) {
   int64_t count = 1;
   if (M < threads && !at::in_parallel_region()) {
     const int64_t wanted = (threads + M - 1) / M;
-    const int64_t by_width = B / kChunkAlign;
+    const int64_t by_width = B / 64;  // chunks of at least 64 columns
     const int64_t by_work = B * 3 * H * H / kMinChunkWork;
     count = std::max<int64_t>(1, std::min({wanted, by_width, by_work}));
   }
   if (count == 1) return {1, B};
-  const int64_t width = ((B + count - 1) / count + kChunkAlign - 1) / kChunkAlign * kChunkAlign;
+  const int64_t align = rows_matmul_block();
+  const int64_t width = ((B + count - 1) / count + align - 1) / align * align;
   return {(B + width - 1) / width, width};
 }
 

@@ -101,6 +101,8 @@ void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t
   for (; i < rows; ++i) matmul_rows<1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
 }
 
+int64_t rows_matmul_block() { return kLanes * kVectors; }
+
 void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out) {
   const float* __restrict gr = in.gx_r;
   const float* __restrict gz = in.gx_z;

@@ -34,6 +34,8 @@ struct GruRowGradOut {
 // projection of one time step, a [rows x inner] by [inner x B] product.
 void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
                  const float* in, int64_t in_stride, const float* init, float* out);
+// The batch entries rows_matmul's widest register block covers (16 with AVX2, 64 with AVX-512).
+int64_t rows_matmul_block();
 
 void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out);
 void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& out);
