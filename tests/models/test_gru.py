@@ -226,6 +226,24 @@ def test_fused_kernel_population_backward_matches_nn_gru(threads: int) -> None:
         torch.set_num_threads(previous)
 
 
+def test_compiled_two_layer_encoder_matches_eager_and_nn_gru() -> None:
+    """Under torch.compile the kernel is a custom op (``sac.compile``): with two layers the
+    second layer's input is the first one's states, already in the kernel's layout, which the
+    op must not hand back as its own output (custom ops may not alias their inputs)."""
+    torch.manual_seed(3)
+    encoder = GRUEncoder(tuple_dim=5, context_size=12, num_layers=2, kernel="fused")
+    window = torch.randn(16, 6, 5)
+    params = list(encoder.parameters())
+    eager = torch.autograd.grad(encoder(None, window).square().sum(), params)
+    compiled = torch.compile(lambda: encoder(None, window).square().sum())
+    with torch._dynamo.config.patch(allow_rnn=True):
+        ours = torch.autograd.grad(compiled(), params)
+    reference = torch.autograd.grad(encoder.gru(window)[1][-1].square().sum(), params)
+    for e, c, r in zip(eager, ours, reference, strict=True):
+        torch.testing.assert_close(c, e, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(c, r, rtol=1e-4, atol=1e-5)
+
+
 def test_fused_kernel_propagates_nan() -> None:
     """The divergence guard relies on NaN reaching the loss: the kernel's vectorised exp and
     its clamps must pass it through."""

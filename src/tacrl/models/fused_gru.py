@@ -335,6 +335,10 @@ def _forward_op(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+    if xt.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
+        # A second layer's input (the first layer's states) is already feature-major, so the
+        # kernel's xt is x itself; a custom op's outputs may not alias its inputs.
+        xt = xt.clone()
     return states, saved, xt, last
 
 
@@ -383,8 +387,8 @@ def _backward_shapes(
     need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     M, D, T, B = xt.shape
-    return (
-        xt.new_empty(M, B, T, D) if need_dx else xt.new_empty(0),
+    return (  # dx: the kernel's [M, D, T, B] buffer, permuted
+        xt.new_empty(M, D, T, B).permute(0, 3, 2, 1) if need_dx else xt.new_empty(0),
         torch.empty_like(w_ih),
         torch.empty_like(w_hh),
         w_ih.new_empty(M, w_ih.shape[1]),
