@@ -93,6 +93,7 @@ def test_fused_kernel_leaves_the_thread_count_as_it_found_it(batch: int) -> None
         torch.set_num_threads(previous)
 
 
+@pytest.mark.skipif(not fused_gru._openmp_flags(), reason="the kernel is built without OpenMP here")
 def test_fused_kernel_runs_on_the_threads_torch_has() -> None:
     """The kernel's parallel_for is compiled into it (OpenMP): built without OpenMP it would
     run every member and column chunk on one thread, whatever torch's thread count."""

@@ -77,14 +77,22 @@ def _cache_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "tacrl" / "kernels"
 
 
+def _openmp_flags() -> list[str]:
+    """``-fopenmp`` where torch runs its threads with OpenMP on Linux: ``at::parallel_for`` is
+    then a header template whose ``#pragma omp parallel`` is compiled into the kernel itself,
+    so without the flag the kernel runs on one thread (with it, the binary links the
+    ``libgomp.so.1`` torch has already loaded). Elsewhere (Apple's clang has no OpenMP) the
+    kernel is built without it and runs on one thread, as it did before."""
+    if sys.platform.startswith("linux") and torch.backends.openmp.is_available():
+        return ["-fopenmp"]
+    return []
+
+
 def _build_flags() -> list[str]:
     # IEEE arithmetic (no -ffast-math; the kernel's own exp vectorises without it), except that
     # floating-point exceptions may not trap, which lets gcc turn the exp's clamps into blends.
-    # -fopenmp: at::parallel_for is a header template whose "#pragma omp parallel" is compiled
-    # into the kernel itself, so without the flag it runs on one thread (the binary then links
-    # the libgomp.so.1 that torch has already loaded).
     capability = torch.backends.cpu.get_cpu_capability()
-    return ["-O3", "-fno-trapping-math", "-fopenmp", *_ARCH_FLAGS.get(capability, [])]
+    return ["-O3", "-fno-trapping-math", *_openmp_flags(), *_ARCH_FLAGS.get(capability, [])]
 
 
 def _build_key(flags: list[str]) -> str:
@@ -133,7 +141,7 @@ def _build() -> ModuleType | str:
                     sources=[str(_SOURCES / "gru.cpp"), str(_SOURCES / "gru_cells.cpp")],
                     extra_include_paths=[str(_SOURCES)],
                     extra_cflags=flags,
-                    extra_ldflags=["-fopenmp"],
+                    extra_ldflags=_openmp_flags(),
                     build_directory=folder,
                     verbose=False,
                 )
