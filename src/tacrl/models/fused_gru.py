@@ -227,8 +227,8 @@ def _kernel_backward(
         return None, None, None, None, None
     if _wrapped(grad_states, grad_last, *saved):
         return _Backward.apply(grad_states, grad_last, *saved, need_dx)
-    dx, *weights = _kernel().backward(grad_states, grad_last, *saved, need_dx)
-    return (dx if need_dx else None, *weights)
+    # Without need_dx the kernel returns an undefined dx, which reaches Python as None.
+    return tuple(_kernel().backward(grad_states, grad_last, *saved, need_dx))
 
 
 class _Forward(torch.autograd.Function):
@@ -273,10 +273,9 @@ class _Backward(torch.autograd.Function):
         xt: Tensor,
         need_dx: bool,
     ) -> tuple[Tensor | None, ...]:
-        dx, *weights = _kernel().backward(
-            grad_states, grad_last, w_ih, w_hh, states, saved, xt, need_dx
+        return tuple(
+            _kernel().backward(grad_states, grad_last, w_ih, w_hh, states, saved, xt, need_dx)
         )
-        return (dx if need_dx else None, *weights)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: Any, output: Any) -> None:
