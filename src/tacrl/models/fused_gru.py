@@ -2,8 +2,9 @@
 
 Why: an 8-step GRU over a batch of 128 windows is a chain of ~60 small ops forward and as many
 autograd nodes backward; on a CPU their per-op overhead, not their arithmetic, is the cost of a
-3RL update (``benchmarks/README.md``). The kernel runs one layer's forward as one batched
-matmul plus one vectorised pass of the gate arithmetic per time step, and its backward as one
+3RL update (``benchmarks/README.md``). The kernel runs one layer's forward as two small
+register-blocked matmuls (the step's input and hidden projections) and one vectorised pass of
+the gate arithmetic per time step, and its backward as one
 autograd node with the same structure, the weight gradients as single matmuls over all steps.
 
 What it computes: ``nn.GRU``'s equations (gates r, z, n; ``b_hn`` inside ``r * (W_hn h + b_hn)``)
@@ -245,7 +246,7 @@ class _Forward(torch.autograd.Function):
     def forward(  # type: ignore[override]
         ctx: Any, x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
         ctx.mark_non_differentiable(saved, xt)
         ctx.set_materialize_grads(False)  # no zero tensors for outputs a caller does not use
         ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
@@ -306,7 +307,7 @@ class _TransformableForward(torch.autograd.Function):
     def forward(  # type: ignore[override]
         x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
         return states, saved, xt, last
 
     @staticmethod
@@ -341,7 +342,7 @@ class _TransformableForward(torch.autograd.Function):
 def _forward_op(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh)
+    states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
     if xt.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
         # A second layer's input (the first layer's states) is already feature-major, so the
         # kernel's xt is x itself; a custom op's outputs may not alias its inputs.
@@ -433,6 +434,6 @@ def gru_layer(
         states, _, _, last = _TransformableForward.apply(*args)
     elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
         states, _, _, last = _Forward.apply(*args)
-    else:  # acting and targets: no autograd node, no saved tensors kept
-        states, _, _, last = _kernel().forward(*args)
+    else:  # acting and targets: no autograd node, nothing kept for a backward pass
+        states, _, _, last = _kernel().forward(*args, False, keep_sequence)
     return states[0].permute(2, 1, 0) if keep_sequence else last[0]

@@ -1,8 +1,8 @@
 // Fused GRU layer: forward and backward of one layer over a window, from a zero hidden state,
 // for M independent weight sets at once (M = 1 for a single run, the population size under
 // vmap). Tensors are feature-major, [M, features, T, B], so each time step of a member is the
-// hidden projection (gru_cells.cpp's register-blocked matmul) plus one pass of the row kernels
-// over contiguous rows; torch's matmuls do only the input projection and the weight gradients.
+// input and hidden projections (gru_cells.cpp's register-blocked matmul) plus one pass of the
+// row kernels over contiguous rows; torch's matmuls do only the weight gradients.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
@@ -94,84 +94,127 @@ class SmallLayerOnOneThread {
 
 }  // namespace
 
-// x: [M, B, T, D]; w_ih: [M, 3H, D]; w_hh: [M, 3H, H]; b_ih, b_hh: [M, 3H].
+// Step t's inputs of columns [b0, b0 + w) of member m, feature-major: xs[d * w + b] = x[m, b0 + b,
+// t, d] (x: [M, B, T, D] with any strides), by blocks of 16 windows so that the rows read stay
+// in the L1 cache.
+void gather_step(const float* x, int64_t m, int64_t t, int64_t b0, int64_t w, int64_t D,
+                 const int64_t* stride, float* xs) {
+  const float* xm = x + m * stride[0] + t * stride[2];
+  for (int64_t bb = 0; bb < w; bb += 16) {
+    const int64_t be = std::min(w, bb + 16);
+    for (int64_t d = 0; d < D; ++d) {
+      const float* col = xm + d * stride[3];
+      float* row = xs + d * w;
+      for (int64_t b = bb; b < be; ++b) row[b] = col[(b0 + b) * stride[1]];
+    }
+  }
+}
+
+// x: [M, B, T, D] (any strides); w_ih: [M, 3H, D]; w_hh: [M, 3H, H]; b_ih, b_hh: [M, 3H].
 // Returns the states [M, H, T, B], the saved gates [M, 4H, T, B] (r, z, n, W_hn h + b_hn) and
-// x feature-major [M, D, T, B] (for the weight gradient) and the last state [M, B, H].
+// x feature-major [M, D, T, B] (for the weight gradient), each only when asked for (else an
+// empty tensor): the backward pass needs all three (for_backward), a next layer the states
+// (keep_states); and the last state [M, B, H].
+//
+// Each step's input projection W_ih x_t is computed in the time loop, per column chunk, by the
+// same register-blocked matmul as the hidden one, from the step's inputs gathered into a
+// contiguous scratch: no [M, 3H, T, B] projection and no transposed copy of x go through
+// memory, and a forward pass without gradients writes nothing but the last state. (At the
+// Meta-World preset's B 1028 x h 15 x 44 features, the batched matmul and the transposed copy
+// took more time than the whole recurrence.)
 std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const Tensor& w_hh_in,
-                                const Tensor& b_ih_in, const Tensor& b_hh_in) {
+                                const Tensor& b_ih_in, const Tensor& b_hh_in, bool for_backward,
+                                bool keep_states) {
   check_inputs(x_in, w_ih_in, w_hh_in, b_ih_in, b_hh_in);
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
   const int64_t M = x_in.size(0), B = x_in.size(1), T = x_in.size(2), D = x_in.size(3);
-  const int64_t H = w_hh.size(2);
-  const Chunks chunks = column_chunks(M, B, H);  // before the projection takes threads away
+  const int64_t H = w_hh.size(2), TB = T * B;
+  keep_states = keep_states || for_backward;
+  const Chunks chunks = column_chunks(M, B, H);
   const int64_t units = M * chunks.count, W = chunks.width;
-  const Tensor xt = x_in.permute({0, 3, 2, 1}).contiguous();  // [M, D, T, B]
-  Tensor gx;
-  {
-    const SmallLayerOnOneThread threads(M, B, T, H);
-    gx = at::bmm(w_ih, xt.view({M, D, T * B}));  // [M, 3H, T*B]
-  }
-  Tensor states = at::empty({M, H, T, B}, x_in.options());
-  Tensor saved = at::empty({M, 4 * H, T, B}, x_in.options());
-  Tensor q = at::empty({units, 3 * H, W}, x_in.options());  // per step: W_hh h_{t-1}
-  // h_{t-1} again, contiguous: rows of the states are T * B apart, a multiple of 4 KiB for
-  // T * B = 1024, where a matmul reading 30 such rows thrashes the L1 cache.
-  Tensor h_step = at::empty({units, H, W}, x_in.options());
-  const Tensor zero = at::zeros({B}, x_in.options());
-  const float* gxp = gx.data_ptr<float>();
-  float* qp = q.data_ptr<float>();
-  float* hsp = h_step.data_ptr<float>();
+  const auto options = x_in.options();
+  // A next layer's input (a layer's states, permuted) is already feature-major: then xt is x.
+  const Tensor x_fm = x_in.permute({0, 3, 2, 1});
+  const bool x_is_fm = x_fm.is_contiguous();
+  Tensor xt = for_backward ? (x_is_fm ? x_fm : at::empty({M, D, T, B}, options)) : at::empty({0}, options);
+  Tensor states = keep_states ? at::empty({M, H, T, B}, options) : at::empty({0}, options);
+  Tensor saved = for_backward ? at::empty({M, 4 * H, T, B}, options) : at::empty({0}, options);
+  Tensor last = at::empty({M, B, H}, options);
+  // Per unit: the step's inputs, W_ih x_t, W_hh h_{t-1}, and h_{t-1} and h_t, in contiguous
+  // rows (rows of the states are T * B apart, a multiple of 4 KiB for T * B = 1024, where a
+  // matmul reading 30 such rows thrashes the L1 cache); and rows that take the outputs a pass
+  // does not keep. (Blocks of 64-256 columns per step, for a working set within the L2 cache,
+  // were no faster at Meta-World's B 1028.)
+  const int64_t per_unit = (D + 8 * H + 5) * W;
+  Tensor scratch = at::empty({units, per_unit}, options);
+  const Tensor zero = at::zeros({B}, options);
+  const int64_t stride[4] = {x_in.stride(0), x_in.stride(1), x_in.stride(2), x_in.stride(3)};
+  const float* xp = x_in.data_ptr<float>();
+  const float* wip = w_ih.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
   const float* zp = zero.data_ptr<float>();
   const float* bip = b_ih.data_ptr<float>();
   const float* bhp = b_hh.data_ptr<float>();
-  float* sp = states.data_ptr<float>();
-  float* svp = saved.data_ptr<float>();
-  const int64_t TB = T * B;
-  // Unit u: member u / chunks.count, its columns [b0, b1), through every time step.
+  float* sp = keep_states ? states.data_ptr<float>() : nullptr;
+  float* svp = for_backward ? saved.data_ptr<float>() : nullptr;
+  float* xtp = for_backward && !x_is_fm ? xt.data_ptr<float>() : nullptr;
+  float* lp = last.data_ptr<float>();
+  // Unit u: member u / chunks.count, its columns [b0, b0 + w), through every time step.
   auto run_unit = [&](int64_t u) {
     const int64_t m = u / chunks.count, b0 = (u % chunks.count) * W;
     const int64_t w = std::min(B, b0 + W) - b0;
-    float* qm = qp + u * 3 * H * W;
-    float* hs = hsp + u * H * W;
+    float* xs = scratch.data_ptr<float>() + u * per_unit;
+    float* gx = xs + D * W;
+    float* q = gx + 3 * H * W;
+    float* hs[2] = {q + 3 * H * W, q + 4 * H * W};
+    float* unused = q + 5 * H * W;  // 5 rows
     const float* bi = bip + m * 3 * H;
     const float* bh = bhp + m * 3 * H;
     for (int64_t t = 0; t < T; ++t) {
-      const float* g = gxp + m * 3 * H * TB + t * B + b0;
-      float* s = sp + m * H * TB + t * B + b0;
-      float* sv = svp + m * 4 * H * TB + t * B + b0;
-      // q = W_hh h_{t-1}: [3H, H] x [H, w]
-      if (t > 0) rows_matmul(w, 3 * H, H, whp + m * 3 * H * H, H, 1, hs, w, nullptr, qm);
+      const float* h_prev = hs[(t + 1) % 2];
+      float* h = hs[t % 2];
+      gather_step(xp, m, t, b0, w, D, stride, xs);
+      if (xtp) {
+        for (int64_t d = 0; d < D; ++d)
+          std::copy(xs + d * w, xs + (d + 1) * w, xtp + (m * D + d) * TB + t * B + b0);
+      }
+      // gx = W_ih x_t: [3H, D] x [D, w]; q = W_hh h_{t-1}: [3H, H] x [H, w]
+      rows_matmul(w, 3 * H, D, wip + m * 3 * H * D, D, 1, xs, w, nullptr, gx);
+      if (t > 0) rows_matmul(w, 3 * H, H, whp + m * 3 * H * H, H, 1, h_prev, w, nullptr, q);
+      float* s = sp ? sp + m * H * TB + t * B + b0 : nullptr;
+      float* sv = svp ? svp + m * 4 * H * TB + t * B + b0 : nullptr;
       for (int64_t j = 0; j < H; ++j) {
         GruRowIn in;
-        in.gx_r = g + j * TB;
-        in.gx_z = g + (H + j) * TB;
-        in.gx_n = g + (2 * H + j) * TB;
-        in.q_r = t > 0 ? qm + j * w : zp;
-        in.q_z = t > 0 ? qm + (H + j) * w : zp;
-        in.q_n = t > 0 ? qm + (2 * H + j) * w : zp;
-        in.h_prev = t > 0 ? s - B + j * TB : zp;
+        in.gx_r = gx + j * w;
+        in.gx_z = gx + (H + j) * w;
+        in.gx_n = gx + (2 * H + j) * w;
+        in.q_r = t > 0 ? q + j * w : zp;
+        in.q_z = t > 0 ? q + (H + j) * w : zp;
+        in.q_n = t > 0 ? q + (2 * H + j) * w : zp;
+        in.h_prev = t > 0 ? h_prev + j * w : zp;
         in.bias_r = bi[j] + bh[j];
         in.bias_z = bi[H + j] + bh[H + j];
         in.bias_in = bi[2 * H + j];
         in.bias_hn = bh[2 * H + j];
         GruRowOut out;
-        out.r = sv + j * TB;
-        out.z = sv + (H + j) * TB;
-        out.n = sv + (2 * H + j) * TB;
-        out.hn = sv + (3 * H + j) * TB;
-        out.h = s + j * TB;
-        out.h_next = hs + j * w;
+        out.r = sv ? sv + j * TB : unused;
+        out.z = sv ? sv + (H + j) * TB : unused + W;
+        out.n = sv ? sv + (2 * H + j) * TB : unused + 2 * W;
+        out.hn = sv ? sv + (3 * H + j) * TB : unused + 3 * W;
+        out.h = s ? s + j * TB : unused + 4 * W;
+        out.h_next = h + j * w;
         gru_row_forward(w, in, out);
       }
     }
+    const float* h_last = hs[(T - 1) % 2];
+    for (int64_t b = 0; b < w; ++b)
+      for (int64_t j = 0; j < H; ++j) lp[(m * B + b0 + b) * H + j] = h_last[j * w + b];
   };
   const int64_t grain = chunks.count > 1 ? 1 : member_grain(M, 3 * H * B);
   at::parallel_for(0, units, grain, [&](int64_t begin, int64_t end) {
     for (int64_t u = begin; u < end; ++u) run_unit(u);
   });
-  Tensor last = states.select(2, T - 1).transpose(1, 2).contiguous();
   return {states, saved, xt, last};
 }
 

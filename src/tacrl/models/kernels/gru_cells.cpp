@@ -40,8 +40,10 @@ static inline float sigmoid(float a) { return 1.0f / (1.0f + exp_saturated(-a));
 static inline float tanh_from_exp(float a) { return 1.0f - 2.0f / (1.0f + exp_saturated(2.0f * a)); }
 
 // One register of floats, as a gcc vector type: 16 lanes with AVX-512, 8 with AVX2, 4 otherwise
-// (SSE, or whatever the target has). Blocks of R = 4 output rows by V registers of batch
-// entries keep R * V accumulators in registers: 16 of AVX-512's 32, 8 of AVX2's / SSE's 16.
+// (SSE, or whatever the target has). Blocks of R = 6 output rows (then 4, then 1 for the rest)
+// by V registers of batch entries keep R * V accumulators in registers: 24 of AVX-512's 32, 12
+// of AVX2's / SSE's 16 (6 rows: 1.03-1.06x faster than 4 on an AVX2 EPYC, same bits: each
+// output keeps its own sum in the same order).
 #if defined(__AVX512F__)
 constexpr int kLanes = 16, kVectors = 4;
 #elif defined(__AVX__)
@@ -97,6 +99,7 @@ static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t
 void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
                  const float* in, int64_t in_stride, const float* init, float* out) {
   int64_t i = 0;
+  for (; i + 6 <= rows; i += 6) matmul_rows<6>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
   for (; i + 4 <= rows; i += 4) matmul_rows<4>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
   for (; i < rows; ++i) matmul_rows<1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
 }
