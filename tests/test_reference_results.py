@@ -6,7 +6,11 @@ the single-run speed-ups of ``benchmarks/README.md`` (git 7523f3c); the three GR
 re-recorded after the leaner GRU recurrence, a stated change of numerics (at most 2.1e-6
 relative on their logged quantities, 6e-9 on returns), and again when the fused GRU kernel
 became the default (``3rl`` against ``3rl-python-gru``, which keeps the written-out
-recurrence's numbers: at most 2.1e-6 relative, 1.8e-9 on returns). On the machine kind that
+recurrence's numbers: at most 2.1e-6 relative, 1.8e-9 on returns). The three fused-kernel cases
+(``3rl``, ``3rl-sequential``, ``mtl-rnn``) were re-recorded on an AVX2 EPYC (so they carry its
+fingerprint) when the kernel's backward pass began to sum the weight gradients itself, in
+fixed units of 64 windows (at most 2.1e-6 relative from the numbers before, which an AVX-512
+Xeon had recorded). On the machine kind that
 recorded them (same
 CPU model, instruction set level and torch version) they must agree bit for bit. Elsewhere the
 matrix kernels may take other code paths and round differently, which a few hundred updates

@@ -129,8 +129,8 @@ def test_fused_kernel_gives_the_same_bits_on_one_thread_and_on_two(
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            states, saved, xt, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
-            grads = kernel.backward(grad_states, grad_last, w_ih, w_hh, states, saved, xt, True)
+            states, saved, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
+            grads = kernel.backward(grad_states, grad_last, w_ih, w_hh, states, saved, x, True)
             results.append([states, saved, last, *grads])
     finally:
         torch.set_num_threads(previous)
@@ -185,9 +185,10 @@ def test_fused_kernel_acting_path_equals_the_training_path() -> None:
 def test_fused_kernel_passes_without_gradients_and_strided_windows_give_the_same_bits(
     batch: int,
 ) -> None:
-    """The kernel gathers each step's inputs itself, from x with any strides, and a pass for no
+    """The kernel reads the windows with any strides (forward and backward), and a pass for no
     backward keeps nothing but the last state: both must give exactly the training pass's
-    numbers (the batch of a Meta-World update, 1028, splits into column chunks)."""
+    numbers (the batch of a Meta-World update, 1028, splits into column chunks and 17 backward
+    units, the last one of 4 windows)."""
     g = torch.Generator().manual_seed(batch)
     H, T, D = 30, 6, 11
     x = torch.randn(1, batch, T, D, generator=g)
@@ -195,18 +196,20 @@ def test_fused_kernel_passes_without_gradients_and_strided_windows_give_the_same
     w_hh = torch.randn(1, 3 * H, H, generator=g) * 0.3
     b_ih, b_hh = (torch.randn(1, 3 * H, generator=g) * 0.1 for _ in range(2))
     kernel = fused_gru._kernel()
-    states, saved, xt, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
-    assert torch.equal(xt, x.permute(0, 3, 2, 1))
+    states, saved, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
+    grad_last = torch.randn(1, batch, H, generator=g)
+    grads = kernel.backward(None, grad_last, w_ih, w_hh, states, saved, x, True)
     time_major = x.transpose(1, 2).contiguous().transpose(1, 2)  # [M, B, T, D], strided
     strided = kernel.forward(time_major, w_ih, w_hh, b_ih, b_hh, True, True)
-    for ours, theirs in zip(strided, (states, saved, xt, last), strict=True):
+    for ours, theirs in zip(strided, (states, saved, last), strict=True):
         assert torch.equal(ours, theirs)
-    no_grad_states, no_saved, no_xt, no_grad_last = kernel.forward(
-        x, w_ih, w_hh, b_ih, b_hh, False, True
-    )
+    strided_grads = kernel.backward(None, grad_last, w_ih, w_hh, states, saved, time_major, True)
+    for ours, theirs in zip(strided_grads, grads, strict=True):
+        assert torch.equal(ours, theirs)
+    no_grad_states, no_saved, no_grad_last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, False, True)
     assert torch.equal(no_grad_states, states) and torch.equal(no_grad_last, last)
-    assert no_saved.numel() == 0 and no_xt.numel() == 0
-    states_left_out, _, _, only_last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, False, False)
+    assert no_saved.numel() == 0
+    states_left_out, _, only_last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, False, False)
     assert states_left_out.numel() == 0 and torch.equal(only_last, last)
 
 

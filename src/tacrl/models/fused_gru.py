@@ -12,9 +12,11 @@ from a zero state, to rounding (about 1e-7; ``tanh`` is evaluated as ``1 - 2 / (
 and the exponentials by the kernel's own vectorised polynomial, saturated beyond float's range,
 NaN-propagating; tested against ``nn.GRU`` to 1e-5, for inputs up to 1e30). Results
 are deterministic: no atomics, members split over threads never share outputs. With fewer
-members than threads (a single run), each member's windows are split into column chunks on
-separate threads where that pays (from about 128 windows at context 30); a window's arithmetic
-is the same whatever chunk holds it, so the bits do not depend on the thread count (tested).
+members than threads (a single run), the forward pass splits each member's windows into column
+chunks on separate threads where that pays (from about 128 windows at context 30), and a
+window's arithmetic is the same whatever chunk holds it; the backward pass runs in fixed units
+of 64 windows, each summing its own weight gradients, added up in unit order. So the bits do
+not depend on the thread count (tested).
 
 How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run calls
 it with ``M = 1``; under ``torch.func.vmap`` (populations, per-sample gradients) the
@@ -222,8 +224,8 @@ def _kernel_backward(
     grad_states: Tensor | None, grad_last: Tensor | None, saved: tuple[Tensor, ...], need_dx: bool
 ) -> tuple[Tensor | None, ...]:
     """The gradients of ``(x, w_ih, w_hh, b_ih, b_hh)`` from those of the states and of the last
-    state (``saved``: the forward pass's ``w_ih, w_hh, states, saved gates, xt``); that of ``x``
-    only if ``need_dx`` (a window of data needs none; a second layer's input does)."""
+    state (``saved``: ``w_ih, w_hh``, the forward pass's states and saved gates, and ``x``); that
+    of ``x`` only if ``need_dx`` (a window of data needs none; a second layer's input does)."""
     if grad_states is None and grad_last is None:
         return None, None, None, None, None
     if _wrapped(grad_states, grad_last, *saved):
@@ -245,16 +247,16 @@ class _Forward(torch.autograd.Function):
     @staticmethod
     def forward(  # type: ignore[override]
         ctx: Any, x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
-        ctx.mark_non_differentiable(saved, xt)
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        states, saved, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
+        ctx.mark_non_differentiable(saved)
         ctx.set_materialize_grads(False)  # no zero tensors for outputs a caller does not use
-        ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
-        return states, saved, xt, last
+        ctx.save_for_backward(w_ih, w_hh, states, saved, x)
+        return states, saved, last
 
     @staticmethod
     def backward(
-        ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
+        ctx: Any, grad_states: Tensor | None, _saved: Any, grad_last: Tensor | None
     ) -> Any:
         return _kernel_backward(grad_states, grad_last, ctx.saved_tensors, ctx.needs_input_grad[0])
 
@@ -271,11 +273,11 @@ class _Backward(torch.autograd.Function):
         w_hh: Tensor,
         states: Tensor,
         saved: Tensor,
-        xt: Tensor,
+        x: Tensor,
         need_dx: bool,
     ) -> tuple[Tensor | None, ...]:
         return tuple(
-            _kernel().backward(grad_states, grad_last, w_ih, w_hh, states, saved, xt, need_dx)
+            _kernel().backward(grad_states, grad_last, w_ih, w_hh, states, saved, x, need_dx)
         )
 
     @staticmethod
@@ -306,21 +308,21 @@ class _TransformableForward(torch.autograd.Function):
     @staticmethod
     def forward(  # type: ignore[override]
         x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
-        return states, saved, xt, last
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        states, saved, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
+        return states, saved, last
 
     @staticmethod
     def setup_context(ctx: Any, inputs: Any, output: Any) -> None:
-        _, w_ih, w_hh, _, _ = inputs
-        states, saved, xt, _ = output
-        ctx.mark_non_differentiable(saved, xt)
+        x, w_ih, w_hh, _, _ = inputs
+        states, saved, _ = output
+        ctx.mark_non_differentiable(saved)
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
+        ctx.save_for_backward(w_ih, w_hh, states, saved, x)
 
     @staticmethod
     def backward(
-        ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
+        ctx: Any, grad_states: Tensor | None, _saved: Any, grad_last: Tensor | None
     ) -> Any:
         return _kernel_backward(grad_states, grad_last, ctx.saved_tensors, ctx.needs_input_grad[0])
 
@@ -328,7 +330,7 @@ class _TransformableForward(torch.autograd.Function):
     def vmap(info: Any, in_dims: Any, *args: Tensor) -> Any:
         folded = [_fold(a, d, info.batch_size) for a, d in zip(args, in_dims, strict=True)]
         outs = _TransformableForward.apply(*folded)
-        return tuple(_unfold(o, info.batch_size) for o in outs), (0, 0, 0, 0)
+        return tuple(_unfold(o, info.batch_size) for o in outs), (0, 0, 0)
 
 
 # For torch.compile (sac.compile): dynamo cannot trace the C++ call inside the Functions above,
@@ -338,33 +340,24 @@ class _TransformableForward(torch.autograd.Function):
 # The names carry a version: torch's on-disk compile caches (Inductor's, AOTAutograd's) know a
 # custom op by its name only, so a graph cached before a change of an op's arguments or output
 # layout would call the new op as the old one; a new version makes new names.
-@torch.library.custom_op("tacrl::fused_gru_forward_v2", mutates_args=())
+@torch.library.custom_op("tacrl::fused_gru_forward_v3", mutates_args=())
 def _forward_op(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    states, saved, xt, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
-    if xt.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
-        # A second layer's input (the first layer's states) is already feature-major, so the
-        # kernel's xt is x itself; a custom op's outputs may not alias its inputs.
-        xt = xt.clone()
-    return states, saved, xt, last
+) -> tuple[Tensor, Tensor, Tensor]:
+    states, saved, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
+    return states, saved, last
 
 
 @_forward_op.register_fake
 def _forward_shapes(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    M, B, T, D = x.shape
+) -> tuple[Tensor, Tensor, Tensor]:
+    M, B, T, _ = x.shape
     H = w_hh.shape[2]
-    return (
-        x.new_empty(M, H, T, B),
-        x.new_empty(M, 4 * H, T, B),
-        x.new_empty(M, D, T, B),
-        x.new_empty(M, B, H),
-    )
+    return x.new_empty(M, H, T, B), x.new_empty(M, 4 * H, T, B), x.new_empty(M, B, H)
 
 
-@torch.library.custom_op("tacrl::fused_gru_backward_v2", mutates_args=())
+@torch.library.custom_op("tacrl::fused_gru_backward_v3", mutates_args=())
 def _backward_op(
     grad_states: Tensor | None,
     grad_last: Tensor | None,
@@ -372,15 +365,15 @@ def _backward_op(
     w_hh: Tensor,
     states: Tensor,
     saved: Tensor,
-    xt: Tensor,
+    x: Tensor,
     need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The kernel's backward pass; without ``need_dx``, an empty tensor in place of ``dx`` (a
     custom op's outputs are tensors)."""
     dx, dw_ih, dw_hh, db_ih, db_hh = _kernel().backward(
-        grad_states, grad_last, w_ih, w_hh, states, saved, xt, need_dx
+        grad_states, grad_last, w_ih, w_hh, states, saved, x, need_dx
     )
-    return dx if need_dx else xt.new_empty(0), dw_ih, dw_hh, db_ih, db_hh
+    return dx if need_dx else x.new_empty(0), dw_ih, dw_hh, db_ih, db_hh
 
 
 @_backward_op.register_fake
@@ -391,12 +384,12 @@ def _backward_shapes(
     w_hh: Tensor,
     states: Tensor,
     saved: Tensor,
-    xt: Tensor,
+    x: Tensor,
     need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    M, D, T, B = xt.shape
+    M, B, T, D = x.shape
     return (  # dx: the kernel's [M, D, T, B] buffer, permuted
-        xt.new_empty(M, D, T, B).permute(0, 3, 2, 1) if need_dx else xt.new_empty(0),
+        x.new_empty(M, D, T, B).permute(0, 3, 2, 1) if need_dx else x.new_empty(0),
         torch.empty_like(w_ih),
         torch.empty_like(w_hh),
         w_ih.new_empty(M, w_ih.shape[1]),
@@ -405,13 +398,13 @@ def _backward_shapes(
 
 
 def _op_setup_context(ctx: Any, inputs: Any, output: Any) -> None:
-    _, w_ih, w_hh, _, _ = inputs
-    states, saved, xt, _ = output
-    ctx.save_for_backward(w_ih, w_hh, states, saved, xt)
+    x, w_ih, w_hh, _, _ = inputs
+    states, saved, _ = output
+    ctx.save_for_backward(w_ih, w_hh, states, saved, x)
 
 
 def _op_backward(
-    ctx: Any, grad_states: Tensor | None, _saved: Any, _xt: Any, grad_last: Tensor | None
+    ctx: Any, grad_states: Tensor | None, _saved: Any, grad_last: Tensor | None
 ) -> tuple[Tensor | None, ...]:
     need_dx = ctx.needs_input_grad[0]
     dx, *weights = _backward_op(grad_states, grad_last, *ctx.saved_tensors, need_dx)
@@ -429,11 +422,11 @@ def gru_layer(
     Same contract as the written-out ``encoders._gru_layer``."""
     args = (x[None], w_ih[None], w_hh[None], b_ih[None], b_hh[None])
     if torch.compiler.is_compiling():  # sac.compile: the kernel as one node of the graph
-        states, _, _, last = _forward_op(*args)
+        states, _, last = _forward_op(*args)
     elif _wrapped(*args):  # vmap / grad of torch.func (populations, per-sample gradients)
-        states, _, _, last = _TransformableForward.apply(*args)
+        states, _, last = _TransformableForward.apply(*args)
     elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
-        states, _, _, last = _Forward.apply(*args)
+        states, _, last = _Forward.apply(*args)
     else:  # acting and targets: no autograd node, nothing kept for a backward pass
-        states, _, _, last = _kernel().forward(*args, False, keep_sequence)
+        states, _, last = _kernel().forward(*args, False, keep_sequence)
     return states[0].permute(2, 1, 0) if keep_sequence else last[0]

@@ -2,7 +2,8 @@
 // for M independent weight sets at once (M = 1 for a single run, the population size under
 // vmap). Tensors are feature-major, [M, features, T, B], so each time step of a member is the
 // input and hidden projections (gru_cells.cpp's register-blocked matmul) plus one pass of the
-// row kernels over contiguous rows; torch's matmuls do only the weight gradients.
+// row kernels over contiguous rows, and backward the same in reverse with the weight gradients
+// summed step by step by the same matmul. No ATen matmul runs.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
@@ -38,14 +39,20 @@ int64_t member_grain(int64_t M, int64_t work_per_member) {
   return std::max<int64_t>(1, std::min<int64_t>(M, (min_work + work_per_member - 1) / work_per_member));
 }
 
-// Column chunks. With fewer members than threads (a single run: M = 1), each member's B windows
-// are split into chunks of columns that run on separate threads through the whole window: the
+// Column chunks of the forward pass. With fewer members than threads (a single run: M = 1),
+// each member's B windows are split into chunks of columns that run on separate threads through
+// the whole window: the
 // windows are independent, and a window's arithmetic does not depend on the chunk that holds it
 // (the row kernels and the matmul of gru_cells.cpp treat every column alone, in the same order,
 // and chunks start at multiples of the matmul's block width, so a column keeps its place in its
 // register blocks too), so the results are the same bits whatever the split (tested). Only
 // where a chunk has enough work to pay for a second thread: W_hh's multiply-adds of a step.
 constexpr int64_t kMinChunkWork = 120'000;
+
+// Windows per unit of the backward pass (see gru_backward): a multiple of every register block
+// width, and small enough for the 17 units of a Meta-World batch (1028) to share two threads
+// evenly.
+constexpr int64_t kGradColumns = 64;
 
 struct Chunks {
   int64_t count, width;  // chunks per member, columns per chunk (the last may be narrower)
@@ -66,34 +73,6 @@ Chunks column_chunks(int64_t M, int64_t B, int64_t H) {
   return {(B + width - 1) / width, width};
 }
 
-// Runs the enclosed ATen calls (the projections and weight gradients) on one thread when the
-// layer is small: then two threads cost more than they give, as the second core must first
-// fetch operands that sit in the first one's cache (measured, 2-core Xeon, H 30, T 8: a
-// backward pass of 128 windows 340 us with two threads, 224 with one; 256 windows 566 vs 462;
-// from about 512 windows, or H 64 x T 16, two threads win). Members that parallel_for splits
-// over threads keep them. at::set_num_threads is process-wide and cheap (0.2 us a pair).
-class SmallLayerOnOneThread {
- public:
-  SmallLayerOnOneThread(int64_t M, int64_t B, int64_t T, int64_t H)
-      : previous_(at::get_num_threads()) {
-    const bool members_split = member_grain(M, 3 * H * B) < M;
-    const bool small = M * 3 * H * H * T * B < 8'000'000;  // multiply-adds of W_hh over the window
-    restore_ = previous_ > 1 && small && !members_split;
-    if (restore_) at::set_num_threads(1);
-  }
-  ~SmallLayerOnOneThread() {
-    if (restore_) at::set_num_threads(previous_);
-  }
-  SmallLayerOnOneThread(const SmallLayerOnOneThread&) = delete;
-  SmallLayerOnOneThread& operator=(const SmallLayerOnOneThread&) = delete;
-
- private:
-  int previous_;
-  bool restore_;
-};
-
-}  // namespace
-
 // Step t's inputs of columns [b0, b0 + w) of member m, feature-major: xs[d * w + b] = x[m, b0 + b,
 // t, d] (x: [M, B, T, D] with any strides), by blocks of 16 windows so that the rows read stay
 // in the L1 cache.
@@ -110,11 +89,12 @@ void gather_step(const float* x, int64_t m, int64_t t, int64_t b0, int64_t w, in
   }
 }
 
+}  // namespace
+
 // x: [M, B, T, D] (any strides); w_ih: [M, 3H, D]; w_hh: [M, 3H, H]; b_ih, b_hh: [M, 3H].
-// Returns the states [M, H, T, B], the saved gates [M, 4H, T, B] (r, z, n, W_hn h + b_hn) and
-// x feature-major [M, D, T, B] (for the weight gradient), each only when asked for (else an
-// empty tensor): the backward pass needs all three (for_backward), a next layer the states
-// (keep_states); and the last state [M, B, H].
+// Returns the states [M, H, T, B] and the saved gates [M, 4H, T, B] (r, z, n, W_hn h + b_hn),
+// each only when asked for (else an empty tensor): the backward pass needs both
+// (for_backward), a next layer the states (keep_states); and the last state [M, B, H].
 //
 // Each step's input projection W_ih x_t is computed in the time loop, per column chunk, by the
 // same register-blocked matmul as the hidden one, from the step's inputs gathered into a
@@ -134,10 +114,6 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   const Chunks chunks = column_chunks(M, B, H);
   const int64_t units = M * chunks.count, W = chunks.width;
   const auto options = x_in.options();
-  // A next layer's input (a layer's states, permuted) is already feature-major: then xt is x.
-  const Tensor x_fm = x_in.permute({0, 3, 2, 1});
-  const bool x_is_fm = x_fm.is_contiguous();
-  Tensor xt = for_backward ? (x_is_fm ? x_fm : at::empty({M, D, T, B}, options)) : at::empty({0}, options);
   Tensor states = keep_states ? at::empty({M, H, T, B}, options) : at::empty({0}, options);
   Tensor saved = for_backward ? at::empty({M, 4 * H, T, B}, options) : at::empty({0}, options);
   Tensor last = at::empty({M, B, H}, options);
@@ -158,7 +134,6 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   const float* bhp = b_hh.data_ptr<float>();
   float* sp = keep_states ? states.data_ptr<float>() : nullptr;
   float* svp = for_backward ? saved.data_ptr<float>() : nullptr;
-  float* xtp = for_backward && !x_is_fm ? xt.data_ptr<float>() : nullptr;
   float* lp = last.data_ptr<float>();
   // Unit u: member u / chunks.count, its columns [b0, b0 + w), through every time step.
   auto run_unit = [&](int64_t u) {
@@ -175,10 +150,6 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
       const float* h_prev = hs[(t + 1) % 2];
       float* h = hs[t % 2];
       gather_step(xp, m, t, b0, w, D, stride, xs);
-      if (xtp) {
-        for (int64_t d = 0; d < D; ++d)
-          std::copy(xs + d * w, xs + (d + 1) * w, xtp + (m * D + d) * TB + t * B + b0);
-      }
       // gx = W_ih x_t: [3H, D] x [D, w]; q = W_hh h_{t-1}: [3H, H] x [H, w]
       rows_matmul(w, 3 * H, D, wip + m * 3 * H * D, D, 1, xs, w, nullptr, gx);
       if (t > 0) rows_matmul(w, 3 * H, H, whp + m * 3 * H * H, H, 1, h_prev, w, nullptr, q);
@@ -215,72 +186,78 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   at::parallel_for(0, units, grain, [&](int64_t begin, int64_t end) {
     for (int64_t u = begin; u < end; ++u) run_unit(u);
   });
-  return {states, saved, xt, last};
+  return {states, saved, last};
 }
 
 // grad_states: [M, H, T, B] (dL/d states) and grad_last: [M, B, H] (dL/d last state), either
-// may be absent. Returns the gradients of x ([M, B, T, D]; undefined unless need_dx: a window
-// of data needs none, and at the Meta-World preset's 44 features it is a fifth of the pass),
-// w_ih, w_hh, b_ih and b_hh.
+// may be absent; x: the layer's input [M, B, T, D] (any strides), states and saved: what the
+// forward pass kept. Returns the gradients of x ([M, B, T, D]; undefined unless need_dx: a
+// window of data needs none), w_ih, w_hh, b_ih and b_hh.
 //
-// Member by member: the recurrence writes a member's gate gradients into scratch (its column
-// chunks on separate threads, see column_chunks), and the member's weight gradients are
-// computed from it at once, while it is still in the cache (members split over threads: see
-// below). Over all members at once (every time step of every member, then one batched matmul
-// of each weight gradient) a 32-member population (B 128, H 30, T 8) wrote about 24 MB of gate
-// gradients and read them back, and its backward pass took 2x what 32 lone members' took.
-// The matmuls are the same per member, so a member's gradients are those of a single run.
+// Units of kGradColumns windows: each runs its columns' recurrence from the last step back
+// and adds each step's weight gradients (dW_ih += dgx_t x_t^T, dW_hh += dq_t h_{t-1}^T, and
+// the bias sums) into its own accumulators while the step's gate gradients are in the cache,
+// through gru_cells.cpp's register-blocked matmul with the accumulators as its initial value;
+// the units' sums are then added per member in unit order. No [3H, T, B] gate gradients go
+// through memory, no ATen matmul runs (MKL reached about 60% of one core's peak on these long,
+// thin products), and as the units are fixed blocks of columns, not the threads' shares, every
+// sum runs in the same order whatever the thread count: the gradients are the same bits on
+// one thread and on many, and a population member's are those of its single run.
 std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
                                  const c10::optional<Tensor>& grad_last_in, const Tensor& w_ih_in,
                                  const Tensor& w_hh_in, const Tensor& states, const Tensor& saved,
-                                 const Tensor& xt, bool need_dx) {
+                                 const Tensor& x, bool need_dx) {
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const int64_t M = states.size(0), H = states.size(1), T = states.size(2), B = states.size(3);
-  const int64_t D = xt.size(1), TB = T * B;
-  const Chunks chunks = column_chunks(M, B, H);
-  const int64_t W = chunks.width;
+  const int64_t D = x.size(3), TB = T * B;
   const bool has_states = grad_states_in.has_value() && grad_states_in->defined();
   const bool has_last = grad_last_in.has_value() && grad_last_in->defined();
   const auto options = states.options();
   const Tensor grad_states = has_states ? grad_states_in->contiguous() : Tensor();
   const Tensor grad_last = has_last ? grad_last_in->contiguous() : Tensor();
   Tensor dxt = need_dx ? at::empty({M, D, T, B}, options) : Tensor();
-  Tensor dw_ih = at::empty({M, 3 * H, D}, options);
-  Tensor dw_hh = at::empty({M, 3 * H, H}, options);
-  Tensor db_ih = at::empty({M, 3 * H}, options);
-  Tensor db_hn = at::empty({M, H}, options);
-  // A member's gate gradients [3H, T, B] (input side, and hidden side for dW_hh); per step and
-  // column chunk, dL/dh_t through h_{t+1} (the carry), the part through h_t = n + z (h_{t-1} - n),
-  // and dq_t again in contiguous rows (for this step's matmul). One slot for members one after
-  // another; one per member when parallel_for splits them over threads.
-  const int64_t grain = member_grain(M, 3 * H * B);
-  const bool split = grain < M && at::get_num_threads() > 1;
-  const int64_t slots = split ? M : 1;
-  Tensor dgx = at::empty({slots, 3 * H, T, B}, options);
-  Tensor dq = at::empty({slots, 3 * H, T, B}, options);
-  Tensor carry = at::empty({slots * chunks.count, H, W}, options);
-  Tensor direct = at::empty({slots * chunks.count, H, W}, options);
-  Tensor dq_step = at::empty({slots * chunks.count, 3 * H, W}, options);
+  // The accumulators' rows: x_t's D features (h_{t-1}'s H) then a column of ones, whose
+  // product is the bias gradient, padded to whole vector registers with zero columns.
+  const int64_t lanes = rows_matmul_lanes();
+  const int64_t Dp = (D + 1 + lanes - 1) / lanes * lanes, Hp = (H + 1 + lanes - 1) / lanes * lanes;
+  const int64_t G = kGradColumns, per_member = (B + G - 1) / G, units = M * per_member;
+  // Per unit: the step's gate gradients [r; z; n; r * n-gradient] (4H rows), dL/dh_t through
+  // h_{t+1} (the carry), the part through h_t = n + z (h_{t-1} - n), x_t and h_{t-1} window by
+  // window (x_t^T, h_{t-1}^T with the ones column), and dx_t.
+  const int64_t per_unit = (4 * H + 2 * H + (need_dx ? D : 0)) * G + G * (Dp + Hp);
+  Tensor scratch = at::empty({units, per_unit}, options);
+  Tensor acc = at::zeros({units, 3 * H * (Dp + Hp)}, options);
   const Tensor zero = at::zeros({B}, options);
+  const int64_t stride[4] = {x.stride(0), x.stride(1), x.stride(2), x.stride(3)};
+  const float* xp = x.data_ptr<float>();
   const float* gsp = has_states ? grad_states.data_ptr<float>() : nullptr;
   const float* glp = has_last ? grad_last.data_ptr<float>() : nullptr;
   const float* sp = states.data_ptr<float>();
   const float* svp = saved.data_ptr<float>();
+  const float* wip = w_ih.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
   const float* zp = zero.data_ptr<float>();
-  // Member m's columns [b0, b0 + w) of chunk c, every step from the last back.
-  auto recurrence = [&](int64_t m, int64_t slot, int64_t c) {
-    const int64_t b0 = c * W, w = std::min(B, b0 + W) - b0;
-    const int64_t scratch = slot * chunks.count + c;
-    float* dg = dgx.data_ptr<float>() + slot * 3 * H * TB + b0;
-    float* dqm = dq.data_ptr<float>() + slot * 3 * H * TB + b0;
-    float* cr = carry.data_ptr<float>() + scratch * H * W;
-    float* dir = direct.data_ptr<float>() + scratch * H * W;
-    float* dqs = dq_step.data_ptr<float>() + scratch * 3 * H * W;
+  float* dxp = need_dx ? dxt.data_ptr<float>() : nullptr;
+  auto run_unit = [&](int64_t u) {
+    const int64_t m = u / per_member, b0 = (u % per_member) * G;
+    const int64_t w = std::min(B, b0 + G) - b0;
+    float* dg = scratch.data_ptr<float>() + u * per_unit;  // rows of w entries
+    float* cr = dg + 4 * H * w;
+    float* dir = cr + H * w;
+    float* xT = dir + H * w;  // [w, Dp]
+    float* hT = xT + w * Dp;  // [w, Hp]
+    float* dxs = hT + w * Hp;
+    float* acc_ih = acc.data_ptr<float>() + u * 3 * H * (Dp + Hp);  // [3H, Dp]
+    float* acc_hh = acc_ih + 3 * H * Dp;                            // [3H, Hp]
+    std::fill(xT, xT + w * (Dp + Hp), 0.0f);
+    for (int64_t c = 0; c < w; ++c) {
+      xT[c * Dp + D] = 1.0f;
+      hT[c * Hp + H] = 1.0f;
+    }
     if (has_last) {  // dL/dh_{T-1} from the last state, as if carried from a step T
       const float* gl = glp + m * B * H;
       for (int64_t j = 0; j < H; ++j)
-        for (int64_t b = 0; b < w; ++b) cr[j * w + b] = gl[(b0 + b) * H + j];
+        for (int64_t c = 0; c < w; ++c) cr[j * w + c] = gl[(b0 + c) * H + j];
     }
     for (int64_t t = T - 1; t >= 0; --t) {
       const float* s = sp + m * H * TB + t * B + b0;
@@ -297,74 +274,65 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
         in.grad_state = has_states ? gs + j * TB : zp;
         in.grad_carry = carried ? cr + j * w : zp;
         GruRowGradOut out;
-        out.dgx_r = dg + j * TB + t * B;
-        out.dgx_z = dg + (H + j) * TB + t * B;
-        out.dgx_n = dg + (2 * H + j) * TB + t * B;
-        out.dq_r = dqm + j * TB + t * B;
-        out.dq_z = dqm + (H + j) * TB + t * B;
-        out.dq_n = dqm + (2 * H + j) * TB + t * B;
-        out.dq_r_step = dqs + j * w;
-        out.dq_z_step = dqs + (H + j) * w;
-        out.dq_n_step = dqs + (2 * H + j) * w;
+        out.dgx_r = dg + j * w;
+        out.dgx_z = dg + (H + j) * w;
+        out.dgx_n = dg + (2 * H + j) * w;
+        out.dq_n = dg + (3 * H + j) * w;
         out.direct = dir + j * w;
         gru_row_backward(w, in, out);
       }
-      // dL/dh_{t-1} = direct + W_hh^T dq_t: [H, 3H] x [3H, w]
-      if (t > 0) rows_matmul(w, H, 3 * H, whp + m * 3 * H * H, 1, H, dqs, w, dir, cr);
-    }
-  };
-  // The weight gradients of member m, each one matmul over its (t, b) columns.
-  auto weight_gradients = [&](int64_t m, int64_t slot) {
-    const SmallLayerOnOneThread threads(M, B, T, H);
-    const Tensor dg2 = dgx[slot].view({3 * H, TB});
-    const Tensor dq2 = dq[slot].view({3 * H, TB});
-    Tensor dw_ih_m = dw_ih[m], dw_hh_m = dw_hh[m], db_ih_m = db_ih[m], db_hn_m = db_hn[m];
-    at::mm_out(dw_ih_m, dg2, xt[m].view({D, TB}).t());
-    if (T > 1) {  // dW_hh = sum over t >= 1 of dq_t h_{t-1}^T
-      at::mm_out(dw_hh_m, dq2.narrow(1, B, TB - B),
-                 states[m].view({H, TB}).narrow(1, 0, TB - B).t());
-    } else {
-      dw_hh_m.zero_();
-    }
-    if (need_dx) {
-      Tensor dx_m = dxt[m].view({D, TB});
-      at::mm_out(dx_m, w_ih[m].t(), dg2);
-    }
-    at::sum_out(db_ih_m, dg2, 1);
-    at::sum_out(db_hn_m, dq2.narrow(0, 2 * H, H), 1);
-  };
-  if (split) {  // the recurrences on all threads, then each weight gradient as one bmm (per
-                // member matmuls on two threads were slower: M 8, 2.1 vs 3.0 ms a pass)
-    const int64_t units = M * chunks.count;
-    at::parallel_for(0, units, chunks.count > 1 ? 1 : grain, [&](int64_t begin, int64_t end) {
-      for (int64_t u = begin; u < end; ++u) {
-        const int64_t m = u / chunks.count;
-        recurrence(m, m, u % chunks.count);
+      // dW_ih (and b_ih's gradient) += [dgx_r; dgx_z; dgx_n] [x_t | 1]: [3H, w] x [w, Dp]
+      const float* xm = xp + m * stride[0] + t * stride[2] + b0 * stride[1];
+      for (int64_t c = 0; c < w; ++c)
+        for (int64_t d = 0; d < D; ++d) xT[c * Dp + d] = xm[c * stride[1] + d * stride[3]];
+      rows_matmul(Dp, 3 * H, w, dg, w, 1, xT, Dp, acc_ih, acc_ih);
+      // dW_hh += dq_t [h_{t-1} | 1] (zero at t = 0, where only b_hn's gradient gains)
+      for (int64_t c = 0; c < w; ++c)
+        for (int64_t j = 0; j < H; ++j) hT[c * Hp + j] = t > 0 ? s[j * TB + c - B] : 0.0f;
+      if (t > 0) rows_matmul(Hp, 2 * H, w, dg, w, 1, hT, Hp, acc_hh, acc_hh);
+      rows_matmul(Hp, H, w, dg + 3 * H * w, w, 1, hT, Hp, acc_hh + 2 * H * Hp,
+                  acc_hh + 2 * H * Hp);
+      if (need_dx) {  // dx_t = W_ih^T [dgx_r; dgx_z; dgx_n]: [D, 3H] x [3H, w]
+        rows_matmul(w, D, 3 * H, wip + m * 3 * H * D, 1, D, dg, w, nullptr, dxs);
+        for (int64_t d = 0; d < D; ++d)
+          std::copy(dxs + d * w, dxs + (d + 1) * w, dxp + (m * D + d) * TB + t * B + b0);
       }
-    });
-    const Tensor dg2 = dgx.view({M, 3 * H, TB});
-    at::bmm_out(dw_ih, dg2, xt.view({M, D, TB}).transpose(1, 2));
-    if (T > 1) {
-      at::bmm_out(dw_hh, dq.view({M, 3 * H, TB}).narrow(2, B, TB - B),
-                  states.view({M, H, TB}).narrow(2, 0, TB - B).transpose(1, 2));
-    } else {
-      dw_hh.zero_();
+      // dL/dh_{t-1} = direct + W_hh^T [dq_r; dq_z; dq_n] (dq_r, dq_z are dgx_r, dgx_z): two
+      // products, the second continuing the first's sums, so the same order as one.
+      if (t > 0) {
+        rows_matmul(w, H, 2 * H, whp + m * 3 * H * H, 1, H, dg, w, dir, cr);
+        rows_matmul(w, H, H, whp + m * 3 * H * H + 2 * H * H, 1, H, dg + 3 * H * w, w, cr, cr);
+      }
     }
-    if (need_dx) {
-      Tensor dx2 = dxt.view({M, D, TB});
-      at::bmm_out(dx2, w_ih.transpose(1, 2), dg2);
+  };
+  at::parallel_for(0, units, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t u = begin; u < end; ++u) run_unit(u);
+  });
+  Tensor dw_ih = at::zeros({M, 3 * H, D}, options);
+  Tensor dw_hh = at::zeros({M, 3 * H, H}, options);
+  Tensor db_ih = at::zeros({M, 3 * H}, options);
+  Tensor db_hh = at::zeros({M, 3 * H}, options);
+  float* dwi = dw_ih.data_ptr<float>();
+  float* dwh = dw_hh.data_ptr<float>();
+  float* dbi = db_ih.data_ptr<float>();
+  float* dbh = db_hh.data_ptr<float>();
+  const float* ap = acc.data_ptr<float>();
+  at::parallel_for(0, M, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t m = begin; m < end; ++m) {
+      for (int64_t c = 0; c < per_member; ++c) {  // the units in order: fixed sums
+        const float* a_ih = ap + (m * per_member + c) * 3 * H * (Dp + Hp);
+        const float* a_hh = a_ih + 3 * H * Dp;
+        for (int64_t i = 0; i < 3 * H; ++i) {
+          for (int64_t d = 0; d < D; ++d) dwi[(m * 3 * H + i) * D + d] += a_ih[i * Dp + d];
+          for (int64_t j = 0; j < H; ++j) dwh[(m * 3 * H + i) * H + j] += a_hh[i * Hp + j];
+          dbi[m * 3 * H + i] += a_ih[i * Dp + D];
+        }
+        // b_hh: the r and z gates' gradients are b_ih's; the candidate's is the sum of dq_n.
+        for (int64_t i = 0; i < 3 * H; ++i)
+          dbh[m * 3 * H + i] += i < 2 * H ? a_ih[i * Dp + D] : a_hh[i * Hp + H];
+      }
     }
-    at::sum_out(db_ih, dg2, 2);
-    at::sum_out(db_hn, dq.view({M, 3 * H, TB}).narrow(1, 2 * H, H), 2);
-  } else {  // member by member, each member's gradients straight from the cache
-    for (int64_t m = 0; m < M; ++m) {
-      at::parallel_for(0, chunks.count, 1, [&](int64_t begin, int64_t end) {
-        for (int64_t c = begin; c < end; ++c) recurrence(m, 0, c);
-      });
-      weight_gradients(m, 0);
-    }
-  }
-  Tensor db_hh = at::cat({db_ih.narrow(1, 0, 2 * H), db_hn}, 1);
+  });
   Tensor dx = need_dx ? dxt.permute({0, 3, 2, 1}) : Tensor();
   return {dx, dw_ih, dw_hh, db_ih, db_hh};
 }

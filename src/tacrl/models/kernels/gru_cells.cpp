@@ -105,6 +105,7 @@ void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t
 }
 
 int64_t rows_matmul_block() { return kLanes * kVectors; }
+int64_t rows_matmul_lanes() { return kLanes; }
 
 void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out) {
   const float* __restrict gr = in.gx_r;
@@ -150,12 +151,7 @@ void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& ou
   float* __restrict dgr = out.dgx_r;
   float* __restrict dgz = out.dgx_z;
   float* __restrict dgn = out.dgx_n;
-  float* __restrict dqr = out.dq_r;
-  float* __restrict dqz = out.dq_z;
   float* __restrict dqn = out.dq_n;
-  float* __restrict dqr_step = out.dq_r_step;
-  float* __restrict dqz_step = out.dq_z_step;
-  float* __restrict dqn_step = out.dq_n_step;
   float* __restrict direct = out.direct;
   // The rows never overlap (distinct rows of distinct tensors); gcc does not take __restrict
   // from local copies, so say it here, or it gives up on the alias checks.
@@ -169,12 +165,7 @@ void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& ou
     dgr[b] = dar;
     dgz[b] = daz;
     dgn[b] = dan;
-    dqr[b] = dar;
-    dqz[b] = daz;
     dqn[b] = dan * r;
-    dqr_step[b] = dar;
-    dqz_step[b] = daz;
-    dqn_step[b] = dan * r;
     direct[b] = g * z;
   }
 }

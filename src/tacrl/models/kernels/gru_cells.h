@@ -24,9 +24,8 @@ struct GruRowGradIn {
 
 struct GruRowGradOut {
   float *dgx_r, *dgx_z, *dgx_n;  // dL/d(input-side pre-activations)
-  float *dq_r, *dq_z, *dq_n;     // dL/d(hidden-side pre-activations), kept for dW_hh
-  float *dq_r_step, *dq_z_step, *dq_n_step;  // and again, contiguous, for this step's matmul
-  float* direct;                 // dL/dh_{t-1} through h_t = n + z (h_{t-1} - n)
+  float* dq_n;  // dL/d(W_hn h_{t-1} + b_hn); the r and z gates' hidden side is dgx_r, dgx_z
+  float* direct;  // dL/dh_{t-1} through h_t = n + z (h_{t-1} - n)
 };
 
 // out[i, :] = (init ? init[i, :] : 0) + sum_k w[i * w_i + k * w_k] * in[k, :] for i < rows, over
@@ -34,8 +33,10 @@ struct GruRowGradOut {
 // projection of one time step, a [rows x inner] by [inner x B] product.
 void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
                  const float* in, int64_t in_stride, const float* init, float* out);
-// The batch entries rows_matmul's widest register block covers (16 with AVX2, 64 with AVX-512).
+// The batch entries rows_matmul's widest register block covers (16 with AVX2, 64 with AVX-512),
+// and those of one vector register (8, 16).
 int64_t rows_matmul_block();
+int64_t rows_matmul_lanes();
 
 void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out);
 void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& out);
