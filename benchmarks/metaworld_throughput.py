@@ -2,9 +2,10 @@
 
 Measures, on the device given (``--device cpu`` or ``cuda``):
 
-1. training steps/s (one env step + one SAC update per step) of ``er``, ``er-mh`` and ``3rl`` with
-   the ``paper-metaworld`` preset (hidden [400, 400], batch 1028, history 15) on the first CW10
-   tasks, timed after the warm-up/burn-in;
+1. training steps/s (one env step + one SAC update per step) of ``er``, ``er-mh`` and ``3rl`` (and
+   on the CPU 3RL with the written-out GRU) with the ``paper-metaworld`` preset (hidden [400, 400],
+   batch 1028, history 15) on the first CW10 tasks, timed after the warm-up/burn-in in
+   interleaved blocks, so that the ratios between them are measured under the same conditions;
 2. the wall time of one full evaluation of all tasks (``eval.episodes`` per task) with the
    lockstep evaluator (one policy forward pass per step for every episode of every task) against
    the same episodes run one at a time (one forward pass per env step), in the same process;
@@ -56,19 +57,35 @@ def _config(
 
 
 def training_steps_per_s(
-    method: str, steps: int, device: str, threads: int, gru_kernel: str = "auto"
-) -> float:
-    runner = Runner(_config(method, steps, device, threads, gru_kernel), progress=False)
-    for _ in range(100):  # past warm-up and burn-in, caches warm
-        runner._train_step()
-        runner.step += 1
-    start = time.perf_counter()
-    for _ in range(steps):
-        runner._train_step()
-        runner.step += 1
-    if runner.device.type == "cuda":
-        torch.cuda.synchronize()
-    return steps / (time.perf_counter() - start)
+    variants: dict[str, tuple[str, str]], steps: int, device: str, threads: int, rounds: int = 5
+) -> dict[str, float]:
+    """Training steps/s of each variant (name: (method, model.gru_kernel)), timed after 100
+    untimed steps (past warm-up and burn-in, caches warm), all variants built first and timed
+    in ``rounds`` interleaved blocks of ``steps / rounds`` steps: a machine whose speed drifts
+    (this project's VMs move by 10-15% between minutes) slows every variant alike, so the
+    ratios between them hold."""
+    runners = {
+        name: Runner(_config(method, steps, device, threads, kernel), progress=False)
+        for name, (method, kernel) in variants.items()
+    }
+    for runner in runners.values():
+        for _ in range(100):
+            runner._train_step()
+            runner.step += 1
+    seconds = dict.fromkeys(runners, 0.0)
+    done = dict.fromkeys(runners, 0)
+    for block in range(rounds):
+        for name, runner in runners.items():
+            n = steps * (block + 1) // rounds - steps * block // rounds
+            start = time.perf_counter()
+            for _ in range(n):
+                runner._train_step()
+                runner.step += 1
+            if runner.device.type == "cuda":
+                torch.cuda.synchronize()
+            seconds[name] += time.perf_counter() - start
+            done[name] += n
+    return {name: done[name] / seconds[name] for name in runners}
 
 
 def gradient_conflict_seconds(method: str, device: str, threads: int) -> float:
@@ -122,16 +139,20 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    rates = {}
-    for method in ("er", "er-mh", "3rl"):
-        rates[method] = training_steps_per_s(method, args.steps, args.device, args.threads)
-        print(f"{method:<6} training: {rates[method]:7.1f} steps/s  ({args.device})", flush=True)
+    variants = {method: (method, "auto") for method in ("er", "er-mh", "3rl")}
     if args.device == "cpu":  # the fused GRU kernel is a CPU kernel; the A/B of its speed-up
-        python_gru = training_steps_per_s("3rl", args.steps, args.device, args.threads, "python")
+        variants["3rl-python-gru"] = ("3rl", "python")
+    measured = training_steps_per_s(variants, args.steps, args.device, args.threads)
+    rates = {method: measured[method] for method in ("er", "er-mh", "3rl")}
+    for method, rate in rates.items():
+        print(f"{method:<6} training: {rate:7.1f} steps/s  ({args.device})", flush=True)
+    print(f"3rl / er step time {rates['er'] / rates['3rl']:.2f}x", flush=True)
+    if "3rl-python-gru" in measured:
+        python_gru = measured["3rl-python-gru"]
         print(
             f"3rl with the written-out GRU (model.gru_kernel python): {python_gru:7.1f} steps/s; "
             f"fused kernel {rates['3rl'] / python_gru:.2f}x; 3rl / er step time "
-            f"{rates['er'] / rates['3rl']:.2f}x (written-out GRU {rates['er'] / python_gru:.2f}x)",
+            f"written-out GRU {rates['er'] / python_gru:.2f}x",
             flush=True,
         )
     every = RunConfig().diagnostics_every
