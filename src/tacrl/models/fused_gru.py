@@ -235,8 +235,9 @@ def _kernel_backward(
 
 
 class _Forward(torch.autograd.Function):
-    """``[M, B, T, D]`` windows to the states ``[M, H, T, B]`` and the last state ``[M, B, H]``
-    of one layer (plus what the backward pass needs, not differentiable), for plain autograd.
+    """``[B, T, D]`` windows to the states ``[H, T, B]`` and the last state ``[B, H]`` of one
+    layer with one weight set (plus the saved gates for the backward pass, not differentiable),
+    for plain autograd.
 
     Written in the ``forward(ctx, ...)`` style: with a ``setup_context``, every ``apply`` binds
     its arguments through ``inspect.signature`` (about 40 us, a tenth of the layer's forward
@@ -420,13 +421,18 @@ def gru_layer(
     """One GRU layer over ``x: [B, h, D]`` from a zero state with ``nn.GRU``'s parameters:
     the last hidden state ``[B, H]``, or every state ``[B, h, H]`` when ``keep_sequence``.
     Same contract as the written-out ``encoders._gru_layer``."""
-    args = (x[None], w_ih[None], w_hh[None], b_ih[None], b_hh[None])
-    if torch.compiler.is_compiling():  # sac.compile: the kernel as one node of the graph
-        states, _, last = _forward_op(*args)
-    elif _wrapped(*args):  # vmap / grad of torch.func (populations, per-sample gradients)
-        states, _, last = _TransformableForward.apply(*args)
+    args = (x, w_ih, w_hh, b_ih, b_hh)
+    if torch.compiler.is_compiling() or _wrapped(*args):
+        # With the weight sets' dimension M made explicit, which the vmap rules fold into.
+        members = tuple(a[None] for a in args)
+        if torch.compiler.is_compiling():  # sac.compile: the kernel as one node of the graph
+            states, _, last = _forward_op(*members)
+        else:  # vmap / grad of torch.func (populations, per-sample gradients)
+            states, _, last = _TransformableForward.apply(*members)
+        states, last = states[0], last[0]
+    # One weight set: the kernel adds and drops M itself (no autograd nodes for the views).
     elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
         states, _, last = _Forward.apply(*args)
     else:  # acting and targets: no autograd node, nothing kept for a backward pass
         states, _, last = _kernel().forward(*args, False, keep_sequence)
-    return states[0].permute(2, 1, 0) if keep_sequence else last[0]
+    return states.permute(2, 1, 0) if keep_sequence else last

@@ -350,8 +350,48 @@ int64_t parallel_threads(int64_t units) {
   return count;
 }
 
+// One weight set without its leading M (x [B, T, D], w_ih [3H, D], ...; states [H, T, B], ...):
+// a single run's plain call. The M = 1 views are made here, where they cost no autograd nodes
+// (from Python, five unsqueezes forward and five squeezes backward per layer call).
+namespace {
+
+Tensor with_member(const Tensor& t) { return t.defined() ? t.unsqueeze(0) : t; }
+Tensor without_member(const Tensor& t) { return t.defined() && t.dim() > 1 ? t.select(0, 0) : t; }
+
+std::vector<Tensor> without_members(std::vector<Tensor> outputs) {
+  for (Tensor& t : outputs) t = without_member(t);
+  return outputs;
+}
+
+}  // namespace
+
+std::vector<Tensor> forward(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh,
+                            const Tensor& b_ih, const Tensor& b_hh, bool for_backward,
+                            bool keep_states) {
+  if (x.dim() != 3) return gru_forward(x, w_ih, w_hh, b_ih, b_hh, for_backward, keep_states);
+  return without_members(gru_forward(with_member(x), with_member(w_ih), with_member(w_hh),
+                                     with_member(b_ih), with_member(b_hh), for_backward,
+                                     keep_states));
+}
+
+std::vector<Tensor> backward(const c10::optional<Tensor>& grad_states,
+                             const c10::optional<Tensor>& grad_last, const Tensor& w_ih,
+                             const Tensor& w_hh, const Tensor& states, const Tensor& saved,
+                             const Tensor& x, bool need_dx) {
+  if (x.dim() != 3) {
+    return gru_backward(grad_states, grad_last, w_ih, w_hh, states, saved, x, need_dx);
+  }
+  auto member = [](const c10::optional<Tensor>& t) -> c10::optional<Tensor> {
+    if (!t.has_value() || !t->defined()) return c10::nullopt;
+    return t->unsqueeze(0);
+  };
+  return without_members(gru_backward(member(grad_states), member(grad_last), with_member(w_ih),
+                                      with_member(w_hh), with_member(states), with_member(saved),
+                                      with_member(x), need_dx));
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &gru_forward, "fused GRU layer, forward");
-  m.def("backward", &gru_backward, "fused GRU layer, backward");
+  m.def("forward", &forward, "fused GRU layer, forward ([M, B, T, D] or one [B, T, D])");
+  m.def("backward", &backward, "fused GRU layer, backward");
   m.def("parallel_threads", &parallel_threads, "threads the kernel's parallel_for runs on");
 }
