@@ -87,12 +87,17 @@ static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t
     matmul_block<R, kVectors>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
   for (; b0 + kLanes <= B; b0 += kLanes)
     matmul_block<R, 1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
-  for (int r = 0; r < R; ++r) {  // the last B % kLanes entries (all of them when acting, B = 1)
-    for (int64_t b = b0; b < B; ++b) {
-      float acc = init ? init[(i + r) * B + b] : 0.0f;
-      for (int64_t k = 0; k < inner; ++k) acc += w[(i + r) * w_i + k * w_k] * in[k * in_stride + b];
-      out[(i + r) * B + b] = acc;
+  // The last B % kLanes entries (all of them when acting, B = 1): the R rows' sums side by side,
+  // as R independent chains of multiply-adds (one row after another, each waited on the last
+  // one's latency: an acting step's hidden projection took 4x as long); each sum keeps its order.
+  for (int64_t b = b0; b < B; ++b) {
+    float acc[R];
+    for (int r = 0; r < R; ++r) acc[r] = init ? init[(i + r) * B + b] : 0.0f;
+    for (int64_t k = 0; k < inner; ++k) {
+      const float x = in[k * in_stride + b];
+      for (int r = 0; r < R; ++r) acc[r] += w[(i + r) * w_i + k * w_k] * x;
     }
+    for (int r = 0; r < R; ++r) out[(i + r) * B + b] = acc[r];
   }
 }
 
