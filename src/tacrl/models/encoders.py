@@ -90,21 +90,28 @@ class GRUEncoder(ContextEncoder):
         self.output_dim = context_size
         self.gru = nn.GRU(tuple_dim, context_size, num_layers=num_layers, batch_first=True)
         self.kernel_used = "fused" if fused_gru.resolve(kernel) else "python"
+        # Each layer's parameter names, read by getattr at every call (so that functional_call's
+        # substituted tensors are the ones used), without formatting them each time.
+        self._layer_names = tuple(
+            tuple(f"{kind}_l{layer}" for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+            for layer in range(num_layers)
+        )
 
     def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
         if history is None:
             raise ValueError("GRUEncoder needs the history window")
         fused = self.kernel_used == "fused" and history.is_cpu and history.dtype == torch.float32
         run_layer = fused_gru.gru_layer if fused else _gru_layer
+        gru, last = self.gru, len(self._layer_names) - 1
         x = history
-        for layer in range(self.gru.num_layers):
+        for layer, (w_ih, w_hh, b_ih, b_hh) in enumerate(self._layer_names):
             x = run_layer(
                 x,
-                getattr(self.gru, f"weight_ih_l{layer}"),
-                getattr(self.gru, f"weight_hh_l{layer}"),
-                getattr(self.gru, f"bias_ih_l{layer}"),
-                getattr(self.gru, f"bias_hh_l{layer}"),
-                keep_sequence=layer < self.gru.num_layers - 1,
+                getattr(gru, w_ih),
+                getattr(gru, w_hh),
+                getattr(gru, b_ih),
+                getattr(gru, b_hh),
+                keep_sequence=layer < last,
             )
         return x
 
