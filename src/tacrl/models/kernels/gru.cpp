@@ -120,16 +120,14 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   // Per unit: the step's inputs, W_ih x_t, W_hh h_{t-1}, and h_{t-1} and h_t, in contiguous
   // rows (rows of the states are T * B apart, a multiple of 4 KiB for T * B = 1024, where a
   // matmul reading 30 such rows thrashes the L1 cache); and rows that take the outputs a pass
-  // does not keep. (Blocks of 64-256 columns per step, for a working set within the L2 cache,
-  // were no faster at Meta-World's B 1028.)
-  const int64_t per_unit = (D + 8 * H + 5) * W;
+  // does not keep, and a row of zeros (h and W_hh h at t = 0). (Blocks of 64-256 columns per
+  // step, for a working set within the L2 cache, were no faster at Meta-World's B 1028.)
+  const int64_t per_unit = (D + 8 * H + 6) * W;
   Tensor scratch = at::empty({units, per_unit}, options);
-  const Tensor zero = at::zeros({B}, options);
   const int64_t stride[4] = {x_in.stride(0), x_in.stride(1), x_in.stride(2), x_in.stride(3)};
   const float* xp = x_in.data_ptr<float>();
   const float* wip = w_ih.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
-  const float* zp = zero.data_ptr<float>();
   const float* bip = b_ih.data_ptr<float>();
   const float* bhp = b_hh.data_ptr<float>();
   float* sp = keep_states ? states.data_ptr<float>() : nullptr;
@@ -144,6 +142,9 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
     float* q = gx + 3 * H * W;
     float* hs[2] = {q + 3 * H * W, q + 4 * H * W};
     float* unused = q + 5 * H * W;  // 5 rows
+    float* zeros = unused + 5 * W;
+    std::fill(zeros, zeros + w, 0.0f);
+    const float* zp = zeros;
     const float* bi = bip + m * 3 * H;
     const float* bh = bhp + m * 3 * H;
     for (int64_t t = 0; t < T; ++t) {
@@ -223,11 +224,10 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   const int64_t G = kGradColumns, per_member = (B + G - 1) / G, units = M * per_member;
   // Per unit: the step's gate gradients [r; z; n; r * n-gradient] (4H rows), dL/dh_t through
   // h_{t+1} (the carry), the part through h_t = n + z (h_{t-1} - n), x_t and h_{t-1} window by
-  // window (x_t^T, h_{t-1}^T with the ones column), and dx_t.
-  const int64_t per_unit = (4 * H + 2 * H + (need_dx ? D : 0)) * G + G * (Dp + Hp);
+  // window (x_t^T, h_{t-1}^T with the ones column), dx_t, and a row of zeros.
+  const int64_t per_unit = (4 * H + 2 * H + (need_dx ? D : 0) + 1) * G + G * (Dp + Hp);
   Tensor scratch = at::empty({units, per_unit}, options);
-  Tensor acc = at::zeros({units, 3 * H * (Dp + Hp)}, options);
-  const Tensor zero = at::zeros({B}, options);
+  Tensor acc = at::empty({units, 3 * H * (Dp + Hp)}, options);
   const int64_t stride[4] = {x.stride(0), x.stride(1), x.stride(2), x.stride(3)};
   const float* xp = x.data_ptr<float>();
   const float* gsp = has_states ? grad_states.data_ptr<float>() : nullptr;
@@ -236,7 +236,6 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   const float* svp = saved.data_ptr<float>();
   const float* wip = w_ih.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
-  const float* zp = zero.data_ptr<float>();
   float* dxp = need_dx ? dxt.data_ptr<float>() : nullptr;
   auto run_unit = [&](int64_t u) {
     const int64_t m = u / per_member, b0 = (u % per_member) * G;
@@ -247,8 +246,12 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
     float* xT = dir + H * w;  // [w, Dp]
     float* hT = xT + w * Dp;  // [w, Hp]
     float* dxs = hT + w * Hp;
+    float* zeros = dxs + (need_dx ? D * w : 0);
+    std::fill(zeros, zeros + w, 0.0f);
+    const float* zp = zeros;
     float* acc_ih = acc.data_ptr<float>() + u * 3 * H * (Dp + Hp);  // [3H, Dp]
     float* acc_hh = acc_ih + 3 * H * Dp;                            // [3H, Hp]
+    std::fill(acc_ih, acc_ih + 3 * H * (Dp + Hp), 0.0f);
     std::fill(xT, xT + w * (Dp + Hp), 0.0f);
     for (int64_t c = 0; c < w; ++c) {
       xT[c * Dp + D] = 1.0f;
@@ -308,10 +311,10 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   at::parallel_for(0, units, 1, [&](int64_t begin, int64_t end) {
     for (int64_t u = begin; u < end; ++u) run_unit(u);
   });
-  Tensor dw_ih = at::zeros({M, 3 * H, D}, options);
-  Tensor dw_hh = at::zeros({M, 3 * H, H}, options);
-  Tensor db_ih = at::zeros({M, 3 * H}, options);
-  Tensor db_hh = at::zeros({M, 3 * H}, options);
+  Tensor dw_ih = at::empty({M, 3 * H, D}, options);
+  Tensor dw_hh = at::empty({M, 3 * H, H}, options);
+  Tensor db_ih = at::empty({M, 3 * H}, options);
+  Tensor db_hh = at::empty({M, 3 * H}, options);
   float* dwi = dw_ih.data_ptr<float>();
   float* dwh = dw_hh.data_ptr<float>();
   float* dbi = db_ih.data_ptr<float>();
@@ -319,17 +322,20 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   const float* ap = acc.data_ptr<float>();
   at::parallel_for(0, M, 1, [&](int64_t begin, int64_t end) {
     for (int64_t m = begin; m < end; ++m) {
-      for (int64_t c = 0; c < per_member; ++c) {  // the units in order: fixed sums
+      // The units in order (fixed sums); the first unit's sums start the totals.
+      for (int64_t c = 0; c < per_member; ++c) {
         const float* a_ih = ap + (m * per_member + c) * 3 * H * (Dp + Hp);
         const float* a_hh = a_ih + 3 * H * Dp;
         for (int64_t i = 0; i < 3 * H; ++i) {
-          for (int64_t d = 0; d < D; ++d) dwi[(m * 3 * H + i) * D + d] += a_ih[i * Dp + d];
-          for (int64_t j = 0; j < H; ++j) dwh[(m * 3 * H + i) * H + j] += a_hh[i * Hp + j];
-          dbi[m * 3 * H + i] += a_ih[i * Dp + D];
+          float* dwi_i = dwi + (m * 3 * H + i) * D;
+          float* dwh_i = dwh + (m * 3 * H + i) * H;
+          for (int64_t d = 0; d < D; ++d) dwi_i[d] = (c > 0 ? dwi_i[d] : 0.0f) + a_ih[i * Dp + d];
+          for (int64_t j = 0; j < H; ++j) dwh_i[j] = (c > 0 ? dwh_i[j] : 0.0f) + a_hh[i * Hp + j];
+          dbi[m * 3 * H + i] = (c > 0 ? dbi[m * 3 * H + i] : 0.0f) + a_ih[i * Dp + D];
+          // b_hh: the r and z gates' gradients are b_ih's; the candidate's is the sum of dq_n.
+          const float b = i < 2 * H ? a_ih[i * Dp + D] : a_hh[i * Hp + H];
+          dbh[m * 3 * H + i] = (c > 0 ? dbh[m * 3 * H + i] : 0.0f) + b;
         }
-        // b_hh: the r and z gates' gradients are b_ih's; the candidate's is the sum of dq_n.
-        for (int64_t i = 0; i < 3 * H; ++i)
-          dbh[m * 3 * H + i] += i < 2 * H ? a_ih[i * Dp + D] : a_hh[i * Hp + H];
       }
     }
   });
