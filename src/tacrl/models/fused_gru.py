@@ -4,8 +4,8 @@ Why: an 8-step GRU over a batch of 128 windows is a chain of ~60 small ops forwa
 autograd nodes backward; on a CPU their per-op overhead, not their arithmetic, is the cost of a
 3RL update (``benchmarks/README.md``). The kernel runs one layer's forward as two small
 register-blocked matmuls (the step's input and hidden projections) and one vectorised pass of
-the gate arithmetic per time step, and its backward as one
-autograd node with the same structure, the weight gradients as single matmuls over all steps.
+the gate arithmetic per time step, and its backward as one autograd node with the same
+structure in reverse, each step's weight gradients added up by the same matmul.
 
 What it computes: ``nn.GRU``'s equations (gates r, z, n; ``b_hn`` inside ``r * (W_hn h + b_hn)``)
 from a zero state, to rounding (about 1e-7; ``tanh`` is evaluated as ``1 - 2 / (1 + e^{2a})``
@@ -422,10 +422,11 @@ def gru_layer(
     the last hidden state ``[B, H]``, or every state ``[B, h, H]`` when ``keep_sequence``.
     Same contract as the written-out ``encoders._gru_layer``."""
     args = (x, w_ih, w_hh, b_ih, b_hh)
-    if torch.compiler.is_compiling() or _wrapped(*args):
+    compiling = torch.compiler.is_compiling()
+    if compiling or _wrapped(*args):
         # With the weight sets' dimension M made explicit, which the vmap rules fold into.
         members = tuple(a[None] for a in args)
-        if torch.compiler.is_compiling():  # sac.compile: the kernel as one node of the graph
+        if compiling:  # sac.compile: the kernel as one node of the graph
             states, _, last = _forward_op(*members)
         else:  # vmap / grad of torch.func (populations, per-sample gradients)
             states, _, last = _TransformableForward.apply(*members)
