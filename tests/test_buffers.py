@@ -7,6 +7,7 @@ import random
 import pytest
 import torch
 
+from tacrl import buffers
 from tacrl.buffers import ReplayStore, Transition, _balanced_fifo_keep
 
 OBS, ACT = 2, 1
@@ -160,6 +161,63 @@ def test_add_stores_every_field() -> None:
     torch.testing.assert_close(batch.history[0, 0, OBS:-1], t.prev_action, rtol=0, atol=0)
     assert batch.history[0, 0, -1].item() == pytest.approx(t.prev_reward)
     assert batch.terminated[0].item() == 1.0 and batch.task.dtype == torch.long
+
+
+def _bits_of(x: torch.Tensor | None) -> torch.Tensor:
+    assert x is not None
+    return x.reshape(-1).view(torch.int32) if x.is_floating_point() else x.reshape(-1)
+
+
+@pytest.mark.parametrize("with_task", [True, False])
+def test_kernel_and_torch_gather_give_the_same_bits(
+    with_task: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The compiled window gather against the torch ops on one store (a wrapped ring, slots,
+    episodes of 1-30 steps, negative and NaN values where the mask zeroes them: products, so
+    -0.0 and NaN): every field of the batch, bit for bit, for windows of 1, 4 and 15 steps and
+    batches of 1 to 300 rows (the larger ones split over threads)."""
+    if buffers._window_kernel() is None:
+        pytest.skip("the compiled kernel cannot be built here")
+    gen = torch.Generator().manual_seed(11)
+    store = ReplayStore(500, OBS, ACT, CPU)
+    episode = 0
+    while episode < 60:
+        length = int(torch.randint(1, 30, (1,), generator=gen))
+        for step in range(length):
+            t = _transition(episode % 3, episode, step, gen)
+            if episode == 45:  # masked out of episode 46's first windows: NaN * 0 is NaN
+                t.obs = torch.full((OBS,), float("nan"))
+            store.add(t)
+        episode += 1
+    assert store.tail != 0 and store.slot_count() > 0  # wrapped, with slots
+    nan_seen = False
+    for h, n in ((1, 1), (4, 37), (15, 300)):
+        rows = store.sample_rows(n, torch.Generator().manual_seed(h))
+        fused = store.gather(rows, h, with_task)
+        with monkeypatch.context() as patch:
+            patch.setattr(buffers, "_window_kernel", lambda: None)
+            plain = store.gather(rows, h, with_task)
+        for name in ("obs", "action", "reward", "next_obs", "terminated", "history"):
+            got, want = getattr(fused, name), getattr(plain, name)
+            assert got.dtype == want.dtype and got.shape == want.shape, name
+            assert torch.equal(_bits_of(got), _bits_of(want)), name
+        assert torch.equal(_bits_of(fused.next_history), _bits_of(plain.next_history))
+        assert fused.history is not None
+        nan_seen |= bool(fused.history.isnan().any())
+        assert (fused.task is None) == (plain.task is None) == (not with_task)
+        if with_task:
+            assert torch.equal(fused.task, plain.task) and fused.task.dtype == torch.long
+    assert nan_seen
+
+
+def test_kernel_gather_stops_at_a_corrupted_row_index() -> None:
+    if buffers._window_kernel() is None:
+        pytest.skip("the compiled kernel cannot be built here")
+    store = ReplayStore(8, OBS, ACT, CPU)
+    _fill(store, [(0, 0, 5)])
+    store.prev_src[2] = 10**6
+    with pytest.raises(RuntimeError, match="row index is outside the store"):
+        store.gather(torch.tensor([3]), 4, with_task=False)
 
 
 def test_slot_rows_grow_and_writes_go_to_the_grown_tensor() -> None:
@@ -476,11 +534,12 @@ def _check_against_reference(
     assert torch.equal(batch.reward, rewards)
 
 
+@pytest.mark.parametrize("kernel", [True, False], ids=["kernel-gather", "torch-gather"])
 @pytest.mark.parametrize("numpy_writes", [True, False], ids=["numpy-writes", "tensor-writes"])
 @pytest.mark.parametrize("continuous", [True, False])
 @pytest.mark.parametrize("seed", range(12))
 def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
-    seed: int, continuous: bool, numpy_writes: bool, monkeypatch: pytest.MonkeyPatch
+    seed: int, continuous: bool, numpy_writes: bool, kernel: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Random episode lengths (some longer than the stores), episodes cut by task switches,
     ring eviction, balanced FIFO absorbs and state round trips: every stored row's obs,
@@ -488,9 +547,14 @@ def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
     ``continuous``: each transition starts where the previous one of its episode ended (as in a
     run); otherwise some do not, and the store must keep what the neighbours cannot give.
     ``numpy_writes``: ``add`` writes through numpy views (the CPU's path) or through the
-    tensors (any other device's path, taken here on the CPU)."""
+    tensors (any other device's path, taken here on the CPU). ``kernel``: windows gathered by
+    the compiled kernel (the CPU's default) or by the torch ops (any other device's path)."""
     if not numpy_writes:
         monkeypatch.setattr(ReplayStore, "_on_host", lambda self: False)
+    if not kernel:
+        monkeypatch.setattr(buffers, "_window_kernel", lambda: None)
+    elif buffers._window_kernel() is None:
+        pytest.skip("the compiled kernel cannot be built here")
     rng = random.Random(seed)
     gen = torch.Generator().manual_seed(seed)
     h = rng.choice([1, 3, 6])

@@ -53,6 +53,7 @@ run, orders of magnitude below 2**31 (2.1e9).
 
 from __future__ import annotations
 
+import functools
 import heapq
 from collections import deque
 from collections.abc import Callable
@@ -64,6 +65,7 @@ import torch
 from torch import Tensor
 
 from tacrl.batch import Batch
+from tacrl.models import fused_gru
 from tacrl.models.history import make_tuples
 
 UNKNOWN_TASK = -1
@@ -145,6 +147,14 @@ def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
     return next_ok, prev_ok
 
 
+@functools.cache
+def _window_kernel() -> Callable[..., list[Tensor]] | None:
+    """The compiled window gather (built with the fused GRU kernel, on first use), or None
+    where it cannot be built (then the torch ops gather the same numbers)."""
+    ok, _ = fused_gru.available()
+    return fused_gru._kernel().replay_gather if ok else None
+
+
 def _take(values: Tensor, index: Tensor) -> Tensor:
     """``values[index]`` for an index tensor of any shape, by ``index_select`` (about half the
     cost of advanced indexing at replay-batch sizes)."""
@@ -170,8 +180,16 @@ class ReplayStore:
     row, or its slot): every derived value is one more gather, whichever way it is held.
     """
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int,
+        act_dim: int,
+        device: torch.device,
+        use_kernel: bool = True,
+    ) -> None:
         self.capacity = capacity
+        self.use_kernel = use_kernel  # gather windows with the compiled kernel where it builds
         self.device = device
         self.obs_dim, self.act_dim = obs_dim, act_dim
         # The columns of a row of ``rows``.
@@ -407,7 +425,16 @@ class ReplayStore:
         same episode at step ``step_j - (h-1-k)`` (so never before the episode start), else
         zeros. The next window is the same window shifted by one with ``(s', a, r)`` of row ``j``
         appended.
+
+        With windows, on the CPU, the batch is one call of the compiled kernel
+        (``kernels/windows.cpp``, built with the fused GRU's) where it builds and
+        ``use_kernel`` is set: the same bits as the torch ops below (tested), without their
+        thirty-odd calls (about 200 of a 3RL step's 4,700 us at [64, 64]).
         """
+        if history_length is not None and self.use_kernel and rows.is_cpu:
+            kernel = _window_kernel()
+            if kernel is not None:
+                return self._kernel_gather(kernel, rows, history_length, with_task)
         packed = _take(self.rows, rows)  # [B, O + A + 1]
         next_obs = self._next_obs(rows)
         batch = Batch(
@@ -438,6 +465,37 @@ class ReplayStore:
             batch.history = tuples
             batch.next_history = torch.cat([tuples[:, 1:], newest], dim=1)
         return batch
+
+    def _kernel_gather(
+        self,
+        kernel: Callable[..., list[Tensor]],
+        rows: Tensor,
+        history_length: int,
+        with_task: bool,
+    ) -> Batch:
+        packed, next_obs, terminated, task, history, next_history = kernel(
+            self.rows,
+            self.next_src,
+            self.prev_src,
+            self.episode,
+            self.step,
+            self.terminated,
+            self.task,
+            rows.long().contiguous(),
+            history_length,
+            self.obs_dim,
+            with_task,
+        )
+        return Batch(
+            obs=packed[:, self._obs],
+            action=packed[:, self._act],
+            reward=packed[:, self._rew],
+            next_obs=next_obs,
+            terminated=terminated,
+            task=task if with_task else None,
+            history=history,
+            next_history=next_history,
+        )
 
     def chronological_rows(self) -> Tensor:
         """Physical indices of the stored rows, oldest first."""

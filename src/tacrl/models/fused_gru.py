@@ -53,6 +53,7 @@ from torch import Tensor
 from tacrl.config import GRU_KERNELS
 
 _SOURCES = Path(__file__).with_name("kernels")
+_SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp")
 
 # Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).
 _ARCH_FLAGS = {
@@ -141,7 +142,7 @@ def _build() -> ModuleType | str:
                 warnings.simplefilter("ignore")
                 module = load(
                     name=_MODULE,
-                    sources=[str(_SOURCES / "gru.cpp"), str(_SOURCES / "gru_cells.cpp")],
+                    sources=[str(_SOURCES / name) for name in _SOURCE_FILES],
                     extra_include_paths=[str(_SOURCES)],
                     extra_cflags=flags,
                     extra_ldflags=_openmp_flags(),
@@ -234,37 +235,9 @@ def _kernel_backward(
     return tuple(_kernel().backward(grad_states, grad_last, *saved, need_dx))
 
 
-class _Forward(torch.autograd.Function):
-    """``[B, T, D]`` windows to the states ``[H, T, B]`` and the last state ``[B, H]`` of one
-    layer with one weight set (plus the saved gates for the backward pass, not differentiable),
-    for plain autograd.
-
-    Written in the ``forward(ctx, ...)`` style: with a ``setup_context``, every ``apply`` binds
-    its arguments through ``inspect.signature`` (about 40 us, a tenth of the layer's forward
-    pass at the sizes of a 3RL update). torch.func transforms need that style
-    (:class:`_TransformableForward`), so :func:`gru_layer` picks the class per call.
-    """
-
-    @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: Any, x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        states, saved, last = _kernel().forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
-        ctx.mark_non_differentiable(saved)
-        ctx.set_materialize_grads(False)  # no zero tensors for outputs a caller does not use
-        ctx.save_for_backward(w_ih, w_hh, states, saved, x)
-        return states, saved, last
-
-    @staticmethod
-    def backward(
-        ctx: Any, grad_states: Tensor | None, _saved: Any, grad_last: Tensor | None
-    ) -> Any:
-        return _kernel_backward(grad_states, grad_last, ctx.saved_tensors, ctx.needs_input_grad[0])
-
-
 class _Backward(torch.autograd.Function):
     """The layer's backward pass as one node, for torch.func transforms (a vmap rule; no
-    double backward). Plain autograd calls the kernel directly (:func:`_kernel_backward`)."""
+    double backward). Without wrapped tensors :func:`_kernel_backward` calls the kernel itself."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -303,8 +276,10 @@ class _Backward(torch.autograd.Function):
 
 
 class _TransformableForward(torch.autograd.Function):
-    """:class:`_Forward` for torch.func transforms: ``setup_context`` style, and a ``vmap``
-    rule that folds the vmapped dimension into the kernel's ``M``."""
+    """The layer for torch.func transforms (vmap / grad: populations, per-sample gradients):
+    ``setup_context`` style, and a ``vmap`` rule that folds the vmapped dimension into the
+    kernel's ``M``. Plain autograd (a single run) takes the kernel's own C++ autograd node
+    (``forward_autograd``), which costs 20-40 us less per call than a Python Function."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -433,7 +408,7 @@ def gru_layer(
         states, last = states[0], last[0]
     # One weight set: the kernel adds and drops M itself (no autograd nodes for the views).
     elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
-        states, _, last = _Forward.apply(*args)
+        states, _, last = _kernel().forward_autograd(*args)
     else:  # acting and targets: no autograd node, nothing kept for a backward pass
         states, _, last = _kernel().forward(*args, False, keep_sequence)
     return states.permute(2, 1, 0) if keep_sequence else last

@@ -11,9 +11,11 @@ boundary. The window at t+1 (used for the target) is the window at t shifted by 
 ``(s_{t+1}, a_t, r_t)`` appended: the reward of the transition itself is what lets the encoder infer
 the (hidden) task.
 
-``make_tuples`` is the only place tuples are built. :class:`RollingHistory` applies it online
-while acting and evaluating; :meth:`tacrl.buffers.ReplayStore.gather` applies it to stored rows.
-Tests check that both give identical windows for every step of an episode.
+``make_tuples`` defines the tuples. :class:`RollingHistory` applies it online while acting and
+evaluating; :meth:`tacrl.buffers.ReplayStore.gather` applies it to stored rows, or on the CPU
+builds the same bits in one call of a compiled kernel (``models/kernels/windows.cpp``; tested
+against the torch ops). Tests check that acting and training give identical windows for every
+step of an episode.
 """
 
 from __future__ import annotations

@@ -196,7 +196,7 @@ class TwinCritic(nn.Module):
         SAC evaluates the critic on the same windows for the data action and the policy action;
         encoding once and reusing ``z`` saves a recurrent pass.
         """
-        x = concat_context(torch.cat([obs, action], dim=-1), z)
+        x = torch.cat([obs, action] if z is None else [obs, action, z], dim=-1)  # one copy
         features = self.trunk(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
         return self.head(features, task)
 

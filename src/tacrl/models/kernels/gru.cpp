@@ -12,24 +12,52 @@
 #include <vector>
 
 #include "gru_cells.h"
+#include "windows.h"
 
 using at::Tensor;
 
 namespace {
 
-void check_inputs(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh, const Tensor& b_ih,
-                  const Tensor& b_hh) {
-  TORCH_CHECK(x.dim() == 4, "fused GRU: x must be [M, B, T, D], got ", x.sizes());
+// The kernel takes M weight sets ([M, B, T, D] windows, [M, 3H, D] weights, ...) or one
+// weight set without the leading M ([B, T, D], [3H, D], ...: a single run's plain call), and
+// returns its outputs likewise. Without M the sizes and strides are read as if it were 1 and
+// no views are made (each is a dispatcher call, and a Python unsqueeze / squeeze an autograd
+// node).
+struct Layout {
+  bool single;  // no leading M
+  int64_t M;
+  // The shape of an output [M, rest...], without M when single.
+  std::vector<int64_t> shape(std::initializer_list<int64_t> rest) const {
+    std::vector<int64_t> out;
+    if (!single) out.push_back(M);
+    out.insert(out.end(), rest);
+    return out;
+  }
+  // Size d and stride d of a tensor with the leading M (stride 0 for it when single).
+  int64_t size(const Tensor& t, int64_t d) const { return single ? (d ? t.size(d - 1) : 1) : t.size(d); }
+  int64_t stride(const Tensor& t, int64_t d) const {
+    return single ? (d ? t.stride(d - 1) : 0) : t.stride(d);
+  }
+};
+
+Layout layout_of(const Tensor& x) {
+  TORCH_CHECK(x.dim() == 3 || x.dim() == 4,
+              "fused GRU: x must be [M, B, T, D] or [B, T, D], got ", x.sizes());
+  return {x.dim() == 3, x.dim() == 3 ? 1 : x.size(0)};
+}
+
+void check_inputs(const Layout& L, const Tensor& x, const Tensor& w_ih, const Tensor& w_hh,
+                  const Tensor& b_ih, const Tensor& b_hh) {
   for (const Tensor* t : {&x, &w_ih, &w_hh, &b_ih, &b_hh}) {
     TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(),
                 "fused GRU: float32 CPU tensors only");
   }
-  const int64_t M = x.size(0), D = x.size(3), H = w_hh.size(2);
-  TORCH_CHECK(w_ih.sizes() == at::IntArrayRef({M, 3 * H, D}), "fused GRU: w_ih shape ",
+  const int64_t D = L.size(x, 3), H = L.size(w_hh, 2);
+  TORCH_CHECK(w_ih.sizes() == at::IntArrayRef(L.shape({3 * H, D})), "fused GRU: w_ih shape ",
               w_ih.sizes());
-  TORCH_CHECK(w_hh.sizes() == at::IntArrayRef({M, 3 * H, H}), "fused GRU: w_hh shape ",
+  TORCH_CHECK(w_hh.sizes() == at::IntArrayRef(L.shape({3 * H, H})), "fused GRU: w_hh shape ",
               w_hh.sizes());
-  TORCH_CHECK(b_ih.sizes() == at::IntArrayRef({M, 3 * H}) && b_hh.sizes() == b_ih.sizes(),
+  TORCH_CHECK(b_ih.sizes() == at::IntArrayRef(L.shape({3 * H})) && b_hh.sizes() == b_ih.sizes(),
               "fused GRU: bias shapes ", b_ih.sizes(), " ", b_hh.sizes());
 }
 
@@ -105,18 +133,20 @@ void gather_step(const float* x, int64_t m, int64_t t, int64_t b0, int64_t w, in
 std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const Tensor& w_hh_in,
                                 const Tensor& b_ih_in, const Tensor& b_hh_in, bool for_backward,
                                 bool keep_states) {
-  check_inputs(x_in, w_ih_in, w_hh_in, b_ih_in, b_hh_in);
+  const Layout L = layout_of(x_in);
+  check_inputs(L, x_in, w_ih_in, w_hh_in, b_ih_in, b_hh_in);
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
-  const int64_t M = x_in.size(0), B = x_in.size(1), T = x_in.size(2), D = x_in.size(3);
-  const int64_t H = w_hh.size(2), TB = T * B;
+  const int64_t M = L.M, B = L.size(x_in, 1), T = L.size(x_in, 2), D = L.size(x_in, 3);
+  const int64_t H = L.size(w_hh, 2), TB = T * B;
   keep_states = keep_states || for_backward;
   const Chunks chunks = column_chunks(M, B, H);
   const int64_t units = M * chunks.count, W = chunks.width;
   const auto options = x_in.options();
-  Tensor states = keep_states ? at::empty({M, H, T, B}, options) : at::empty({0}, options);
-  Tensor saved = for_backward ? at::empty({M, 4 * H, T, B}, options) : at::empty({0}, options);
-  Tensor last = at::empty({M, B, H}, options);
+  Tensor states = keep_states ? at::empty(L.shape({H, T, B}), options) : at::empty({0}, options);
+  Tensor saved =
+      for_backward ? at::empty(L.shape({4 * H, T, B}), options) : at::empty({0}, options);
+  Tensor last = at::empty(L.shape({B, H}), options);
   // Per unit: the step's inputs, W_ih x_t, W_hh h_{t-1}, and h_{t-1} and h_t, in contiguous
   // rows (rows of the states are T * B apart, a multiple of 4 KiB for T * B = 1024, where a
   // matmul reading 30 such rows thrashes the L1 cache); and rows that take the outputs a pass
@@ -124,7 +154,8 @@ std::vector<Tensor> gru_forward(const Tensor& x_in, const Tensor& w_ih_in, const
   // step, for a working set within the L2 cache, were no faster at Meta-World's B 1028.)
   const int64_t per_unit = (D + 8 * H + 6) * W;
   Tensor scratch = at::empty({units, per_unit}, options);
-  const int64_t stride[4] = {x_in.stride(0), x_in.stride(1), x_in.stride(2), x_in.stride(3)};
+  const int64_t stride[4] = {L.stride(x_in, 0), L.stride(x_in, 1), L.stride(x_in, 2),
+                             L.stride(x_in, 3)};
   const float* xp = x_in.data_ptr<float>();
   const float* wip = w_ih.data_ptr<float>();
   const float* whp = w_hh.data_ptr<float>();
@@ -208,15 +239,16 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
                                  const c10::optional<Tensor>& grad_last_in, const Tensor& w_ih_in,
                                  const Tensor& w_hh_in, const Tensor& states, const Tensor& saved,
                                  const Tensor& x, bool need_dx) {
+  const Layout L = layout_of(x);
   const Tensor w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
-  const int64_t M = states.size(0), H = states.size(1), T = states.size(2), B = states.size(3);
-  const int64_t D = x.size(3), TB = T * B;
+  const int64_t M = L.M, H = L.size(states, 1), T = L.size(states, 2), B = L.size(states, 3);
+  const int64_t D = L.size(x, 3), TB = T * B;
   const bool has_states = grad_states_in.has_value() && grad_states_in->defined();
   const bool has_last = grad_last_in.has_value() && grad_last_in->defined();
   const auto options = states.options();
   const Tensor grad_states = has_states ? grad_states_in->contiguous() : Tensor();
   const Tensor grad_last = has_last ? grad_last_in->contiguous() : Tensor();
-  Tensor dxt = need_dx ? at::empty({M, D, T, B}, options) : Tensor();
+  Tensor dxt = need_dx ? at::empty(L.shape({D, T, B}), options) : Tensor();
   // The accumulators' rows: x_t's D features (h_{t-1}'s H) then a column of ones, whose
   // product is the bias gradient, padded to whole vector registers with zero columns.
   const int64_t lanes = rows_matmul_lanes();
@@ -228,7 +260,7 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   const int64_t per_unit = (4 * H + 2 * H + (need_dx ? D : 0) + 1) * G + G * (Dp + Hp);
   Tensor scratch = at::empty({units, per_unit}, options);
   Tensor acc = at::empty({units, 3 * H * (Dp + Hp)}, options);
-  const int64_t stride[4] = {x.stride(0), x.stride(1), x.stride(2), x.stride(3)};
+  const int64_t stride[4] = {L.stride(x, 0), L.stride(x, 1), L.stride(x, 2), L.stride(x, 3)};
   const float* xp = x.data_ptr<float>();
   const float* gsp = has_states ? grad_states.data_ptr<float>() : nullptr;
   const float* glp = has_last ? grad_last.data_ptr<float>() : nullptr;
@@ -311,10 +343,10 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
   at::parallel_for(0, units, 1, [&](int64_t begin, int64_t end) {
     for (int64_t u = begin; u < end; ++u) run_unit(u);
   });
-  Tensor dw_ih = at::empty({M, 3 * H, D}, options);
-  Tensor dw_hh = at::empty({M, 3 * H, H}, options);
-  Tensor db_ih = at::empty({M, 3 * H}, options);
-  Tensor db_hh = at::empty({M, 3 * H}, options);
+  Tensor dw_ih = at::empty(L.shape({3 * H, D}), options);
+  Tensor dw_hh = at::empty(L.shape({3 * H, H}), options);
+  Tensor db_ih = at::empty(L.shape({3 * H}), options);
+  Tensor db_hh = at::empty(L.shape({3 * H}), options);
   float* dwi = dw_ih.data_ptr<float>();
   float* dwh = dw_hh.data_ptr<float>();
   float* dbi = db_ih.data_ptr<float>();
@@ -339,7 +371,7 @@ std::vector<Tensor> gru_backward(const c10::optional<Tensor>& grad_states_in,
       }
     }
   });
-  Tensor dx = need_dx ? dxt.permute({0, 3, 2, 1}) : Tensor();
+  Tensor dx = !need_dx ? Tensor() : L.single ? dxt.permute({2, 1, 0}) : dxt.permute({0, 3, 2, 1});
   return {dx, dw_ih, dw_hh, db_ih, db_hh};
 }
 
@@ -356,48 +388,57 @@ int64_t parallel_threads(int64_t units) {
   return count;
 }
 
-// One weight set without its leading M (x [B, T, D], w_ih [3H, D], ...; states [H, T, B], ...):
-// a single run's plain call. The M = 1 views are made here, where they cost no autograd nodes
-// (from Python, five unsqueezes forward and five squeezes backward per layer call).
+// The layer as one autograd node of plain (eager) autograd, in C++: a Python
+// torch.autograd.Function costs about 20-40 us more per forward and backward call (its context,
+// the outputs' wrapping, the Python backward), a few percent of a 3RL step at [64, 64].
+// torch.func transforms (populations) and torch.compile reach the kernel through the Python
+// Functions and custom ops of fused_gru.py instead.
 namespace {
 
-Tensor with_member(const Tensor& t) { return t.defined() ? t.unsqueeze(0) : t; }
-Tensor without_member(const Tensor& t) { return t.defined() && t.dim() > 1 ? t.select(0, 0) : t; }
+using torch::autograd::AutogradContext;
+using torch::autograd::variable_list;
 
-std::vector<Tensor> without_members(std::vector<Tensor> outputs) {
-  for (Tensor& t : outputs) t = without_member(t);
-  return outputs;
+struct GruLayer : public torch::autograd::Function<GruLayer> {
+  static variable_list forward(AutogradContext* ctx, const Tensor& x, const Tensor& w_ih,
+                               const Tensor& w_hh, const Tensor& b_ih, const Tensor& b_hh) {
+    std::vector<Tensor> out = gru_forward(x, w_ih, w_hh, b_ih, b_hh, true, true);
+    ctx->mark_non_differentiable({out[1]});
+    ctx->set_materialize_grads(false);  // no zero tensors for outputs a caller does not use
+    ctx->save_for_backward({w_ih, w_hh, out[0], out[1], x});
+    return {out[0], out[1], out[2]};
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const Tensor& grad_states = grads[0];
+    const Tensor& grad_last = grads[2];
+    if (!grad_states.defined() && !grad_last.defined()) {
+      return {Tensor(), Tensor(), Tensor(), Tensor(), Tensor()};
+    }
+    const variable_list saved = ctx->get_saved_variables();
+    auto optional = [](const Tensor& t) -> c10::optional<Tensor> {
+      return t.defined() ? c10::optional<Tensor>(t) : c10::nullopt;
+    };
+    std::vector<Tensor> g = gru_backward(optional(grad_states), optional(grad_last), saved[0],
+                                          saved[1], saved[2], saved[3], saved[4],
+                                          ctx->needs_input_grad(0));
+    return {g[0], g[1], g[2], g[3], g[4]};
+  }
+};
+
+// states, saved gates and last state, as forward(..., true, true), recorded for autograd.
+std::vector<Tensor> forward_autograd(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh,
+                                     const Tensor& b_ih, const Tensor& b_hh) {
+  variable_list out = GruLayer::apply(x, w_ih, w_hh, b_ih, b_hh);
+  return {out[0], out[1], out[2]};
 }
 
 }  // namespace
 
-std::vector<Tensor> forward(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh,
-                            const Tensor& b_ih, const Tensor& b_hh, bool for_backward,
-                            bool keep_states) {
-  if (x.dim() != 3) return gru_forward(x, w_ih, w_hh, b_ih, b_hh, for_backward, keep_states);
-  return without_members(gru_forward(with_member(x), with_member(w_ih), with_member(w_hh),
-                                     with_member(b_ih), with_member(b_hh), for_backward,
-                                     keep_states));
-}
-
-std::vector<Tensor> backward(const c10::optional<Tensor>& grad_states,
-                             const c10::optional<Tensor>& grad_last, const Tensor& w_ih,
-                             const Tensor& w_hh, const Tensor& states, const Tensor& saved,
-                             const Tensor& x, bool need_dx) {
-  if (x.dim() != 3) {
-    return gru_backward(grad_states, grad_last, w_ih, w_hh, states, saved, x, need_dx);
-  }
-  auto member = [](const c10::optional<Tensor>& t) -> c10::optional<Tensor> {
-    if (!t.has_value() || !t->defined()) return c10::nullopt;
-    return t->unsqueeze(0);
-  };
-  return without_members(gru_backward(member(grad_states), member(grad_last), with_member(w_ih),
-                                      with_member(w_hh), with_member(states), with_member(saved),
-                                      with_member(x), need_dx));
-}
-
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &forward, "fused GRU layer, forward ([M, B, T, D] or one [B, T, D])");
-  m.def("backward", &backward, "fused GRU layer, backward");
+  m.def("forward_autograd", &forward_autograd,
+        "fused GRU layer for plain autograd: one node whose backward is the kernel's");
+  m.def("forward", &gru_forward, "fused GRU layer, forward ([M, B, T, D] or one [B, T, D])");
+  m.def("backward", &gru_backward, "fused GRU layer, backward");
   m.def("parallel_threads", &parallel_threads, "threads the kernel's parallel_for runs on");
+  m.def("replay_gather", &replay_gather, "a replay batch with its history windows (windows.cpp)");
 }
