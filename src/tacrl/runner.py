@@ -478,7 +478,8 @@ class Runner:
             "live_task": self.live_task,
             "task_switches": self.task_switches,
             "episode": episode_state,
-            "history": None if self.history is None else self.history.window.cpu(),
+            # A copy: the window changes in place at the next step.
+            "history": None if self.history is None else self.history.window.cpu().clone(),
             "strategy": self.strategy.state_dict(),
             "rng": {
                 "torch": torch.get_rng_state(),

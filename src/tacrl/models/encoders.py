@@ -90,7 +90,7 @@ class GRUEncoder(ContextEncoder):
         self.output_dim = context_size
         self.gru = nn.GRU(tuple_dim, context_size, num_layers=num_layers, batch_first=True)
         self.kernel_used = "fused" if fused_gru.resolve(kernel) else "python"
-        # Each layer's parameter names, read by getattr at every call (so that functional_call's
+        # Each layer's parameter names, looked up at every call (so that functional_call's
         # substituted tensors are the ones used), without formatting them each time.
         self._layer_names = tuple(
             tuple(f"{kind}_l{layer}" for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
@@ -102,15 +102,17 @@ class GRUEncoder(ContextEncoder):
             raise ValueError("GRUEncoder needs the history window")
         fused = self.kernel_used == "fused" and history.is_cpu and history.dtype == torch.float32
         run_layer = fused_gru.gru_layer if fused else _gru_layer
-        gru, last = self.gru, len(self._layer_names) - 1
+        # The GRU's parameter dict itself, where functional_call and torch.func put the tensors
+        # they substitute (a dict lookup is 0.1 us; getattr through nn.Module's is 1 us).
+        params, last = self.gru._parameters, len(self._layer_names) - 1
         x = history
         for layer, (w_ih, w_hh, b_ih, b_hh) in enumerate(self._layer_names):
             x = run_layer(
                 x,
-                getattr(gru, w_ih),
-                getattr(gru, w_hh),
-                getattr(gru, b_ih),
-                getattr(gru, b_hh),
+                params[w_ih],
+                params[w_hh],
+                params[b_ih],
+                params[b_hh],
                 keep_sequence=layer < last,
             )
         return x
