@@ -129,14 +129,18 @@ void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out) {
   const float br = in.bias_r, bz = in.bias_z, bin = in.bias_in, bhn = in.bias_hn;
   // The rows never overlap (distinct rows of distinct tensors); gcc does not take __restrict
   // from local copies, so say it here, or it gives up on the alias checks.
+  // Three loops rather than one: each exponential is a chain of about 20 dependent vector ops,
+  // and with one gate per loop the core overlaps more iterations' chains (a forward pass
+  // 1.06-1.14x faster on one thread of the AVX2 EPYC; the same operations, so the same bits).
+#pragma GCC ivdep
+  for (int64_t b = 0; b < B; ++b) sr[b] = sigmoid(gr[b] + br + qr[b]);
+#pragma GCC ivdep
+  for (int64_t b = 0; b < B; ++b) sz[b] = sigmoid(gz[b] + bz + qz[b]);
 #pragma GCC ivdep
   for (int64_t b = 0; b < B; ++b) {
-    const float r = sigmoid(gr[b] + br + qr[b]);
-    const float z = sigmoid(gz[b] + bz + qz[b]);
+    const float r = sr[b], z = sz[b];
     const float hn = qn[b] + bhn;
     const float n = tanh_from_exp(gn[b] + bin + r * hn);
-    sr[b] = r;
-    sz[b] = z;
     sn[b] = n;
     shn[b] = hn;
     const float h_new = n + z * (hp[b] - n);
