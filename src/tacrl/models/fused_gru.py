@@ -316,7 +316,7 @@ class _TransformableForward(torch.autograd.Function):
 # The names carry a version: torch's on-disk compile caches (Inductor's, AOTAutograd's) know a
 # custom op by its name only, so a graph cached before a change of an op's arguments or output
 # layout would call the new op as the old one; a new version makes new names.
-@torch.library.custom_op("tacrl::fused_gru_forward_v3", mutates_args=())
+@torch.library.custom_op("tacrl::fused_gru_forward_v4", mutates_args=())
 def _forward_op(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -330,10 +330,10 @@ def _forward_shapes(
 ) -> tuple[Tensor, Tensor, Tensor]:
     M, B, T, _ = x.shape
     H = w_hh.shape[2]
-    return x.new_empty(M, H, T, B), x.new_empty(M, 4 * H, T, B), x.new_empty(M, B, H)
+    return x.new_empty(M, H, T, B), x.new_empty(M, T, 4 * H, B), x.new_empty(M, B, H)
 
 
-@torch.library.custom_op("tacrl::fused_gru_backward_v3", mutates_args=())
+@torch.library.custom_op("tacrl::fused_gru_backward_v4", mutates_args=())
 def _backward_op(
     grad_states: Tensor | None,
     grad_last: Tensor | None,
