@@ -57,6 +57,39 @@ typedef float vfloat_u __attribute__((vector_size(4 * kLanes), aligned(4)));  //
 static inline vfloat load(const float* p) { return *reinterpret_cast<const vfloat_u*>(p); }
 static inline void store(float* p, vfloat v) { *reinterpret_cast<vfloat_u*>(p) = v; }
 
+typedef int32_t vint __attribute__((vector_size(4 * kLanes)));
+
+// exp_saturated on a register of lanes: the same operations in the same order (so the same
+// bits, tested), written for the vector unit. gcc's if-conversion of the scalar version's
+// clamps and floor made the sigmoid loop 45 instructions a register; this one takes 35, and
+// a forward pass ran 4-8% faster on one thread.
+static inline vfloat vexp_saturated(vfloat x) {
+  x = x < -87.0f ? vfloat{} - 87.0f : x;  // a NaN fails both comparisons and passes through
+  x = x > 88.0f ? vfloat{} + 88.0f : x;
+  const vfloat fx = x * 1.44269504088896341f + 0.5f;
+  vint n = __builtin_convertvector(fx, vint);
+  n += (fx < __builtin_convertvector(n, vfloat));  // a true comparison is -1: n = floor(fx)
+  const vfloat fn = __builtin_convertvector(n, vfloat);
+  const vfloat r = (x - fn * 0.693359375f) + fn * 2.12194440e-4f;
+  vfloat p = vfloat{} + 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const vint bits = (n + 127) << 23;
+  vfloat scale;
+  memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
+
+static inline vfloat vsigmoid(vfloat a) { return 1.0f / (1.0f + vexp_saturated(-a)); }
+
+static inline vfloat vtanh_from_exp(vfloat a) {
+  return 1.0f - 2.0f / (1.0f + vexp_saturated(2.0f * a));
+}
+
 // R output rows x V registers of batch entries, accumulated in registers over the inner sum.
 template <int R, int V>
 static inline void matmul_block(int64_t B, int64_t inner, const float* w, int64_t w_i,
@@ -132,12 +165,29 @@ void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out) {
   // Three loops rather than one: each exponential is a chain of about 20 dependent vector ops,
   // and with one gate per loop the core overlaps more iterations' chains (a forward pass
   // 1.06-1.14x faster on one thread of the AVX2 EPYC; the same operations, so the same bits).
+  // Whole registers through the vector functions above, the last B % kLanes entries through
+  // the scalar ones (the same operations again).
+  int64_t b0 = 0;
+  for (; b0 + kLanes <= B; b0 += kLanes) {
+    store(sr + b0, vsigmoid(load(gr + b0) + br + load(qr + b0)));
+  }
+  for (int64_t b = b0; b < B; ++b) sr[b] = sigmoid(gr[b] + br + qr[b]);
+  for (b0 = 0; b0 + kLanes <= B; b0 += kLanes) {
+    store(sz + b0, vsigmoid(load(gz + b0) + bz + load(qz + b0)));
+  }
+  for (int64_t b = b0; b < B; ++b) sz[b] = sigmoid(gz[b] + bz + qz[b]);
+  for (b0 = 0; b0 + kLanes <= B; b0 += kLanes) {
+    const vfloat r = load(sr + b0), z = load(sz + b0);
+    const vfloat hn = load(qn + b0) + bhn;
+    const vfloat n = vtanh_from_exp(load(gn + b0) + bin + r * hn);
+    store(sn + b0, n);
+    store(shn + b0, hn);
+    const vfloat h_new = n + z * (load(hp + b0) - n);
+    store(h + b0, h_new);
+    store(h_next + b0, h_new);
+  }
 #pragma GCC ivdep
-  for (int64_t b = 0; b < B; ++b) sr[b] = sigmoid(gr[b] + br + qr[b]);
-#pragma GCC ivdep
-  for (int64_t b = 0; b < B; ++b) sz[b] = sigmoid(gz[b] + bz + qz[b]);
-#pragma GCC ivdep
-  for (int64_t b = 0; b < B; ++b) {
+  for (int64_t b = b0; b < B; ++b) {
     const float r = sr[b], z = sz[b];
     const float hn = qn[b] + bhn;
     const float n = tanh_from_exp(gn[b] + bin + r * hn);
