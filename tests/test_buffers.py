@@ -176,8 +176,8 @@ def test_kernel_and_torch_gather_give_the_same_bits(
     episodes of 1-30 steps, negative and NaN values where the mask zeroes them: products, so
     -0.0 and NaN): every field of the batch, bit for bit, for windows of 1, 4 and 15 steps and
     batches of 1 to 300 rows (the larger ones split over threads)."""
-    if buffers._window_kernel() is None:
-        pytest.skip("the compiled kernel cannot be built here")
+    # CI machines have a C++ compiler (tests/models/test_gru.py): the kernel must be there.
+    assert buffers._window_kernel() is not None, "the compiled kernel does not build here"
     gen = torch.Generator().manual_seed(11)
     store = ReplayStore(500, OBS, ACT, CPU)
     episode = 0
@@ -211,8 +211,8 @@ def test_kernel_and_torch_gather_give_the_same_bits(
 
 
 def test_kernel_gather_stops_at_a_corrupted_row_index() -> None:
-    if buffers._window_kernel() is None:
-        pytest.skip("the compiled kernel cannot be built here")
+    # CI machines have a C++ compiler (tests/models/test_gru.py): the kernel must be there.
+    assert buffers._window_kernel() is not None, "the compiled kernel does not build here"
     store = ReplayStore(8, OBS, ACT, CPU)
     _fill(store, [(0, 0, 5)])
     store.prev_src[2] = 10**6
@@ -553,8 +553,8 @@ def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
         monkeypatch.setattr(ReplayStore, "_on_host", lambda self: False)
     if not kernel:
         monkeypatch.setattr(buffers, "_window_kernel", lambda: None)
-    elif buffers._window_kernel() is None:
-        pytest.skip("the compiled kernel cannot be built here")
+    else:
+        assert buffers._window_kernel() is not None, "the compiled kernel does not build here"
     rng = random.Random(seed)
     gen = torch.Generator().manual_seed(seed)
     h = rng.choice([1, 3, 6])
