@@ -11,6 +11,20 @@
 
 #include "gru_cells.h"
 
+// e^r for r = x - n ln 2 (|r| <= ln 2 / 2, n = fn): Cephes' expf polynomial, for a float or a
+// register of floats (the same operations in the same order either way).
+template <typename F>
+static inline F exp_of_remainder(F x, F fn) {
+  const F r = (x - fn * 0.693359375f) + fn * 2.12194440e-4f;  // x - n ln 2, in two parts
+  F p = F{} + 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  return p * r * r + r + 1.0f;
+}
+
 // e^x to about 2 ulp for x in [-87, 88], saturated outside (0 < e^-87, e^88 < FLT_MAX), NaN
 // for NaN. Branch-free, so it vectorises.
 static inline float exp_saturated(float x) {
@@ -19,15 +33,7 @@ static inline float exp_saturated(float x) {
   const float fx = x * 1.44269504088896341f + 0.5f;  // round(x / ln 2) as floor(fx)
   int32_t n = static_cast<int32_t>(fx);
   n -= fx < static_cast<float>(n) ? 1 : 0;
-  const float fn = static_cast<float>(n);
-  const float r = (x - fn * 0.693359375f) + fn * 2.12194440e-4f;  // x - n ln 2, in two parts
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
+  const float p = exp_of_remainder(x, static_cast<float>(n));
   const int32_t bits = (n + 127) << 23;  // 2^n, n in [-126, 127]: a normal float
   float scale;
   memcpy(&scale, &bits, sizeof scale);
@@ -69,15 +75,7 @@ static inline vfloat vexp_saturated(vfloat x) {
   const vfloat fx = x * 1.44269504088896341f + 0.5f;
   vint n = __builtin_convertvector(fx, vint);
   n += (fx < __builtin_convertvector(n, vfloat));  // a true comparison is -1: n = floor(fx)
-  const vfloat fn = __builtin_convertvector(n, vfloat);
-  const vfloat r = (x - fn * 0.693359375f) + fn * 2.12194440e-4f;
-  vfloat p = vfloat{} + 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
+  const vfloat p = exp_of_remainder(x, __builtin_convertvector(n, vfloat));
   const vint bits = (n + 127) << 23;
   vfloat scale;
   memcpy(&scale, &bits, sizeof scale);
