@@ -180,16 +180,8 @@ class ReplayStore:
     row, or its slot): every derived value is one more gather, whichever way it is held.
     """
 
-    def __init__(
-        self,
-        capacity: int,
-        obs_dim: int,
-        act_dim: int,
-        device: torch.device,
-        use_kernel: bool = True,
-    ) -> None:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device) -> None:
         self.capacity = capacity
-        self.use_kernel = use_kernel  # gather windows with the compiled kernel where it builds
         self.device = device
         self.obs_dim, self.act_dim = obs_dim, act_dim
         # The columns of a row of ``rows``.
@@ -427,11 +419,11 @@ class ReplayStore:
         appended.
 
         With windows, on the CPU, the batch is one call of the compiled kernel
-        (``kernels/windows.cpp``, built with the fused GRU's) where it builds and
-        ``use_kernel`` is set: the same bits as the torch ops below (tested), without their
-        thirty-odd calls (about 200 of a 3RL step's 4,700 us at [64, 64]).
+        (``kernels/windows.cpp``, built with the fused GRU's) where it builds: the same bits
+        as the torch ops below (tested), without their thirty-odd calls (about 170 of a 3RL
+        step's 4,700 us at [64, 64]).
         """
-        if history_length is not None and self.use_kernel and rows.is_cpu:
+        if history_length is not None and rows.is_cpu:
             kernel = _window_kernel()
             if kernel is not None:
                 return self._kernel_gather(kernel, rows, history_length, with_task)

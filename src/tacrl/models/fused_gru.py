@@ -406,7 +406,7 @@ def gru_layer(
         else:  # vmap / grad of torch.func (populations, per-sample gradients)
             states, _, last = _TransformableForward.apply(*members)
         states, last = states[0], last[0]
-    # One weight set: the kernel adds and drops M itself (no autograd nodes for the views).
+    # One weight set: the kernel reads the tensors without M (no views, no autograd nodes).
     elif torch.is_grad_enabled() and any(a.requires_grad for a in args):
         states, _, last = _kernel().forward_autograd(*args)
     else:  # acting and targets: no autograd node, nothing kept for a backward pass

@@ -60,7 +60,7 @@ class RollingHistory:
         """Append ``(s_{t+1}, a_t, r_t)`` for every env (``[N, O]``, ``[N, A]``, ``[N]``).
 
         The window changes in place. On the CPU it is shifted and written through numpy views
-        of its memory: about 3 us a step against 25 for torch's roll, cat and indexed write
+        of its memory: about 8 us a step against 17 for torch's roll, cat and indexed write
         (every step of a recurrent run acts on a window), with the same values: the tuple's
         fields are copied (and cast to float32) into their columns, as ``make_tuples``
         lays them out."""
