@@ -18,13 +18,15 @@ window's arithmetic is the same whatever chunk holds it; the backward pass runs 
 of 64 windows, each summing its own weight gradients, added up in unit order. So the bits do
 not depend on the thread count (tested).
 
-How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run calls
-it with ``M = 1``; under ``torch.func.vmap`` (populations, per-sample gradients) the
-``autograd.Function``'s ``vmap`` rule folds the vmapped dimension into ``M``, so a population
-member runs exactly the arithmetic it runs alone. The backward pass is itself a Function with
-a ``vmap`` rule, so ``vmap(grad(...))`` works.
+How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run passes
+one weight set without the leading ``M`` (read as ``M = 1``), through the kernel's own C++
+autograd node (``forward_autograd``); under ``torch.func.vmap`` (populations, per-sample
+gradients) the Python ``autograd.Function``'s ``vmap`` rule folds the vmapped dimension into
+``M``, so a population member runs exactly the arithmetic it runs alone. The backward pass is
+itself a Function with a ``vmap`` rule, so ``vmap(grad(...))`` works.
 
-Building: ``torch.utils.cpp_extension.load`` compiles the two sources in ``kernels/`` with the
+Building: ``torch.utils.cpp_extension.load`` compiles the sources in ``kernels/`` (the GRU
+layer, and the replay window gather of :mod:`tacrl.buffers`) with the
 system's C++ compiler and ``ninja`` (a dependency), about 25 s once per machine, into
 ``~/.cache/tacrl/kernels`` (``TACRL_KERNEL_CACHE`` to move it), keyed by the sources, the flags
 (which follow the CPU's vector extension, so a cache shared between different machines does

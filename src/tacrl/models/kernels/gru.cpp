@@ -34,7 +34,9 @@ struct Layout {
     return out;
   }
   // Size d and stride d of a tensor with the leading M (stride 0 for it when single).
-  int64_t size(const Tensor& t, int64_t d) const { return single ? (d ? t.size(d - 1) : 1) : t.size(d); }
+  int64_t size(const Tensor& t, int64_t d) const {
+    return single ? (d ? t.size(d - 1) : 1) : t.size(d);
+  }
   int64_t stride(const Tensor& t, int64_t d) const {
     return single ? (d ? t.stride(d - 1) : 0) : t.stride(d);
   }
@@ -429,10 +431,9 @@ struct GruLayer : public torch::autograd::Function<GruLayer> {
 };
 
 // states, saved gates and last state, as forward(..., true, true), recorded for autograd.
-std::vector<Tensor> forward_autograd(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh,
-                                     const Tensor& b_ih, const Tensor& b_hh) {
-  variable_list out = GruLayer::apply(x, w_ih, w_hh, b_ih, b_hh);
-  return {out[0], out[1], out[2]};
+variable_list forward_autograd(const Tensor& x, const Tensor& w_ih, const Tensor& w_hh,
+                               const Tensor& b_ih, const Tensor& b_hh) {
+  return GruLayer::apply(x, w_ih, w_hh, b_ih, b_hh);
 }
 
 }  // namespace
