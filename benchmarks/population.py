@@ -3,8 +3,10 @@
 Measured side by side in one invocation, on the quadratic benchmark at the synthetic study's
 sizes (hidden [64, 64], batch 128, history 8, dims 8 and 32), one torch thread:
 
-- tacrl single run (``Runner``), ER (MLP) and 3RL (ER + GRU);
-- populations of K = 1, 8, 32, 128 members (``Population``, seeds 0..K-1), same configs;
+- tacrl single run (``Runner``), ER (MLP), 3RL (ER + GRU) and ER-TX (ER + transformer, the
+  default ``tx_*`` settings, dropout 0.1; dims 8 only);
+- populations of K = 1, 8, 32, 128 members (``Population``, seeds 0..K-1), same configs
+  (ER-TX: K = 1, 8, 32, the sizes the study's populations have);
 - stable-baselines3 SAC (MLP) on the gymnasium quadratic env, same sizes.
 
 Throughput is member-steps per second (one env step + one update per member) over the
@@ -16,7 +18,7 @@ machine's measured sgemm peak (same invocation), bytes of state per member, and 
 cost of the paper's synthetic study from populations that grouping sampled paper configs
 produces (``--study``).
 
-    .venv/bin/python benchmarks/population.py            # the table (about 15 minutes)
+    .venv/bin/python benchmarks/population.py            # the tables (about 30 minutes)
     .venv/bin/python benchmarks/population.py --quick    # a smoke run
 """
 
@@ -52,6 +54,7 @@ from tacrl.sweep.worker import MIN_POPULATION
 from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100
+MODEL_NAMES = {"er": "MLP", "3rl": "RNN", "er-tx": "TX"}  # the measured methods' models
 
 
 def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:
@@ -218,8 +221,12 @@ def project_study(
     Cost model, from measurements (``measured``: the K sweep at dims 8; ``by_width_rates``:
     single-run rates at hidden widths 8 to 128, batch 128): a single run's step costs
     ``c0 + c1 * f`` seconds, ``f`` its update's matmul FLOPs (``c0``, ``c1`` fitted per family,
-    MLP or history model, on the width measurements: small networks cost far more than their
-    FLOPs say); a population of K members costs ``K * (c0 + c1 * f_padded) / speedup(K)`` per
+    on the width measurements: small networks cost far more than their FLOPs say). The
+    families are the models without a history (measured with ER), the GRU (3RL) and the
+    transformer (ER-TX; a TX step costs about 2.4x a 3RL step, so charging TX runs at the
+    GRU's rates, as measurements without ER-TX have to, undercounts them: the returned
+    ``tx_costed_as`` says which was used); a population of K members costs
+    ``K * (c0 + c1 * f_padded) / speedup(K)`` per
     lockstep step, ``f_padded`` at its widest width and largest batch and ``speedup(K)`` the
     measured population speed-up of the family (interpolated in log K); units under
     ``MIN_POPULATION`` runs train one after another (speed-up 1). An estimate: it takes the
@@ -231,7 +238,10 @@ def project_study(
     memory = memory_budget(SweepOptions(), os.cpu_count() or 1)
     units = group_units(planned, list(configs.values()), max_size, memory, by_width)
     step_cost, speedup = {}, {}
-    for family, method in (("mlp", "er"), ("history", "3rl")):
+    families = {"mlp": "er", "rnn": "3rl", "tx": "er-tx"}
+    if "er-tx" not in by_width_rates or ("er-tx", 8) not in measured:
+        families["tx"] = "3rl"  # measurements from before ER-TX was measured
+    for family, method in families.items():
         widths = sorted(by_width_rates[method])
         flops = [update_flops(method, 8, (h, h), 128, 8) for h in widths]
         c1, c0 = np.polyfit(flops, [1 / by_width_rates[method][h] for h in widths], 1)
@@ -244,10 +254,13 @@ def project_study(
         )
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
+    family_seconds: dict[str, float] = defaultdict(float)
+    # per method: projected seconds, populations, runs, runs in units under MIN_POPULATION
+    by_method: dict[str, list[float]] = defaultdict(lambda: [0.0, 0, 0, 0])
     for unit in units:
         members = [configs[rid] for rid in unit.run_ids]
         first = members[0]
-        family = "history" if first.model.encoder in ("rnn", "tx") else "mlp"
+        family = first.model.encoder if first.model.encoder in ("rnn", "tx") else "mlp"
         hidden = max(c.model.hidden_sizes[0] for c in members)
         batch = max(c.sac.batch_size for c in members)
         model = first.model
@@ -281,6 +294,12 @@ def project_study(
             gain = float(np.interp(np.log(k), log_sizes, gains))
         seconds = first.total_steps * k * member_step / gain
         total_seconds += seconds
+        family_seconds[family] += seconds
+        tally = by_method[first.method]
+        tally[0] += seconds
+        tally[1] += 1
+        tally[2] += k
+        tally[3] += k if k < MIN_POPULATION else 0
         longest = max(longest, seconds)
         padded += k * hidden * batch
         useful += sum(c.model.hidden_sizes[0] * c.sac.batch_size for c in members)
@@ -301,6 +320,20 @@ def project_study(
         "paper_days": 10260,
         "grouped_by_width": by_width,
         "cost_model": "K * (c0 + c1 * padded FLOPs) / speedup(K) per lockstep step",
+        "tx_costed_as": families["tx"],
+        "days_by_family": {f: round(d / 86400, 1) for f, d in family_seconds.items()},
+        # Where the days go: each method's share, its mean population size and the share of
+        # its runs that train alone (in units under MIN_POPULATION runs).
+        "by_method": {
+            method: {
+                "days": round(seconds / 86400, 1),
+                "mean_population_size": round(runs / units, 1),
+                "share_of_runs_alone": round(alone / runs, 2),
+            }
+            for method, (seconds, units, runs, alone) in sorted(
+                by_method.items(), key=lambda item: -item[1][0]
+            )
+        },
     }
 
 
@@ -317,7 +350,7 @@ def population_row(
 ) -> dict[str, Any]:
     """A population's table row: its rate against the single run and SB3 of the same dims,
     and the update's matmul FLOP/s against the peak."""
-    model = "MLP" if method == "er" else "RNN"
+    model = MODEL_NAMES[method]
     return {
         "model": f"{model}, compiled" if compiled else model,
         "method": method,
@@ -380,12 +413,12 @@ def main() -> None:
     measured = defaultdict(dict)
     for dims in dims_list:
         sb3 = time_sb3(dims, steps)
-        for method in ("er", "3rl"):
+        for method in ("er", "3rl", "er-tx") if dims == 8 else ("er", "3rl"):
             single = time_single(method, dims, steps)
             measured[(method, dims)]["single"] = single
             flops = update_flops(method, dims)
 
-            for size in sizes:
+            for size in sizes if method != "er-tx" else [k for k in sizes if k <= 32]:
                 # Fewer lockstep steps for the largest populations: the rate is steady.
                 n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
                 rate = time_population(method, dims, size, n)
@@ -393,7 +426,7 @@ def main() -> None:
                 rows.append(population_row(method, dims, size, rate, single, sb3, flops, peak))
             rows.append(
                 {
-                    "model": "MLP" if method == "er" else "RNN",
+                    "model": MODEL_NAMES[method],
                     "method": method,
                     "dims": dims,
                     "K": "single run",
@@ -402,7 +435,7 @@ def main() -> None:
             )
             # sac.compile: the population's vmap(grad(loss)) compiled (3RL's with the
             # written-out GRU); against the same eager single run.
-            for size in (8, 32, 128) if method == "er" else (32,):
+            for size in {"er": (8, 32, 128), "3rl": (32,)}.get(method, ()):
                 if size not in sizes:
                     continue
                 n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
@@ -427,7 +460,7 @@ def main() -> None:
     # Single runs across widths: the per-step cost of small networks (the study's cost model).
     widths = {
         method: {h: time_single(method, 8, steps, h) for h in (8, 16, 64, 128)}
-        for method in ("er", "3rl")
+        for method in ("er", "3rl", "er-tx")
     }
     study = (
         None
