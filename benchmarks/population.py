@@ -6,7 +6,8 @@ sizes (hidden [64, 64], batch 128, history 8, dims 8 and 32), one torch thread:
 - tacrl single run (``Runner``), ER (MLP), 3RL (ER + GRU) and ER-TX (ER + transformer, the
   default ``tx_*`` settings, dropout 0.1; dims 8 only);
 - populations of K = 1, 8, 32, 128 members (``Population``, seeds 0..K-1), same configs
-  (ER-TX: K = 1, 8, 32, the sizes the study's populations have);
+  (ER-TX: K = 1, 8, 32, the sizes the study's populations have), and at dims 8 the small
+  populations of K = 3, 4 and 6 that most of the study's populations are;
 - stable-baselines3 SAC (MLP) on the gymnasium quadratic env, same sizes.
 
 Throughput is member-steps per second (one env step + one update per member) over the
@@ -18,7 +19,7 @@ machine's measured sgemm peak (same invocation), bytes of state per member, and 
 cost of the paper's synthetic study from populations that grouping sampled paper configs
 produces (``--study``).
 
-    .venv/bin/python benchmarks/population.py            # the tables (about 30 minutes)
+    .venv/bin/python benchmarks/population.py            # the tables (about 40 minutes)
     .venv/bin/python benchmarks/population.py --quick    # a smoke run
 """
 
@@ -50,11 +51,13 @@ from tacrl.runner import Runner
 from tacrl.sweep.execute import SweepOptions, memory_budget
 from tacrl.sweep.plan import PlannedRun, group_units, run_id
 from tacrl.sweep.spec import load_spec
-from tacrl.sweep.worker import MIN_POPULATION
+from tacrl.sweep.worker import MIN_POPULATION, model_family
 from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100
 MODEL_NAMES = {"er": "MLP", "3rl": "RNN", "er-tx": "TX"}  # the measured methods' models
+# The study's units by size, for the projection's tallies: (name, smallest size), largest first.
+SIZE_BUCKETS = (("32", 32), ("8 to 31", 8), ("3 to 7", 3), ("alone (1 or 2)", 1))
 
 
 def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:
@@ -228,7 +231,8 @@ def project_study(
     ``tx_costed_as`` says which was used); a population of K members costs
     ``K * (c0 + c1 * f_padded) / speedup(K)`` per
     lockstep step, ``f_padded`` at its widest width and largest batch and ``speedup(K)`` the
-    measured population speed-up of the family (interpolated in log K); units under
+    measured population speed-up of the family (interpolated in log K between the measured
+    sizes that train as populations, :func:`population_sizes`); units under the family's
     ``MIN_POPULATION`` runs train one after another (speed-up 1). An estimate: it takes the
     speed-up to be the same at every width, and leaves out evaluation (see docs/sweeps.md).
     """
@@ -247,7 +251,7 @@ def project_study(
         c1, c0 = np.polyfit(flops, [1 / by_width_rates[method][h] for h in widths], 1)
         step_cost[family] = (max(c0, 0.0), max(c1, 0.0))
         rates = measured[(method, 8)]
-        sizes = sorted(k for k in rates if isinstance(k, int))
+        sizes = population_sizes(rates, MIN_POPULATION[family])
         speedup[family] = (
             np.log(sizes),
             np.array([rates[k] / rates["single"] for k in sizes]),
@@ -255,12 +259,14 @@ def project_study(
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     family_seconds: dict[str, float] = defaultdict(float)
-    # per method: projected seconds, populations, runs, runs in units under MIN_POPULATION
+    by_size: dict[str, list[float]] = {name: [0.0, 0] for name, _ in SIZE_BUCKETS}
+    # per method: projected seconds, populations, runs, runs in units too small to train as
+    # populations (under MIN_POPULATION of the method's model family)
     by_method: dict[str, list[float]] = defaultdict(lambda: [0.0, 0, 0, 0])
     for unit in units:
         members = [configs[rid] for rid in unit.run_ids]
         first = members[0]
-        family = first.model.encoder if first.model.encoder in ("rnn", "tx") else "mlp"
+        family = model_family(first)
         hidden = max(c.model.hidden_sizes[0] for c in members)
         batch = max(c.sac.batch_size for c in members)
         model = first.model
@@ -289,17 +295,20 @@ def project_study(
         member_step = c0 + c1 * flops_cache[key] * batch / 128
         k = len(members)
         gain = 1.0
-        if k >= MIN_POPULATION:
+        if k >= MIN_POPULATION[family]:
             log_sizes, gains = speedup[family]
             gain = float(np.interp(np.log(k), log_sizes, gains))
         seconds = first.total_steps * k * member_step / gain
         total_seconds += seconds
         family_seconds[family] += seconds
+        bucket = next(name for name, low in SIZE_BUCKETS if k >= low)
+        by_size[bucket][0] += seconds
+        by_size[bucket][1] += k
         tally = by_method[first.method]
         tally[0] += seconds
         tally[1] += 1
         tally[2] += k
-        tally[3] += k if k < MIN_POPULATION else 0
+        tally[3] += k if k < MIN_POPULATION[family] else 0
         longest = max(longest, seconds)
         padded += k * hidden * batch
         useful += sum(c.model.hidden_sizes[0] * c.sac.batch_size for c in members)
@@ -322,8 +331,13 @@ def project_study(
         "cost_model": "K * (c0 + c1 * padded FLOPs) / speedup(K) per lockstep step",
         "tx_costed_as": families["tx"],
         "days_by_family": {f: round(d / 86400, 1) for f, d in family_seconds.items()},
+        # Where the days go by population size: days and share of the runs.
+        "by_population_size": {
+            name: {"days": round(seconds / 86400, 1), "share_of_runs": round(count / runs, 3)}
+            for name, (seconds, count) in by_size.items()
+        },
         # Where the days go: each method's share, its mean population size and the share of
-        # its runs that train alone (in units under MIN_POPULATION runs).
+        # its runs that train alone (in units under MIN_POPULATION of their family).
         "by_method": {
             method: {
                 "days": round(seconds / 86400, 1),
@@ -335,6 +349,19 @@ def project_study(
             )
         },
     }
+
+
+def population_sizes(rates: dict[int | str, float], least: int) -> list[int]:
+    """The measured population sizes the projection interpolates the speed-up between: those
+    of ``least`` members (the family's ``MIN_POPULATION``) or more, the sizes a sweep trains as
+    populations. A population of one (about 0.25x a single run) never trains in a sweep, and
+    interpolating from it misprices the small populations. Rates measured before the small
+    sizes were (only 1, 8, 32, 128) keep the old interpolation, from K = 1, rather than
+    charging every population under 8 at the rate of 8."""
+    sizes = sorted(k for k in rates if isinstance(k, int))
+    if any(least <= k < 8 for k in sizes):
+        return [k for k in sizes if k >= least]
+    return sizes
 
 
 def population_row(
@@ -405,6 +432,8 @@ def main() -> None:
             print(json.dumps(study, indent=2))
         return
     sizes = (1, 8) if args.quick else (1, 8, 32, 128)
+    # At dims 8 (the projection's): the small populations most of the study's units are.
+    small_sizes = (3,) if args.quick else (2, 3, 4, 6)
     steps = BURNIN + (40 if args.quick else 300)
     dims_list = (8,) if args.quick else (8, 32)
 
@@ -418,7 +447,8 @@ def main() -> None:
             measured[(method, dims)]["single"] = single
             flops = update_flops(method, dims)
 
-            for size in sizes if method != "er-tx" else [k for k in sizes if k <= 32]:
+            swept = sorted({*sizes, *(small_sizes if dims == 8 else ())})
+            for size in swept if method != "er-tx" else [k for k in swept if k <= 32]:
                 # Fewer lockstep steps for the largest populations: the rate is steady.
                 n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
                 rate = time_population(method, dims, size, n)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -19,7 +20,10 @@ from tacrl.config import RunConfig
 from tacrl.errors import ConfigError
 from tacrl.population import check_compatible
 from tacrl.registry import resolve
+from tacrl.sweep import worker
+from tacrl.sweep.execute import SweepOptions, plan_units
 from tacrl.sweep.plan import Manifest, PlannedRun, group_units, read_ledger, run_state
+from tacrl.sweep.worker import MIN_POPULATION, model_family
 
 SPEC = """
 name: tiny
@@ -114,8 +118,11 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
     spec_file: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "sweep"
+    # --min-population 3: the three runs of each method train as a population (by default
+    # MLP and GRU units train as populations from 6 runs on).
+    args = ["--workers", "2", "--retries", "1", "--min-population", "3"]
     done = _sweep(
-        [str(spec_file), "--samples", "6", "--out", str(out), "--workers", "2", "--retries", "1"],
+        [str(spec_file), "--samples", "6", "--out", str(out), *args],
         env={"TACRL_SWEEP_INJECT_FAILURE": "r000001@100"},
     )
     assert done.returncode == 1, done.stderr  # some runs failed
@@ -148,6 +155,38 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
     status = _sweep(["status", str(out)])
     assert "done 5" in status.stdout and "failed 1" in status.stdout, status.stdout
     assert "r000001: 2 failed attempt(s)" in status.stdout
+
+
+def test_units_under_the_model_familys_minimum_train_their_runs_one_after_another(
+    spec_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(spec_file), "--samples", "6", "--out", str(out), "--dry-run"]) == 0
+    manifest = Manifest.read(out)
+    units = plan_units(out, manifest, SweepOptions())
+    unit = next(u for u in units if manifest.runs[int(u.run_ids[0][1:])].config["method"] == "er")
+    runs = [next(r for r in manifest.runs if r.run_id == rid) for rid in unit.run_ids]
+    assert len(runs) == 3 and model_family(runs[0].run_config()) == "mlp"
+    assert MIN_POPULATION == {"mlp": 6, "rnn": 6, "tx": 3}
+    built: list[int] = []
+
+    class CountingPopulation(worker.Population):
+        def __init__(self, configs: list[RunConfig], *args: object, **kwargs: object) -> None:
+            built.append(len(configs))
+            super().__init__(configs, *args, **kwargs)
+
+    monkeypatch.setattr(worker, "Population", CountingPopulation)
+    # Three MLP runs: under the default minimum of 6, one after another.
+    statuses = worker.run_unit(out, unit, runs)
+    assert built == [] and set(statuses.values()) == {"completed"}
+    # The same unit from scratch with a minimum of 3: one population.
+    for run in runs:
+        shutil.rmtree(out / "runs" / run.run_id)
+        (out / "ledger" / f"{run.run_id}.json").unlink()
+    statuses = worker.run_unit(out, unit, runs, min_population=3)
+    assert built == [3] and set(statuses.values()) == {"completed"}
+    with pytest.raises(ConfigError, match="min-population"):
+        SweepOptions(min_population=0).check()
 
 
 def test_killed_sweep_resumes_without_rerunning_finished_runs(

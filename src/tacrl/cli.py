@@ -425,6 +425,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         by_width=not args.no_width_grouping,
         retries=args.retries,
         threads_per_unit=args.threads_per_unit,
+        min_population=args.min_population,
         address=args.address,
         cpus_per_unit=args.cpus_per_unit,
         gpus_per_unit=args.gpus_per_unit,
@@ -631,6 +632,12 @@ def make_parser() -> argparse.ArgumentParser:
     swp.add_argument("--workers", type=int, help="local: worker processes (default: cores)")
     swp.add_argument(
         "--population-size", type=int, default=32, help="most runs per population (default: 32)"
+    )
+    swp.add_argument(
+        "--min-population",
+        type=int,
+        help="fewest runs trained as one population; smaller units train their runs one after "
+        "another (default: by model, 6 for MLP and GRU models, 3 for the transformer)",
     )
     swp.add_argument(
         "--memory-per-unit",

@@ -59,6 +59,8 @@ class SweepOptions:
     by_width: bool = True  # group by hidden width too (less padding, smaller populations)
     retries: int = 2  # further attempts of a failed run
     threads_per_unit: int = 1  # torch threads of a unit's process
+    # fewest runs trained as one population (None: by model, tacrl.sweep.worker.MIN_POPULATION)
+    min_population: int | None = None
     address: str | None = None  # ray: cluster address (None: start a local instance)
     cpus_per_unit: float = 1.0  # ray: resources each unit's task declares
     gpus_per_unit: float = 0.0
@@ -71,6 +73,8 @@ class SweepOptions:
         for name in ("population_size", "threads_per_unit"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name.replace('_', '-')}: must be >= 1")
+        if self.min_population is not None and self.min_population < 1:
+            raise ConfigError(f"min-population: must be >= 1, got {self.min_population}")
         if self.workers is not None and self.workers < 1:
             raise ConfigError(f"workers: must be >= 1, got {self.workers}")
         if self.retries < 0:
@@ -314,7 +318,7 @@ def make_executor(options: SweepOptions, sweep_dir: Path) -> Executor:
 
         return RayExecutor(options, sweep_dir)
     workers = options.workers or os.cpu_count() or 1
-    return LocalExecutor(sweep_dir, workers, options.threads_per_unit)
+    return LocalExecutor(sweep_dir, workers, options.threads_per_unit, options.min_population)
 
 
 # --- the local backend ---------------------------------------------------------------------
@@ -325,6 +329,7 @@ def _child(
     unit: Unit,
     runs: list[PlannedRun],
     threads: int,
+    min_population: int | None,
     inject: dict[str, int],
     events: Connection,
 ) -> None:
@@ -334,7 +339,7 @@ def _child(
     def report(steps: int) -> None:
         events.send(Event(unit.unit_id, steps=steps))
 
-    run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads, inject=inject)
+    run_unit(sweep_dir, unit, runs, report, threads, inject, min_population)
     events.close()
 
 
@@ -344,13 +349,16 @@ class LocalExecutor:
     memory) is reported with its exit signal and the other workers go on. The driver wakes as
     soon as a worker reports or ends (it waits on their pipes and process sentinels)."""
 
-    def __init__(self, sweep_dir: Path, workers: int, threads: int = 1) -> None:
+    def __init__(
+        self, sweep_dir: Path, workers: int, threads: int = 1, min_population: int | None = None
+    ) -> None:
         from tacrl.sweep.worker import injected_failures
 
         self.sweep_dir = str(sweep_dir)
         self.capacity = workers
         self.inject = injected_failures()
         self.threads = threads
+        self.min_population = min_population
         self._context = multiprocessing.get_context("forkserver")
         self._context.set_forkserver_preload(["tacrl.sweep.worker"])
         self._workers: dict[str, tuple[Any, Connection]] = {}
@@ -359,7 +367,15 @@ class LocalExecutor:
         reader, writer = self._context.Pipe(duplex=False)
         process = self._context.Process(
             target=_child,
-            args=(self.sweep_dir, unit, list(runs), self.threads, self.inject, writer),
+            args=(
+                self.sweep_dir,
+                unit,
+                list(runs),
+                self.threads,
+                self.min_population,
+                self.inject,
+                writer,
+            ),
             name=f"tacrl-sweep-{unit.unit_id}",
         )
         process.start()

@@ -44,6 +44,7 @@ def _unit_task(
     unit: Unit,
     runs: list[PlannedRun],
     threads: int,
+    min_population: int | None,
     inject: dict[str, int],
     sink: Any,
 ) -> None:
@@ -53,7 +54,7 @@ def _unit_task(
     def report(steps: int) -> None:
         sink.add.remote(unit.unit_id, steps)
 
-    run_unit(sweep_dir, unit, runs, on_steps=report, threads=threads, inject=inject)
+    run_unit(sweep_dir, unit, runs, report, threads, inject, min_population)
 
 
 class _ProgressSink:
@@ -78,6 +79,7 @@ class RayExecutor:
         ray = self.ray = _import_ray()
         self.sweep_dir = str(Path(sweep_dir).resolve())
         self.threads = options.threads_per_unit
+        self.min_population = options.min_population
         self.inject = injected_failures()
         if not ray.is_initialized():
             if options.address:
@@ -105,7 +107,13 @@ class RayExecutor:
 
     def submit(self, unit: Unit, runs: Sequence[PlannedRun]) -> None:
         ref = self._task.remote(
-            self.sweep_dir, unit, list(runs), self.threads, self.inject, self._sink
+            self.sweep_dir,
+            unit,
+            list(runs),
+            self.threads,
+            self.min_population,
+            self.inject,
+            self._sink,
         )
         self._refs[ref] = unit.unit_id
 

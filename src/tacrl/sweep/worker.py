@@ -38,6 +38,7 @@ from typing import Any
 
 import torch
 
+from tacrl.config import RunConfig
 from tacrl.population import Population
 from tacrl.runner import Runner
 from tacrl.sweep.plan import (
@@ -53,10 +54,14 @@ from tacrl.sweep.plan import (
 )
 
 INJECT_ENV = "TACRL_SWEEP_INJECT_FAILURE"
-# Fewer runs than this train one after another as single runs: a population of two is slower
-# than two single runs (0.6x for MLPs, 0.85x with a GRU), of three about as fast
-# (benchmarks/README.md, "Sweeps").
-MIN_POPULATION = 3
+# By model family: a unit of fewer runs than this trains them one after another as single
+# runs, since a small population is slower than its runs alone. Where the population starts to
+# pay depends on the model and on the CPU (benchmarks/README.md, "Populations"): against a
+# single run, populations of 3 / 4 / 6 gave on an AVX-512 Xeon 1.10 / 1.24 / 1.45x (MLP) and
+# 1.02 / 1.12 / 1.17x (GRU); on an AVX2 EPYC 0.63-0.83 / 0.70-1.02 / 1.01-1.72x (MLP),
+# 0.55 / 0.76-1.13 / 0.90-1.00x (GRU) and, for the transformer, 1.16-1.22x already at 3
+# (0.74-0.90x at 2). ``tacrl sweep --min-population`` overrides it.
+MIN_POPULATION = {"mlp": 6, "rnn": 6, "tx": 3}
 PROGRESS_EVERY_S = 1.0
 
 
@@ -89,6 +94,13 @@ class _Throttle:
         self.pending = 0
 
 
+def model_family(config: RunConfig) -> str:
+    """``"rnn"`` (GRU), ``"tx"`` (transformer) or ``"mlp"`` (no history encoder): the key of
+    :data:`MIN_POPULATION`."""
+    encoder = config.model.encoder
+    return encoder if encoder in ("rnn", "tx") else "mlp"
+
+
 def run_unit(
     sweep_dir: str | Path,
     unit: Unit,
@@ -96,10 +108,13 @@ def run_unit(
     on_steps: Callable[[int], None] | None = None,
     threads: int = 1,
     inject: dict[str, int] | None = None,
+    min_population: int | None = None,
 ) -> dict[str, str | None]:
-    """Train ``runs`` (the unit's, in its order) as one population; returns each run's status
-    afterwards (``None``: it never started). ``on_steps(n)``: progress, every second or so;
-    ``inject``: run id -> step of an injected failure (:func:`injected_failures`)."""
+    """Train ``runs`` (the unit's, in its order) as one population, or one after another as
+    single runs if they are fewer than ``min_population`` (None: :data:`MIN_POPULATION` of
+    their model family); returns each run's status afterwards (``None``: it never started).
+    ``on_steps(n)``: progress, every second or so; ``inject``: run id -> step of an injected
+    failure (:func:`injected_failures`)."""
     sweep_dir = Path(sweep_dir)
     if not (sweep_dir / MANIFEST).is_file():
         raise FileNotFoundError(
@@ -113,7 +128,7 @@ def run_unit(
     error: str | None = None
     start_steps: dict[str, int] = {}
     try:
-        _train(sweep_dir, runs, progress, inject or {}, start_steps)
+        _train(sweep_dir, runs, progress, inject or {}, start_steps, min_population)
     except Exception as exc:  # the unit as a whole: recorded below, retried run by run
         error = "".join(traceback.format_exception(exc))
     finally:
@@ -150,12 +165,15 @@ def _train(
     progress: _Throttle,
     injected: dict[str, int],
     start_steps: dict[str, int],
+    min_population: int | None,
 ) -> None:
     """Train ``runs``; ``start_steps`` gets the step each run resumed from (0: from scratch)."""
     configs = [planned.run_config() for planned in runs]
     dirs = [run_dir(sweep_dir, planned.run_id) for planned in runs]
     resume = [(d / "config.yaml").is_file() for d in dirs]
-    if len(runs) < MIN_POPULATION:
+    if min_population is None:
+        min_population = MIN_POPULATION[model_family(configs[0])]
+    if len(runs) < min_population:
         for planned, config, out, again in zip(runs, configs, dirs, resume, strict=True):
             if run_state(sweep_dir, planned.run_id).status == "completed":
                 continue
