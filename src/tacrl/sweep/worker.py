@@ -59,7 +59,7 @@ INJECT_ENV = "TACRL_SWEEP_INJECT_FAILURE"
 # pay depends on the model and on the CPU (benchmarks/README.md, "Populations"): against a
 # single run, populations of 3 / 4 / 6 gave on an AVX-512 Xeon 1.10 / 1.24 / 1.45x (MLP) and
 # 1.02 / 1.12 / 1.17x (GRU); on an AVX2 EPYC 0.63-0.83 / 0.70-1.02 / 1.01-1.72x (MLP),
-# 0.55 / 0.76-1.13 / 0.90-1.00x (GRU) and, for the transformer, 1.16-1.22x already at 3
+# 0.55-0.61 / 0.76-1.13 / 0.83-1.00x (GRU) and, for the transformer, 1.16-1.22x already at 3
 # (0.74-0.90x at 2). ``tacrl sweep --min-population`` overrides it.
 MIN_POPULATION = {"mlp": 6, "rnn": 6, "tx": 3}
 PROGRESS_EVERY_S = 1.0
