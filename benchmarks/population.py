@@ -7,7 +7,7 @@ sizes (hidden [64, 64], batch 128, history 8, dims 8 and 32), one torch thread:
   default ``tx_*`` settings, dropout 0.1; dims 8 only);
 - populations of K = 1, 8, 32, 128 members (``Population``, seeds 0..K-1), same configs
   (ER-TX: K = 1, 8, 32, the sizes the study's populations have), and at dims 8 the small
-  populations of K = 3, 4 and 6 that most of the study's populations are;
+  populations of K = 2, 3, 4 and 6 that most of the study's populations are;
 - stable-baselines3 SAC (MLP) on the gymnasium quadratic env, same sizes.
 
 Throughput is member-steps per second (one env step + one update per member) over the
