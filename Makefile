@@ -4,6 +4,9 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The tests run on one pytest-xdist worker per core (at most 8), one torch thread each
+# (tests/conftest.py); worksteal evens out the long integration tests.
+PARALLEL := -n auto --maxprocesses 8 --dist worksteal
 
 .PHONY: run test test-slow lint format bench clean
 
@@ -24,10 +27,10 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check src tests benchmarks
 
 test: lint
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q $(PARALLEL)
 
 test-slow: $(STAMP)
-	$(BIN)/pytest -q -m slow
+	$(BIN)/pytest -q -m slow $(PARALLEL)
 
 format: $(STAMP)
 	$(BIN)/ruff format src tests benchmarks
