@@ -229,9 +229,9 @@ def project_study(
     transformer (ER-TX; a TX step costs about 2.4x a 3RL step, so charging TX runs at the
     GRU's rates, as measurements without ER-TX have to, undercounts them: the returned
     ``tx_costed_as`` says which was used); a population of K members costs
-    ``K * (c0 + c1 * f_padded) / speedup(K)`` per
-    lockstep step, ``f_padded`` at its widest width and largest batch and ``speedup(K)`` the
-    measured population speed-up of the family (interpolated in log K between the measured
+    ``K * (c0 + c1 * f_padded) / speedup(K)`` per lockstep step, ``f_padded`` at its widest
+    width, largest batch and longest window and ``speedup(K)`` the measured population
+    speed-up of the family (interpolated in log K between the measured
     sizes that train as populations, :func:`population_sizes`); units under the family's
     ``MIN_POPULATION`` runs train one after another (speed-up 1). An estimate: it takes the
     speed-up to be the same at every width, and leaves out evaluation (see docs/sweeps.md).
@@ -269,9 +269,10 @@ def project_study(
         family = model_family(first)
         hidden = max(c.model.hidden_sizes[0] for c in members)
         batch = max(c.sac.batch_size for c in members)
+        history = max(c.model.history_length for c in members)  # TX windows are padded
         model = first.model
         # An update's matmul FLOPs are linear in the batch: count them once at batch 128.
-        key = (first.method, first.benchmark.dims, hidden, model.history_length)
+        key = (first.method, first.benchmark.dims, hidden, history)
         key += (model.tx_hidden_size, model.tx_heads)
         if key not in flops_cache:
             extra = (
@@ -288,7 +289,7 @@ def project_study(
                 first.benchmark.dims,
                 (hidden, hidden),
                 128,
-                model.history_length,
+                history,
                 **extra,
             )
         c0, c1 = step_cost[family]

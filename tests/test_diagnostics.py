@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 import torch
 
-from tacrl.agents.sac import SAC, loss_data, sac_gradients
+from tacrl.agents.sac import SAC, Padding, loss_data, sac_gradients
 from tacrl.batch import Batch
 from tacrl.config import RunConfig, SACConfig
 from tacrl.diagnostics import (
@@ -38,11 +38,11 @@ MODELS = {
 }
 
 
-def _agent(model: str, pad_hidden_to: tuple[int, ...] | None = None, **config: object) -> SAC:
+def _agent(model: str, pad_to: Padding | None = None, **config: object) -> SAC:
     torch.manual_seed(0)
     cfg = SACConfig(**{"auto_entropy": True, "max_grad_norm": 0.0, **config})  # type: ignore[arg-type]
     generator = torch.Generator().manual_seed(1)
-    return SAC(OBS, ACT, MODELS[model], cfg, 1, generator=generator, pad_hidden_to=pad_hidden_to)
+    return SAC(OBS, ACT, MODELS[model], cfg, 1, generator=generator, pad_to=pad_to)
 
 
 def _batch(model: str, seed: int = 0) -> Batch:
@@ -106,7 +106,11 @@ def test_gradient_std_in_chunks_and_batch_of_one(monkeypatch: pytest.MonkeyPatch
 def test_gradient_std_of_a_zero_padded_agent_is_its_own() -> None:
     """A population member of mixed widths is zero-padded: averaged over its own model's
     parameters (``counts``), its gradient conflict is that of the unpadded agent."""
-    agent, padded, batch = _agent("gru"), _agent("gru", pad_hidden_to=(16, 16)), _batch("gru")
+    agent, padded, batch = (
+        _agent("gru"),
+        _agent("gru", pad_to=Padding((16, 16))),
+        _batch("gru"),
+    )
     counts = parameter_counts(MODELS["gru"], OBS, ACT, 1)
     assert counts == (agent.layout.actor_size, agent.layout.critic_size)
     assert padded.layout.actor_size > counts[0]

@@ -128,6 +128,42 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
     assert torch.count_nonzero(agent.actor.trunk[2].weight[:, 8:]) == 0
 
 
+@pytest.mark.parametrize("positional", ["learned", "sinusoidal"])
+def test_transformer_members_of_shorter_histories_run_inside_the_population(
+    positional: str,
+) -> None:
+    """TX members with shorter history windows (zero steps in front, which attention masks)
+    agree with their single runs to float rounding (softmax and attention sums over the
+    padding associate differently), the member with the population's window bit for bit, and
+    the rows of a learned position table that only the padding sees stay exactly zero."""
+    tx = {"model__tx_dropout": 0.0, "model__tx_positional": positional}
+    # Member 0 (whose networks the population's loss runs on) has a shorter window than
+    # member 1's, the population's.
+    configs = [
+        _config("er-tx", 0, model__history_length=2, **tx),
+        _config("er-tx", 1, model__history_length=4, sac__lr=1e-3, **tx),
+        _config("er-tx", 2, model__history_length=1, **tx),
+    ]
+    for cfg in configs:
+        cfg.total_steps = 160  # two tasks, a task switch and two evaluations
+    population = Population(configs, progress=False)
+    results = population.run()
+    for index, cfg in enumerate(configs):
+        metrics, train = _solo(cfg)
+        tolerance = 0.0 if index == 1 else 1e-2
+        _assert_same(results[index].metrics, metrics, atol=tolerance)
+        _assert_same(results[index].train, train, atol=tolerance)
+    for index, cfg in enumerate(configs):
+        agent = population.runners[index].strategy.agent
+        for encoder in (agent.actor.encoder, agent.critic.encoder):
+            position = encoder.position
+            assert position.shape[0] == 4
+            if positional == "learned":
+                own = cfg.model.history_length
+                assert torch.count_nonzero(position[own:]) == 0
+                assert torch.count_nonzero(position[:own]) == position[:own].numel()
+
+
 def test_the_batched_quadratic_env_gives_the_single_runs_numbers() -> None:
     """Members stepping one batched torch env (float32 states, float64 rewards computed as a
     tensor op) match their single runs: observations exactly, rewards to 1e-15 relative, so
@@ -488,6 +524,13 @@ def test_configs_that_cannot_share_a_population_are_refused_by_name(
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         Population([_config("er", 0), _config("er", 1, **change)], [tmp_path / "a", tmp_path / "b"])
     assert not (tmp_path / "a").exists()  # refused before anything is written
+
+
+def test_gru_members_must_share_their_history_length() -> None:
+    """The GRU runs over a window's zero padding (the transformer masks it), so padding a
+    shorter window would change what the member computes."""
+    with pytest.raises(ConfigError, match=r"model\.history_length"):
+        Population([_config("3rl", 0), _config("3rl", 1, model__history_length=4)])
 
 
 @pytest.mark.parametrize("method", sorted(METHOD_TABLE))

@@ -73,6 +73,7 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
         _config("3rl"),
         _config("3rl", model__history_length=4),
         _config("er-tx", model__tx_heads=2),
+        _config("er-tx", model__tx_heads=2, model__history_length=4),  # windows padded: shares
         _config("er-taskid", benchmark__num_tasks=4),
         _config("er-taskid", benchmark__num_tasks=8),
         _config("er", model__hidden_sizes=[32, 32]),
@@ -83,10 +84,11 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
     for unit_configs in members.values():
         check_compatible(unit_configs)  # raises for an incompatible pair
     sizes = sorted(len(u.run_ids) for u in by_width)
-    # er + finetuning + mtl share one (MLP, width 64); everything else alone.
-    assert sizes == [1, 1, 1, 1, 1, 1, 3]
+    # er + finetuning + mtl share one (MLP, width 64), the two transformers of different
+    # history lengths one; everything else alone (the GRUs of different history lengths too).
+    assert sizes == [1, 1, 1, 1, 1, 2, 3]
     merged = group_units(_runs(configs), configs, max_size=32, by_width=False)
-    assert sorted(len(u.run_ids) for u in merged) == [1, 1, 1, 1, 1, 4]
+    assert sorted(len(u.run_ids) for u in merged) == [1, 1, 1, 1, 2, 4]
     capped = group_units(_runs(configs), configs, max_size=2, by_width=False)
     assert max(len(u.run_ids) for u in capped) == 2
     assert sum(len(u.run_ids) for u in capped) == len(configs)

@@ -17,24 +17,28 @@ Members may differ in everything a sweep varies except the shapes of the network
 seed, learning rate, tau, gamma, entropy settings, warm-up and burn-in, clipping, buffer size,
 replay cap and strategy, total steps, and also batch size and hidden sizes: a smaller batch is
 padded with zero-weight samples, narrower layers are zero-padded units that start and stay
-exactly zero (:class:`~tacrl.agents.sac.SAC` ``pad_hidden_to``). What must be shared (the
-benchmark's observation and action sizes, the encoder and its sizes, the head and its number of
-heads, the number of hidden layers, the update order, the device, ``sac.compile``) is checked by
+exactly zero (:class:`~tacrl.agents.sac.SAC` ``pad_to``). Transformer members may also differ
+in their history length: shorter windows get zero steps in front, which attention masks (as
+it masks the zeros in front of a window that starts before its episode), and the rows of the
+longer position table that only those steps see start and stay zero. What must be shared (the
+benchmark's observation and action sizes, the encoder and its sizes, the GRU's history length,
+the head and its number of heads, the number of hidden layers, the update order, the device,
+``sac.compile``) is checked by
 :func:`check_compatible` with an error naming the field. Finished and diverged members leave the
 batch.
 
 Equivalence with single runs: every random draw of a member comes from its own generators and
 every member computes the loss of a single run, so a member gives the same numbers as the same
-config run alone. On CPU they are bit-identical for members whose batch and hidden sizes are the
-population's (seen with MKL on AVX-512 and AVX2 CPUs): the ensemble (critic) layers that
-torch's ``vmap`` would compute with other BLAS kernels (a one-unit output; a table row's
-transposed weight copied into another layout) are found by a probe and fold the members into
-one ``baddbmm``, forward and backward
+config run alone. On CPU they are bit-identical for members whose batch, hidden sizes and
+history length are the population's (seen with MKL on AVX-512 and AVX2 CPUs): the ensemble
+(critic) layers that torch's ``vmap`` would compute with other BLAS kernels (a one-unit
+output; a table row's transposed weight copied into another layout) are found by a probe and
+fold the members into one ``baddbmm``, forward and backward
 (:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), and acting is batched only
-where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``).
-Members with a smaller batch or narrower layers differ by
-float rounding (sums over padded zeros are associated differently), which is tested to stay
-within a stated tolerance over a short run. The transformer's dropout is the exception: under
+where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``). Members
+with a smaller batch, narrower layers or a shorter window differ by float rounding (sums over
+padded zeros are associated differently), which is tested to stay within a stated tolerance
+over a short run. The transformer's dropout is the exception: under
 ``vmap`` it is drawn from the global RNG for all members at once, so TX members with
 ``tx_dropout > 0`` are statistically, not numerically, equivalent to single runs. With
 ``sac.compile`` (every member or none) the population compiles its ``vmap(grad(...))``:
@@ -60,6 +64,7 @@ from typing import Any
 
 import pandas as pd
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 from tqdm.auto import tqdm
@@ -67,6 +72,7 @@ from tqdm.auto import tqdm
 from tacrl.agents.sac import (
     SAC,
     AgentTable,
+    Padding,
     compiled,
     first_nonfinite,
     functional_loss,
@@ -98,7 +104,9 @@ SHARED_FIELDS: dict[str, str] = {
     "model.head": "always",
     "model.num_heads": "multi-head",
     "model.context_size": "history",
-    "model.history_length": "history",
+    # The GRU runs over a window's zero padding, the transformer masks it: TX members of
+    # different history lengths share a population, their windows padded to the longest.
+    "model.history_length": "rnn",
     "model.tx_hidden_size": "tx",
     "model.tx_heads": "tx",
     "model.tx_positional": "tx",
@@ -198,6 +206,9 @@ class PopulationLearner:
                 )
         self.device = first.device
         self.batch_size = batch_size  # the population's batch: every member's is padded to it
+        # and the population's window: every member's is padded to it in front (TX members of
+        # shorter histories; their networks are built for it, see Population)
+        self.history_length = max(agent.model.history_length for agent in agents)
         self.table = AgentTable(self.layout, len(agents), self.device)
         for k, agent in enumerate(agents):
             agent.move_to(self.table, k)
@@ -262,7 +273,7 @@ class PopulationLearner:
         inputs = [
             None
             if requests[0][part] is None
-            else torch.stack([requests[k][part] for k in range(K)])
+            else torch.stack([self._padded(requests[k][part], part == 2) for k in range(K)])
             for part in range(3)
         ]
         if self._batched_acting is None:
@@ -393,6 +404,9 @@ class PopulationLearner:
             noise_next = agent.draw_noise(n)  # the order of a single run's update
             noise = agent.draw_noise(n)
             fields = loss_data(batch, None, noise_next, noise)
+            for name in ("history", "next_history"):
+                if name in fields:
+                    fields[name] = self._padded(fields[name], True)
             if blank is None:
                 blank = {
                     name: value.new_zeros(B, *value.shape[1:]) for name, value in fields.items()
@@ -410,6 +424,13 @@ class PopulationLearner:
         sizes = torch.tensor(counts, device=self.device)
         data["weight"] = (torch.arange(B, device=self.device) < sizes.unsqueeze(1)).float()
         return data
+
+    def _padded(self, value: Tensor, window: bool) -> Tensor:
+        """A member's ``window [..., L, D]`` with the population's history length, zero steps
+        in front (the older slots, which the transformer masks as it masks the zeros in front
+        of a window that starts before its episode); any other input as it is."""
+        missing = self.history_length - value.shape[-2] if window else 0
+        return value if missing == 0 else F.pad(value, (0, 0, missing, 0))
 
 
 class _Acting(nn.Module):
@@ -465,7 +486,12 @@ class Population:
         if len(resumes) != len(resolved):
             raise ConfigError(f"population: {len(resolved)} configs but {len(resumes)} resumes")
         widths = [c.model.hidden_sizes for c in resolved]
-        pad = tuple(max(sizes) for sizes in zip(*widths, strict=True))
+        pad = Padding(
+            tuple(max(sizes) for sizes in zip(*widths, strict=True)),
+            max(c.model.history_length for c in resolved)
+            if resolved[0].model.encoder == "tx"
+            else None,
+        )
         self.progress = progress
         # A resumed population skips members that had completed (their checkpoint is gone).
         self.completed: dict[int, RunResult] = {}
@@ -475,7 +501,7 @@ class Population:
                 self.completed[index] = _completed_result(Path(out))
                 continue
             self.runners[index] = Runner(
-                cfg, out, overwrite=overwrite, resume=again, progress=False, pad_hidden_to=pad
+                cfg, out, overwrite=overwrite, resume=again, progress=False, pad_to=pad
             )
         self.size = len(resolved)
         self.batch_size = max(c.sac.batch_size for c in resolved)

@@ -34,7 +34,7 @@ import torch
 from tqdm.auto import tqdm
 
 from tacrl import __version__
-from tacrl.agents.sac import SAC
+from tacrl.agents.sac import SAC, Padding
 from tacrl.allocator import keep_freed_memory
 from tacrl.batch import Batch
 from tacrl.buffers import Transition
@@ -115,10 +115,10 @@ class Runner:
         resume: bool = False,
         progress: bool = True,
         benchmark: Benchmark | None = None,
-        pad_hidden_to: tuple[int, ...] | None = None,
+        pad_to: Padding | None = None,
     ) -> None:
         self.config = cfg = resolve(config)
-        self.pad_hidden_to = pad_hidden_to  # set by a population of mixed widths
+        self.pad_to = pad_to  # set by a population of mixed widths or history lengths
         check_loggers(cfg.loggers)  # a missing package is refused before anything is written
         self.device = select_device(cfg.device)
         self.benchmark = benchmark if benchmark is not None else make_benchmark(cfg.benchmark)
@@ -202,7 +202,7 @@ class Runner:
             bench.num_tasks,
             self.device,
             self.policy_generator,
-            self.pad_hidden_to,
+            self.pad_to,
         )
 
     # --- the loop ----------------------------------------------------------------------------

@@ -534,13 +534,31 @@ def functional_loss(
     )
 
 
+@dataclass(frozen=True)
+class Padding:
+    """The shapes an agent's networks are built in inside a population of mixed shapes: the
+    widest member's hidden sizes and, for a transformer, the longest history (None: the
+    model's own; a GRU's is never padded, since it runs over the padding)."""
+
+    hidden_sizes: tuple[int, ...]
+    history_length: int | None = None
+
+    def fits(self, model: ModelSpec) -> bool:
+        """Whether ``model`` already has these shapes (nothing to pad)."""
+        return tuple(self.hidden_sizes) == tuple(model.hidden_sizes) and self.history_length in (
+            None,
+            model.history_length,
+        )
+
+
 class SAC:
     """One twin-critic SAC agent with a tanh-Gaussian policy and optional entropy tuning.
 
     ``generator`` draws the policy's Gaussian noise (acting and updates); by default one seeded
-    from the global torch RNG. ``pad_hidden_to``: build the networks with these (larger) hidden
-    sizes, the extra units zero (they start and stay exactly zero), initialised exactly as the
-    agent's own sizes would be: how a population holds agents of different widths.
+    from the global torch RNG. ``pad_to``: build the networks in these (larger) shapes, the
+    extra units and position rows zero (they start and stay exactly zero), initialised exactly
+    as the agent's own shapes would be: how a population holds agents of different widths and
+    (transformer) history lengths.
     """
 
     def __init__(
@@ -552,17 +570,15 @@ class SAC:
         num_tasks: int,
         device: torch.device | str = "cpu",
         generator: torch.Generator | None = None,
-        pad_hidden_to: tuple[int, ...] | None = None,
+        pad_to: Padding | None = None,
     ) -> None:
         self.config = config
         self.model = model
         self.act_dim = act_dim
         self.device = torch.device(device)
         actor, critic = build_actor_critic(model, obs_dim, act_dim, num_tasks)
-        if pad_hidden_to is not None and tuple(pad_hidden_to) != tuple(model.hidden_sizes):
-            actor, critic = _zero_padded(
-                actor, critic, model, pad_hidden_to, obs_dim, act_dim, num_tasks
-            )
+        if pad_to is not None and not pad_to.fits(model):
+            actor, critic = _zero_padded(actor, critic, model, pad_to, obs_dim, act_dim, num_tasks)
         alpha = config.initial_alpha()
         log_alpha = math.log(alpha) if alpha > 0 else -math.inf
         self.nets = SACNetworks(actor, critic, log_alpha).to(self.device)
@@ -801,37 +817,52 @@ def _zero_padded(
     actor: Actor,
     critic: TwinCritic,
     model: ModelSpec,
-    hidden_sizes: tuple[int, ...],
+    pad_to: Padding,
     obs_dim: int,
     act_dim: int,
     num_tasks: int,
 ) -> tuple[Actor, TwinCritic]:
-    """Networks with ``hidden_sizes`` holding ``actor``/``critic`` (built with the model's own,
-    smaller sizes) in their leading units and zeros elsewhere.
+    """Networks in ``pad_to``'s shapes holding ``actor``/``critic`` (built with the model's
+    own, smaller shapes) in their leading units and rows, and zeros elsewhere.
 
     The extra units stay exactly zero in training: their pre-activations are 0, ReLU passes no
     gradient at 0, and their outgoing weights only ever see zero inputs, so every gradient into
-    them is 0 and Adam leaves them at 0. The network computes what the small one does.
+    them is 0 and Adam leaves them at 0. The network computes what the small one does. The
+    extra rows of a learned position table (the transformer's, for ages beyond the model's
+    history) are added only to the zero padding in front of the model's own window, which
+    attention masks out: they get no gradient and stay 0 too.
     """
-    if len(hidden_sizes) != len(model.hidden_sizes) or any(
-        big < small for big, small in zip(hidden_sizes, model.hidden_sizes, strict=True)
+    if len(pad_to.hidden_sizes) != len(model.hidden_sizes) or any(
+        big < small for big, small in zip(pad_to.hidden_sizes, model.hidden_sizes, strict=True)
     ):
         raise ValueError(
             f"model.hidden_sizes: {list(model.hidden_sizes)} cannot be padded to "
-            f"{list(hidden_sizes)} (same number of layers, each at most as wide)"
+            f"{list(pad_to.hidden_sizes)} (same number of layers, each at most as wide)"
         )
-    padded_spec = dataclasses.replace(model, hidden_sizes=tuple(hidden_sizes))
-    # Built on the meta device: no random draws, so the global RNG is where a solo run leaves it.
-    with torch.device("meta"):
+    history = model.history_length if pad_to.history_length is None else pad_to.history_length
+    if history != model.history_length and (
+        model.encoder != "tx" or history < model.history_length
+    ):
+        raise ValueError(
+            f"model.history_length: {model.history_length} cannot be padded to {history} "
+            "(only a transformer's, to a longer one)"
+        )
+    padded_spec = dataclasses.replace(
+        model, hidden_sizes=tuple(pad_to.hidden_sizes), history_length=history
+    )
+    # Built under a forked RNG: its random draws are discarded, so the global RNG is where a
+    # solo run leaves it; its buffers (a sinusoidal position table) are computed in full.
+    with torch.random.fork_rng(devices=[]):
         big_actor, big_critic = build_actor_critic(padded_spec, obs_dim, act_dim, num_tasks)
     for small, big in ((actor, big_actor), (critic, big_critic)):
-        big.to_empty(device="cpu")
         with torch.no_grad():
             for p_big, p_small in zip(big.parameters(), small.parameters(), strict=True):
                 p_big.zero_()
                 p_big[tuple(slice(0, s) for s in p_small.shape)] = p_small
+            # A buffer's leading part is the small model's own (a longer position table keeps
+            # the rows of the ages beyond the small one's history as computed).
             for (_, b_big), (_, b_small) in zip(
                 big.named_buffers(), small.named_buffers(), strict=True
             ):
-                b_big.copy_(b_small)
+                b_big[tuple(slice(0, s) for s in b_small.shape)] = b_small
     return big_actor, big_critic
