@@ -23,9 +23,8 @@ it masks the zeros in front of a window that starts before its episode), and the
 longer position table that only those steps see start and stay zero. What must be shared (the
 benchmark's observation and action sizes, the encoder and its sizes, the GRU's history length,
 the head and its number of heads, the number of hidden layers, the update order, the device,
-``sac.compile``) is checked by
-:func:`check_compatible` with an error naming the field. Finished and diverged members leave the
-batch.
+``sac.compile``) is checked by :func:`check_compatible` with an error naming the field.
+Finished and diverged members leave the batch.
 
 Equivalence with single runs: every random draw of a member comes from its own generators and
 every member computes the loss of a single run, so a member gives the same numbers as the same
@@ -38,8 +37,8 @@ fold the members into one ``baddbmm``, forward and backward
 where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``). Members
 with a smaller batch, narrower layers or a shorter window differ by float rounding (sums over
 padded zeros are associated differently), which is tested to stay within a stated tolerance
-over a short run. The transformer's dropout is the exception: under
-``vmap`` it is drawn from the global RNG for all members at once, so TX members with
+over a short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from
+the global RNG for all members at once, so TX members with
 ``tx_dropout > 0`` are statistically, not numerically, equivalent to single runs. With
 ``sac.compile`` (every member or none) the population compiles its ``vmap(grad(...))``:
 deterministic, but rounded differently from the eager loss and from a compiled single run, so
