@@ -179,13 +179,13 @@ def test_units_under_the_model_familys_minimum_train_their_runs_one_after_anothe
 
     monkeypatch.setattr(worker, "Population", CountingPopulation)
     # Three MLP runs: under the default minimum of 6, one after another.
-    statuses = worker.run_unit(out, unit, runs)
+    statuses = worker.run_unit(worker.WorkerSettings(str(out)), unit, runs)
     assert built == [] and set(statuses.values()) == {"completed"}
     # The same unit from scratch with a minimum of 3: one population.
     for run in runs:
         shutil.rmtree(out / "runs" / run.run_id)
         (out / "ledger" / f"{run.run_id}.json").unlink()
-    statuses = worker.run_unit(out, unit, runs, min_population=3)
+    statuses = worker.run_unit(worker.WorkerSettings(str(out), min_population=3), unit, runs)
     assert built == [3] and set(statuses.values()) == {"completed"}
     with pytest.raises(ConfigError, match="min-population"):
         SweepOptions(min_population=0).check()

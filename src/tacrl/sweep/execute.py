@@ -46,6 +46,7 @@ from tacrl.sweep.plan import (
     read_ledger,
     run_state,
 )
+from tacrl.sweep.worker import WorkerSettings, injected_failures, run_unit
 
 
 @dataclass(frozen=True)
@@ -318,28 +319,32 @@ def make_executor(options: SweepOptions, sweep_dir: Path) -> Executor:
 
         return RayExecutor(options, sweep_dir)
     workers = options.workers or os.cpu_count() or 1
-    return LocalExecutor(sweep_dir, workers, options.threads_per_unit, options.min_population)
+    return LocalExecutor(worker_settings(options, sweep_dir), workers)
+
+
+def worker_settings(options: SweepOptions, sweep_dir: Path) -> WorkerSettings:
+    """What every worker of this sweep is given, on any backend: the injected failures are
+    read from the driver's environment here, once."""
+    return WorkerSettings(
+        sweep_dir=str(Path(sweep_dir).resolve()),
+        threads=options.threads_per_unit,
+        min_population=options.min_population,
+        inject=injected_failures(),
+    )
 
 
 # --- the local backend ---------------------------------------------------------------------
 
 
 def _child(
-    sweep_dir: str,
-    unit: Unit,
-    runs: list[PlannedRun],
-    threads: int,
-    min_population: int | None,
-    inject: dict[str, int],
-    events: Connection,
+    settings: WorkerSettings, unit: Unit, runs: list[PlannedRun], events: Connection
 ) -> None:
     """A local worker process: train ``unit``, progress to the driver through ``events``."""
-    from tacrl.sweep.worker import run_unit
 
     def report(steps: int) -> None:
         events.send(Event(unit.unit_id, steps=steps))
 
-    run_unit(sweep_dir, unit, runs, report, threads, inject, min_population)
+    run_unit(settings, unit, runs, report)
     events.close()
 
 
@@ -349,16 +354,9 @@ class LocalExecutor:
     memory) is reported with its exit signal and the other workers go on. The driver wakes as
     soon as a worker reports or ends (it waits on their pipes and process sentinels)."""
 
-    def __init__(
-        self, sweep_dir: Path, workers: int, threads: int = 1, min_population: int | None = None
-    ) -> None:
-        from tacrl.sweep.worker import injected_failures
-
-        self.sweep_dir = str(sweep_dir)
+    def __init__(self, settings: WorkerSettings, workers: int) -> None:
+        self.settings = settings
         self.capacity = workers
-        self.inject = injected_failures()
-        self.threads = threads
-        self.min_population = min_population
         self._context = multiprocessing.get_context("forkserver")
         self._context.set_forkserver_preload(["tacrl.sweep.worker"])
         self._workers: dict[str, tuple[Any, Connection]] = {}
@@ -367,15 +365,7 @@ class LocalExecutor:
         reader, writer = self._context.Pipe(duplex=False)
         process = self._context.Process(
             target=_child,
-            args=(
-                self.sweep_dir,
-                unit,
-                list(runs),
-                self.threads,
-                self.min_population,
-                self.inject,
-                writer,
-            ),
+            args=(self.settings, unit, list(runs), writer),
             name=f"tacrl-sweep-{unit.unit_id}",
         )
         process.start()

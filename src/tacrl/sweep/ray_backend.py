@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from tacrl.errors import ConfigError
-from tacrl.sweep.execute import Event, SweepOptions
+from tacrl.sweep.execute import Event, SweepOptions, worker_settings
 from tacrl.sweep.plan import PlannedRun, Unit
-from tacrl.sweep.worker import injected_failures
+from tacrl.sweep.worker import WorkerSettings, run_unit
 
 
 def _import_ray() -> Any:
@@ -39,22 +39,13 @@ def _import_ray() -> Any:
     return ray
 
 
-def _unit_task(
-    sweep_dir: str,
-    unit: Unit,
-    runs: list[PlannedRun],
-    threads: int,
-    min_population: int | None,
-    inject: dict[str, int],
-    sink: Any,
-) -> None:
+def _unit_task(settings: WorkerSettings, unit: Unit, runs: list[PlannedRun], sink: Any) -> None:
     """A Ray task: train ``unit``, progress to the driver through the ``sink`` actor."""
-    from tacrl.sweep.worker import run_unit
 
     def report(steps: int) -> None:
         sink.add.remote(unit.unit_id, steps)
 
-    run_unit(sweep_dir, unit, runs, report, threads, inject, min_population)
+    run_unit(settings, unit, runs, report)
 
 
 class _ProgressSink:
@@ -77,10 +68,7 @@ class RayExecutor:
 
     def __init__(self, options: SweepOptions, sweep_dir: Path) -> None:
         ray = self.ray = _import_ray()
-        self.sweep_dir = str(Path(sweep_dir).resolve())
-        self.threads = options.threads_per_unit
-        self.min_population = options.min_population
-        self.inject = injected_failures()
+        self.settings = worker_settings(options, sweep_dir)
         if not ray.is_initialized():
             if options.address:
                 ray.init(address=options.address, log_to_driver=False)
@@ -106,15 +94,7 @@ class RayExecutor:
         self._refs: dict[Any, str] = {}
 
     def submit(self, unit: Unit, runs: Sequence[PlannedRun]) -> None:
-        ref = self._task.remote(
-            self.sweep_dir,
-            unit,
-            list(runs),
-            self.threads,
-            self.min_population,
-            self.inject,
-            self._sink,
-        )
+        ref = self._task.remote(self.settings, unit, list(runs), self._sink)
         self._refs[ref] = unit.unit_id
 
     def events(self, timeout: float) -> list[Event]:

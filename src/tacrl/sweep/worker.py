@@ -20,7 +20,8 @@ parent is gone and stops its runs as on SIGTERM: checkpointed, status ``interrup
 Fault injection (for testing a deployment's fault tolerance, and this package's tests): the
 environment variable ``TACRL_SWEEP_INJECT_FAILURE`` of the *driver* lists ``run_id@step``
 entries (comma separated; ``@step`` defaults to 1); the named runs raise ``RuntimeError`` at
-that step of every attempt (:func:`injected_failures`, handed to :func:`run_unit`).
+that step of every attempt (:func:`injected_failures`, read once by the driver into the
+:class:`WorkerSettings` that every backend hands to :func:`run_unit`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import socket
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -101,34 +103,44 @@ def model_family(config: RunConfig) -> str:
     return encoder if encoder in ("rnn", "tx") else "mlp"
 
 
+@dataclass(frozen=True)
+class WorkerSettings:
+    """What every worker of one sweep is given besides its unit, the same on every backend:
+    built once by the driver and sent with each unit (it pickles, for processes and Ray)."""
+
+    sweep_dir: str
+    # torch threads of each worker
+    threads: int = 1
+    # units of fewer runs train them one after another (None: MIN_POPULATION of the family)
+    min_population: int | None = None
+    # run id -> step of an injected failure (:func:`injected_failures`)
+    inject: dict[str, int] = field(default_factory=dict)
+
+
 def run_unit(
-    sweep_dir: str | Path,
+    settings: WorkerSettings,
     unit: Unit,
     runs: Sequence[PlannedRun],
     on_steps: Callable[[int], None] | None = None,
-    threads: int = 1,
-    inject: dict[str, int] | None = None,
-    min_population: int | None = None,
 ) -> dict[str, str | None]:
-    """Train ``runs`` (the unit's, in its order) as one population, or one after another as
-    single runs if they are fewer than ``min_population`` (None: :data:`MIN_POPULATION` of
-    their model family); returns each run's status afterwards (``None``: it never started).
-    ``on_steps(n)``: progress, every second or so; ``inject``: run id -> step of an injected
-    failure (:func:`injected_failures`)."""
-    sweep_dir = Path(sweep_dir)
+    """Train ``runs`` (the unit's, in its order) in ``settings.sweep_dir`` as one population,
+    or one after another as single runs if they are fewer than ``settings.min_population``;
+    returns each run's status afterwards (``None``: it never started). ``on_steps(n)``:
+    progress, every second or so."""
+    sweep_dir = Path(settings.sweep_dir)
     if not (sweep_dir / MANIFEST).is_file():
         raise FileNotFoundError(
             f"sweep: {sweep_dir} is not visible on {socket.gethostname()} (no {MANIFEST}); "
             "workers write their runs there, so it must be on storage every node shares"
         )
-    torch.set_num_threads(threads)
+    torch.set_num_threads(settings.threads)
     inflight = mark_inflight(sweep_dir, unit)
     started = time.time()
     progress = _Throttle(on_steps, inflight)
     error: str | None = None
     start_steps: dict[str, int] = {}
     try:
-        _train(sweep_dir, runs, progress, inject or {}, start_steps, min_population)
+        _train(sweep_dir, runs, progress, settings.inject, start_steps, settings.min_population)
     except Exception as exc:  # the unit as a whole: recorded below, retried run by run
         error = "".join(traceback.format_exception(exc))
     finally:
