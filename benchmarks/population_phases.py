@@ -2,11 +2,11 @@
 
 Times the phases of :class:`tacrl.population.Population` (the runner's step phases of every
 member, the learner's acting and update, and inside the update the stacking of the members'
-batches, the ``vmap(grad(...))`` call, the flattening of the gradients, the table's optimiser
-step and the parameter-movement pass) with ``time.perf_counter`` around each call, so the
-split is not inflated the way a cProfile's per-call overhead inflates many small calls. Same
-configs as ``population.py`` (quadratic benchmark, 2 tasks, hidden [64, 64], batch 128,
-history 8, one torch thread). A first population of the same shapes runs untimed, so a
+batches, the gradients (the vmapped loss and autograd through it), the flattening of the
+gradients, the table's optimiser step and the parameter-movement pass) with
+``time.perf_counter`` around each call, so the split is not inflated the way a cProfile's
+per-call overhead inflates many small calls. Same configs as ``population.py`` (quadratic
+benchmark, 2 tasks, hidden [64, 64], batch 128, history 8, one torch thread). A first population of the same shapes runs untimed, so a
 compiled loss is compiled before the timed one starts.
 
     .venv/bin/python benchmarks/population_phases.py                    # ER (MLP), K 32, eager
@@ -64,8 +64,7 @@ def timed_phases(totals: dict[str, float]) -> Iterator[None]:
 
     def init(self: PopulationLearner, *args: Any, **kwargs: Any) -> None:
         original_init(self, *args, **kwargs)
-        for part, fn in list(self._grads.items()):
-            self._grads[part] = _timed_call(fn, totals)
+        self._gradients = _timed_call(self._gradients, totals)  # type: ignore[method-assign]
 
     patched.append((PopulationLearner, "__init__", original_init))
     PopulationLearner.__init__ = init  # type: ignore[method-assign]
@@ -82,7 +81,7 @@ def _timed_call(fn: Callable[..., Any], totals: dict[str, float]) -> Callable[..
         try:
             return fn(*args)
         finally:
-            totals["  vmap(grad(loss)) call"] += time.perf_counter() - start
+            totals["  gradients (vmapped loss, autograd)"] += time.perf_counter() - start
 
     return timed
 

@@ -22,7 +22,10 @@ fingerprint) when the encoder's layers were written out for ``vmap``: without dr
 numbers moved by float rounding only (the written-out layer agrees with
 ``nn.TransformerEncoder`` to about 4e-7 on its output); with dropout the masks are drawn in
 another order (the last layer draws them for the newest token alone), so that case's random
-stream changed.
+stream changed. They were re-recorded once more (same machine kind) when the last layer's
+newest token became a contiguous copy before its query projection (``F.linear`` then adds the
+bias inside the matmul, as a population's batched linear layer does): float rounding only, at
+most 2.6e-6 relative on the logged quantities, 1.6e-8 on returns.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

@@ -9,8 +9,9 @@ network work is done as one batched computation:
   ``training_batch``, ``record_update``, ``end_step``), the same code a single run executes;
 - the training agents' state lives in one :class:`~tacrl.agents.sac.AgentTable` of ``K`` rows
   (each member agent's modules are views of its row), and :class:`PopulationLearner` computes
-  the members' actions and SAC gradients with ``torch.func.vmap`` over the rows of the same loss
-  (:meth:`~tacrl.agents.sac.SACNetworks.forward`) and applies the table's row-wise Adam step:
+  the members' actions and SAC losses with ``torch.func.vmap`` over the rows of the same loss
+  (:meth:`~tacrl.agents.sac.SACNetworks.forward`), their gradients by autograd through that
+  vmapped pass, and applies the table's row-wise Adam step:
   per-member learning rates, clipping norms, tau, gamma and entropy settings are tensors.
 
 Members may differ in everything a sweep varies except the shapes of the networks: seed, task
@@ -33,14 +34,17 @@ history length are the population's (seen with MKL on AVX-512 and AVX2 CPUs): th
 (critic) layers that torch's ``vmap`` would compute with other BLAS kernels (a one-unit
 output; a table row's transposed weight copied into another layout) are found by a probe and
 fold the members into one ``baddbmm``, forward and backward
-(:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), and acting is batched only
+(:func:`~tacrl.models.layers.fold_where_vmap_rounds_differently`), the linear layers' batched
+backward pass uses a single run's formulas (:func:`~tacrl.models.layers.batch_members_exactly`:
+autograd of the batched matmul would compute a weight gradient in another layout, which BLAS
+rounds differently at some sizes), and acting is batched only
 where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``). Members
 with a smaller batch, narrower layers or a shorter window differ by float rounding (sums over
 padded zeros are associated differently), which is tested to stay within a stated tolerance
 over a short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from
 the global RNG for all members at once, so TX members with
 ``tx_dropout > 0`` are statistically, not numerically, equivalent to single runs. With
-``sac.compile`` (every member or none) the population compiles its ``vmap(grad(...))``:
+``sac.compile`` (every member or none) the population compiles its vmapped loss:
 deterministic, but rounded differently from the eager loss and from a compiled single run, so
 members then agree with single runs to float rounding, not bit for bit.
 
@@ -65,7 +69,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.func import functional_call, grad, vmap
+from torch.func import functional_call, vmap
 from tqdm.auto import tqdm
 
 from tacrl.agents.sac import (
@@ -85,7 +89,7 @@ from tacrl.diagnostics import applied_gradient
 from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
 from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
-from tacrl.models.layers import fold_where_vmap_rounds_differently
+from tacrl.models.layers import batch_members_exactly, fold_where_vmap_rounds_differently
 from tacrl.registry import resolve
 from tacrl.runner import ActRequest, Runner, RunResult, install_stop_handlers, restore_handlers
 
@@ -218,12 +222,18 @@ class PopulationLearner:
         self.template = copy.deepcopy(first.nets)
         if not first.config.compile:
             fold_where_vmap_rounds_differently(self.template, batch_size)
+            batch_members_exactly(self.template)
         self.sequential = first.config.update_order == "sequential"
         # Transformer dropout draws inside the loss: vmap must allow (and batch) random ops.
         randomness = "different" if first.model.encoder == "tx" else "error"
-        self._grads = {
+        # The members' losses as one vmapped forward pass; their gradients by plain autograd
+        # through it (the gradient of the sum of the members' losses gives each member's row
+        # its own loss's gradient, as no operation mixes members). torch.func's grad transform
+        # around the loss instead wraps every op of the forward and backward pass: at small
+        # populations that per-op cost is most of an update's time.
+        self._losses = {
             part: vmap(
-                grad(partial(functional_loss, self.template, part), has_aux=True),
+                partial(functional_loss, self.template, part),
                 in_dims=(0, 0, 0, 0, 0 if part == "actor" and self.sequential else None),
                 randomness=randomness,
             )
@@ -239,7 +249,7 @@ class PopulationLearner:
         if first.config.compile:
             # Inductor fuses the vmapped loss's elementwise chains over [K, B, width] (at K 32
             # memory-bound one op at a time). A population of another size compiles again.
-            self._grads = {part: compiled(fn) for part, fn in self._grads.items()}
+            self._losses = {part: compiled(fn) for part, fn in self._losses.items()}
 
     def replace(self, k: int, agent: SAC) -> None:
         """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""
@@ -351,7 +361,7 @@ class PopulationLearner:
             # In the actor part, the actor loss sees the critic as just updated.
             frozen = self.layout.critic_views(self.table.params) if part == "actor" else None
             params = self.layout.views(self.table.params)
-            grads, aux = self._grads[part](params, target, data, hyper, frozen)
+            grads, aux = self._gradients(part, params, target, data, hyper, frozen)
             flat = self.layout.flatten(grads, K)
             # Divergence guard, the single run's rule: a member's gradient sum plus its loss is
             # finite only if all of them are (or it overflows, at gradients near 1e38).
@@ -382,6 +392,25 @@ class PopulationLearner:
         if before is None:
             return results, None
         return results, applied_gradient(before, self.table.adam_m, out=before).abs_()
+
+    def _gradients(
+        self,
+        part: str,
+        params: dict[str, Tensor],
+        target: dict[str, Tensor],
+        data: dict[str, Tensor],
+        hyper: dict[str, Tensor],
+        frozen: dict[str, Tensor] | None,
+    ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Every member's gradients of its ``part`` loss (``[K, *shape]`` by name; zeros for a
+        parameter the loss does not reach) and its diagnostics (``[K, ...]``)."""
+        leaves = {name: value.detach().requires_grad_() for name, value in params.items()}
+        losses, aux = self._losses[part](leaves, target, data, hyper, frozen)
+        grads = torch.autograd.grad(losses.sum(), list(leaves.values()), allow_unused=True)
+        return {
+            name: torch.zeros_like(p) if g is None else g
+            for (name, p), g in zip(leaves.items(), grads, strict=True)
+        }, aux
 
     def _stack(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
         """The members' batches as ``[K, B, ...]`` loss data: each padded to ``B`` samples

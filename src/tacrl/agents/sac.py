@@ -4,8 +4,9 @@ One implementation serves a single run and a population of runs trained in locks
 
 - :meth:`SACNetworks.forward` is the whole loss, top to bottom: the critic's soft Bellman
   regression, the actor's soft value, the entropy coefficient's loss. It is a pure function of
-  the parameters it is called with (``torch.func.functional_call``), so ``torch.func.grad`` of it
-  gives one agent's gradients and ``vmap(grad(...))`` those of ``K`` agents at once.
+  the parameters it is called with (``torch.func.functional_call``): autograd of it gives one
+  agent's gradients, and autograd through its ``vmap`` over stacked parameters those of ``K``
+  agents at once.
 - :class:`AgentTable` holds the trained state of ``N`` agents as rows of flat tensors
   (parameters, target critic, Adam moments, step counts and every per-agent hyperparameter).
   :meth:`AgentTable.step` is the rest of an update for any set of rows: gradient-norm clipping,
@@ -493,10 +494,10 @@ def sac_gradients(
     (the leaves its modules hold, by name; a parameter the loss does not reach gets zeros)
     and the diagnostics, by autograd.
 
-    A population computes the same function with ``vmap(grad(...))`` over stacked parameters
-    (:func:`functional_loss`); on CPU both give the same numbers (tested), and plain autograd
-    is the faster of the two for one agent (torch.func's per-op wrapping roughly doubles the
-    cost of a small network's backward pass).
+    A population computes the same function by autograd through the ``vmap`` of
+    :func:`functional_loss` over stacked parameters
+    (:meth:`tacrl.population.PopulationLearner.update`); on CPU both give the same numbers
+    (tested), and one agent takes this unbatched path, which saves the batching rules' cost.
     """
     loss, aux = nets(data, hyper, part, frozen_critic, diagnostics)
     grads = torch.autograd.grad(loss, list(trained.values()), allow_unused=True)
@@ -511,7 +512,7 @@ LossFn = TypeVar("LossFn", bound=Callable[..., Any])
 
 def compiled(loss: LossFn) -> LossFn:
     """``loss`` through ``torch.compile`` (``sac.compile``): a lone agent's loss module, or a
-    population's ``vmap(grad(...))`` of it. Compiled on first call, once per input shape;
+    population's vmapped loss. Compiled on first call, once per input shape;
     AOTAutograd compiles the backward pass too."""
     # The GRU encoder keeps its parameters in an nn.GRU (their names are the layout's) but
     # never calls it; dynamo would split the graph at the module unless allowed.

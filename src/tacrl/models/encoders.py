@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from tacrl.models import fused_gru
+from tacrl.models.layers import linear
 
 
 class ContextEncoder(nn.Module):
@@ -280,6 +281,7 @@ class TransformerEncoder(ContextEncoder):
         # its forward pass is not called: see _layer. (No nested tensors: nothing to build.)
         self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.output = nn.Linear(self.d_model, context_size)
+        self.member_batched = False  # see layers.batch_members_exactly
 
     @property
     def stochastic(self) -> bool:
@@ -303,7 +305,7 @@ class TransformerEncoder(ContextEncoder):
         valid[:, -1] = True
 
         if self.token is not None:
-            tokens = self.token(history) * math.sqrt(self.d_model)
+            tokens = self._linear(history, self.token) * math.sqrt(self.d_model)
         else:
             tokens = F.pad(history, (0, self.d_model - self.tuple_dim))
         # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
@@ -315,7 +317,10 @@ class TransformerEncoder(ContextEncoder):
             tokens = self._layer(
                 layer, tokens, padding, stochastic, newest_only=i == len(layers) - 1
             )
-        return self.output(tokens[:, -1])
+        return self._linear(tokens[:, -1], self.output)
+
+    def _linear(self, x: Tensor, layer: nn.Linear) -> Tensor:
+        return linear(x, layer.weight, layer.bias, self.member_batched)
 
     def _layer(
         self,
@@ -334,10 +339,13 @@ class TransformerEncoder(ContextEncoder):
         head_width = width // heads
         batch, length = x.shape[0], x.shape[1]
         weight, bias = attention.in_proj_weight, attention.in_proj_bias
-        key_value = F.linear(x, weight[width:], bias[width:])  # [B, L, 2 * d_model]
+        key_value = linear(x, weight[width:], bias[width:], self.member_batched)  # [B, L, 2W]
         if newest_only:
-            x = x[:, -1:]
-        query = F.linear(x, weight[:width], bias[:width])
+            # A copy: on a strided [B, 1, W] view F.linear multiplies and then adds the bias,
+            # on a contiguous one it adds the bias inside the matmul (addmm), which is what a
+            # population's batched linear layer (layers._BatchedLinear) does for every input.
+            x = x[:, -1:].contiguous()
+        query = linear(x, weight[:width], bias[:width], self.member_batched)
         queries = x.shape[1]
 
         def split_heads(t: Tensor, n: int) -> Tensor:  # [B, n, d_model] -> [B, H, n, d_head]
@@ -350,10 +358,11 @@ class TransformerEncoder(ContextEncoder):
         mixed = (
             (weights @ split_heads(value, length)).transpose(1, 2).reshape(batch, queries, width)
         )
-        mixed = F.linear(mixed, attention.out_proj.weight, attention.out_proj.bias)
+        mixed = self._linear(mixed, attention.out_proj)
         x = _layer_norm(x + F.dropout(mixed, self.dropout, training=stochastic), layer.norm1)
-        hidden = F.dropout(F.gelu(layer.linear1(x)), self.dropout, training=stochastic)
-        out = layer.linear2(hidden)
+        hidden = self._linear(x, layer.linear1)
+        hidden = F.dropout(F.gelu(hidden), self.dropout, training=stochastic)
+        out = self._linear(hidden, layer.linear2)
         return _layer_norm(x + F.dropout(out, self.dropout, training=stochastic), layer.norm2)
 
 

@@ -38,7 +38,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from tacrl.models.layers import EnsembleLinear, EnsembleMultiLinear, MultiLinear
+from tacrl.models.layers import EnsembleLinear, EnsembleMultiLinear, MultiLinear, linear
 
 # Range of the policy's log-std (clamped by the actor); TAMH ranks heads on the clamped values,
 # i.e. on the entropy of the policy that would actually be executed.
@@ -86,9 +86,11 @@ class SingleActorHead(ActorHead):
     def __init__(self, hidden_dim: int, act_dim: int) -> None:
         super().__init__()
         self.linear = nn.Linear(hidden_dim, 2 * act_dim)
+        self.member_batched = False  # see layers.batch_members_exactly
 
     def forward(self, features: Tensor, task: Tensor | None) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.linear(features).chunk(2, dim=-1)
+        out = linear(features, self.linear.weight, self.linear.bias, self.member_batched)
+        mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std
 
 

@@ -28,15 +28,126 @@ class MLP(nn.Module):
             self.add_module(str(2 * i), nn.Linear(in_dim, size))
             in_dim = size
         self.layers = tuple(self._modules.values())
+        self.member_batched = False  # see batch_members_exactly
 
     def forward(self, x: Tensor) -> Tensor:
         for layer in self.layers:
-            x = torch.relu(F.linear(x, layer.weight, layer.bias))
+            x = torch.relu(linear(x, layer.weight, layer.bias, self.member_batched))
         return x
 
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
         return self.get_submodule(str(index))
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None, member_batched: bool) -> Tensor:
+    """``F.linear(x, weight, bias)``; with ``member_batched``, through :class:`_MemberLinear`
+    (a population's loss, whose gradients autograd takes through its vmapped forward pass:
+    the members' gradients are then a single run's, see there)."""
+    if member_batched:
+        return _MemberLinear.apply(x, weight, bias)
+    return F.linear(x, weight, bias)
+
+
+def batch_members_exactly(module: nn.Module) -> int:
+    """Make every linear layer of ``module`` (the template network a population's vmapped
+    loss runs, its gradients taken by autograd through it) evaluate through
+    :class:`_MemberLinear`; returns how many modules changed."""
+    changed = 0
+    for sub in module.modules():
+        if hasattr(sub, "member_batched"):
+            sub.member_batched = True
+            changed += 1
+    return changed
+
+
+class _MemberLinear(torch.autograd.Function):
+    """``F.linear`` whose ``vmap`` rule computes every member's product as one batched matmul
+    (:class:`_BatchedLinear`) with a single run's backward formulas.
+
+    Why: a population takes its gradients by autograd through the vmapped forward pass, so
+    each op's backward is the formula of the batched op that ``vmap`` emitted, not the
+    single run's formula batched. For ``F.linear`` these differ: autograd's ``mm`` backward
+    computes the weight gradient as ``grad^T @ x`` (its layout choice for a transposed
+    operand), the batched ``bmm`` backward as ``(x^T @ grad)^T``: the same sums, which BLAS
+    rounds differently at some sizes (a first layer of 8 inputs on an AVX2 EPYC)."""
+
+    @staticmethod
+    def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        return F.linear(x, weight, bias)
+
+    @staticmethod
+    def setup_context(
+        ctx: Any, inputs: tuple[Tensor, Tensor, Tensor | None], output: Tensor
+    ) -> None:
+        x, weight, _ = inputs
+        ctx.save_for_backward(x, weight)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        # Outside vmap (not a population's path): one member's _BatchedLinear formulas.
+        x, weight = ctx.saved_tensors
+        grads = _BatchedLinear.gradients(
+            x.unsqueeze(0), weight.unsqueeze(0), grad.unsqueeze(0), ctx.needs_input_grad
+        )
+        return tuple(None if g is None else g.squeeze(0) for g in grads)
+
+    @staticmethod
+    def vmap(
+        info: Any, in_dims: tuple[int | None, ...], x: Tensor, weight: Tensor, bias: Tensor | None
+    ) -> tuple[Tensor, int]:
+        K = info.batch_size
+
+        def leading(t: Tensor, dim: int | None) -> Tensor:
+            return t.unsqueeze(0).expand(K, *t.shape) if dim is None else t.movedim(dim, 0)
+
+        x, weight = leading(x, in_dims[0]), leading(weight, in_dims[1])
+        if bias is not None:
+            bias = leading(bias, in_dims[2])
+        return _BatchedLinear.apply(x, weight, bias), 0
+
+
+class _BatchedLinear(torch.autograd.Function):
+    """``K`` members' ``F.linear``: ``x: [K, ..., in]``, ``weight: [K, out, in]``, ``bias:
+    [K, out]`` (or None) to ``[K, ..., out]``, as ``vmap`` of ``F.linear`` computes it
+    (``baddbmm`` over the members), with each member's backward pass as autograd computes a
+    single run's: ``grad @ weight``, ``grad^T @ x`` and the sum of ``grad`` over the samples
+    (bit for bit, tested against single layers at random sizes)."""
+
+    @staticmethod
+    def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        flat = x.reshape(x.shape[0], -1, x.shape[-1])
+        if bias is None:
+            out = torch.bmm(flat, weight.transpose(1, 2))
+        else:
+            out = torch.baddbmm(bias.unsqueeze(1), flat, weight.transpose(1, 2))
+        return out.view(*x.shape[:-1], weight.shape[1])
+
+    @staticmethod
+    def setup_context(
+        ctx: Any, inputs: tuple[Tensor, Tensor, Tensor | None], output: Tensor
+    ) -> None:
+        x, weight, _ = inputs
+        ctx.save_for_backward(x, weight)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        x, weight = ctx.saved_tensors
+        return _BatchedLinear.gradients(x, weight, grad, ctx.needs_input_grad)
+
+    @staticmethod
+    def gradients(
+        x: Tensor, weight: Tensor, grad: Tensor, needed: tuple[bool, ...]
+    ) -> tuple[Tensor | None, ...]:
+        """The gradients of ``x``, ``weight`` and the bias (None where not ``needed``)."""
+        need_x, need_weight, need_bias = needed
+        flat_grad = grad.reshape(grad.shape[0], -1, grad.shape[-1])  # [K, N, out]
+        grad_x = torch.bmm(flat_grad, weight).view(x.shape) if need_x else None
+        grad_weight = None
+        if need_weight:
+            flat_x = x.reshape(x.shape[0], -1, x.shape[-1])
+            grad_weight = torch.bmm(flat_grad.transpose(1, 2), flat_x)
+        return grad_x, grad_weight, flat_grad.sum(1) if need_bias else None
 
 
 def _fold_members(t: Tensor, dim: int | None, members: int) -> Tensor:
@@ -97,8 +208,8 @@ class _FoldedBaddbmm(torch.autograd.Function):
     differently. Here every operand keeps its layout and a ``baddbmm`` over more matrices
     computes each exactly as over fewer (tested). The backward pass is the formula autograd
     uses for ``baddbmm`` (with ``alpha = beta = 1``), its products folded the same way
-    (:class:`_FoldedBmm`, as ``vmap`` batches the backward pass too), so a single run's
-    numbers are the same through this function or without it."""
+    (:class:`_FoldedBmm`, which also serves a backward pass that ``vmap`` batches), so a single
+    run's numbers are the same through this function or without it."""
 
     @staticmethod
     def forward(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
@@ -159,7 +270,8 @@ def fold_where_vmap_rounds_differently(module: nn.Module, batch_size: int) -> in
 def vmaps_exactly(weight: Tensor, batch_size: int, members: int = 3) -> bool:
     """Whether ``vmap`` of ``baddbmm`` with weights shaped (and strided) as ``weight``
     (``[E, in, out]``) gives each of ``members`` members exactly its unbatched output and
-    gradients, at a batch of ``batch_size``: probed on random inputs from a generator of its
+    gradients (taken as a population takes them: by autograd through the vmapped pass), at a
+    batch of ``batch_size``: probed on random inputs from a generator of its
     own, since which kernel a batched matmul takes depends on sizes, strides and the CPU, not
     on the values (where kernels differ, nearly every probe shows it).
 
@@ -193,8 +305,11 @@ def vmaps_exactly(weight: Tensor, batch_size: int, members: int = 3) -> bool:
     gradients = grad(probe_loss, argnums=(0, 1, 2))
     for x in (draw(batch_size, in_dim), draw(ensemble, batch_size, in_dim)):
         inputs = (bias, x, weights, upstream)
-        batched = vmap(gradients)(*inputs)
-        outputs = vmap(probe_loss)(*inputs)
+        # As a population takes its gradients: by autograd through the vmapped forward pass.
+        leaves = [t.detach().requires_grad_() for t in inputs[:3]]
+        outputs = vmap(probe_loss)(*leaves, upstream)
+        batched = torch.autograd.grad(outputs.sum(), leaves)
+        outputs = outputs.detach()
         for k in range(members):
             own = tuple(t[k] for t in inputs)
             if not all(torch.equal(a, b[k]) for a, b in zip(gradients(*own), batched, strict=True)):
