@@ -464,7 +464,7 @@ def main() -> None:
                     "member_steps_per_s": round(single, 1),
                 }
             )
-            # sac.compile: the population's vmapped loss compiled (3RL's with the
+            # sac.compile: the population's vmap(grad(loss)) compiled (3RL's with the
             # written-out GRU); against the same eager single run.
             for size in {"er": (8, 32, 128), "3rl": (32,)}.get(method, ()):
                 if size not in sizes:

@@ -6,8 +6,9 @@ batches, the gradients (the vmapped loss and autograd through it), the flattenin
 gradients, the table's optimiser step and the parameter-movement pass) with
 ``time.perf_counter`` around each call, so the split is not inflated the way a cProfile's
 per-call overhead inflates many small calls. Same configs as ``population.py`` (quadratic
-benchmark, 2 tasks, hidden [64, 64], batch 128, history 8, one torch thread). A first population of the same shapes runs untimed, so a
-compiled loss is compiled before the timed one starts.
+benchmark, 2 tasks, hidden [64, 64], batch 128, history 8, one torch thread). A first
+population of the same shapes runs untimed, so a compiled loss is compiled before the timed
+one starts.
 
     .venv/bin/python benchmarks/population_phases.py                    # ER (MLP), K 32, eager
     .venv/bin/python benchmarks/population_phases.py --compile          # compiled loss

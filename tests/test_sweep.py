@@ -169,7 +169,7 @@ def test_units_under_the_model_familys_minimum_train_their_runs_one_after_anothe
     unit = next(u for u in units if manifest.runs[int(u.run_ids[0][1:])].config["method"] == "er")
     runs = [next(r for r in manifest.runs if r.run_id == rid) for rid in unit.run_ids]
     assert len(runs) == 3 and model_family(runs[0].run_config()) == "mlp"
-    assert MIN_POPULATION == {"mlp": 6, "rnn": 6, "tx": 3}
+    assert MIN_POPULATION == {"mlp": 6, "rnn": 4, "tx": 3}
     built: list[int] = []
 
     class CountingPopulation(worker.Population):

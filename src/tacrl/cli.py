@@ -637,7 +637,7 @@ def make_parser() -> argparse.ArgumentParser:
         "--min-population",
         type=int,
         help="fewest runs trained as one population; smaller units train their runs one after "
-        "another (default: by model, 6 for MLP and GRU models, 3 for the transformer)",
+        "another (default: by model, 6 for MLP models, 4 for the GRU, 3 for the transformer)",
     )
     swp.add_argument(
         "--memory-per-unit",

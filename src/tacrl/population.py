@@ -44,7 +44,7 @@ padded zeros are associated differently), which is tested to stay within a state
 over a short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from
 the global RNG for all members at once, so TX members with
 ``tx_dropout > 0`` are statistically, not numerically, equivalent to single runs. With
-``sac.compile`` (every member or none) the population compiles its vmapped loss:
+``sac.compile`` (every member or none) the population compiles ``vmap(grad(loss))``:
 deterministic, but rounded differently from the eager loss and from a compiled single run, so
 members then agree with single runs to float rounding, not bit for bit.
 
@@ -69,7 +69,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.func import functional_call, vmap
+from torch.func import functional_call, grad, vmap
 from tqdm.auto import tqdm
 
 from tacrl.agents.sac import (
@@ -246,10 +246,25 @@ class PopulationLearner:
         # None: not yet checked against the members' own passes (see act). Acting never draws
         # dropout (the transformer's applies only with gradients on), so no model is excluded.
         self._batched_acting: bool | None = None
-        if first.config.compile:
-            # Inductor fuses the vmapped loss's elementwise chains over [K, B, width] (at K 32
-            # memory-bound one op at a time). A population of another size compiles again.
-            self._losses = {part: compiled(fn) for part, fn in self._losses.items()}
+        # Compiled (sac.compile): vmap(grad(loss)) as one traced function, forward and backward
+        # in one graph. Inductor fuses its elementwise chains over [K, B, width] (memory-bound
+        # one op at a time at K 32), and tracing removes torch.func's per-op cost. Compiling
+        # the vmapped forward alone and taking autograd through it ran at 0.4-0.5x of this
+        # (MLP, K 8 and 32: benchmarks/README.md). A population of another size compiles again.
+        self._compiled_gradients = (
+            {
+                part: compiled(
+                    vmap(
+                        grad(partial(functional_loss, self.template, part), has_aux=True),
+                        in_dims=(0, 0, 0, 0, 0 if part == "actor" and self.sequential else None),
+                        randomness=randomness,
+                    )
+                )
+                for part in self._losses
+            }
+            if first.config.compile
+            else None
+        )
 
     def replace(self, k: int, agent: SAC) -> None:
         """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""
@@ -404,6 +419,8 @@ class PopulationLearner:
     ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Every member's gradients of its ``part`` loss (``[K, *shape]`` by name; zeros for a
         parameter the loss does not reach) and its diagnostics (``[K, ...]``)."""
+        if self._compiled_gradients is not None:
+            return self._compiled_gradients[part](params, target, data, hyper, frozen)
         leaves = {name: value.detach().requires_grad_() for name, value in params.items()}
         losses, aux = self._losses[part](leaves, target, data, hyper, frozen)
         grads = torch.autograd.grad(losses.sum(), list(leaves.values()), allow_unused=True)

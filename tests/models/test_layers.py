@@ -1,6 +1,9 @@
-"""The ensemble layers under ``vmap``: a population's members compute what they compute alone."""
+"""The ensemble and linear layers under ``vmap``: a population's members compute what they
+compute alone."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import pytest
 import torch
@@ -8,11 +11,14 @@ from torch import Tensor, nn
 from torch.func import grad, vmap
 
 from tacrl.models.layers import (
+    MLP,
     EnsembleLinear,
     EnsembleMLP,
     EnsembleMultiLinear,
+    batch_members_exactly,
     ensemble_affine,
     fold_where_vmap_rounds_differently,
+    linear,
 )
 
 
@@ -69,6 +75,9 @@ def test_folded_members_get_exactly_their_own_outputs_and_gradients(
 
     batched = vmap(grad(loss, argnums=(0, 1, 2)))(bias, x, weight, upstream)
     outputs = vmap(lambda b, x, w: ensemble_affine(b, spread(x), w, True))(bias, x, weight)
+    # As a population takes its gradients: autograd through the vmapped forward pass.
+    leaves = [t.detach().requires_grad_() for t in (bias, x, weight)]
+    through = torch.autograd.grad(vmap(loss)(*leaves, upstream).sum(), leaves)
     for k in range(members):
         leaves = [t[k].clone().requires_grad_() for t in (bias, x)]
         own_weight = weight[k].detach().clone()
@@ -82,6 +91,8 @@ def test_folded_members_get_exactly_their_own_outputs_and_gradients(
         )
         for name, mine, theirs in zip(("bias", "x", "weight"), batched, alone, strict=True):
             assert torch.equal(mine[k], theirs), name
+        for name, mine, theirs in zip(("bias", "x", "weight"), through, alone, strict=True):
+            assert torch.equal(mine[k], theirs), f"{name}, autograd through vmap"
 
 
 def test_a_folded_layer_outside_vmap_is_the_plain_layer() -> None:
@@ -112,3 +123,110 @@ def test_layers_fold_only_where_the_probe_finds_vmap_inexact() -> None:
     count = fold_where_vmap_rounds_differently(network, 128)
     flags = [m.fold_vmapped for m in network.modules() if hasattr(m, "fold_vmapped")]
     assert len(flags) == 4 and count == sum(flags)
+
+
+# (batch, in, out, leading dims of a sample): an actor's first layer of 8 inputs (where the
+# batched matmul's own backward rounds its weight gradient differently on an AVX2 EPYC), hidden
+# layers, a transformer's [B, L, D] windows; then sizes where on that CPU a batched matmul
+# itself rounds differently from the unbatched one, whichever backward formula it serves.
+POPULATION_SHAPES = [
+    (128, 8, 64, ()),
+    (77, 8, 59, ()),
+    (128, 64, 64, ()),
+    (128, 64, 16, ()),
+    (32, 2, 16, ()),
+    (128, 17, 16, (8,)),
+    (128, 16, 32, (8,)),
+    (5, 10, 42, (8,)),
+]
+OTHER_SHAPES = [(128, 9, 123, ()), (2, 107, 26, ()), (128, 64, 1, (8,))]
+
+
+def _with_strides(shapes: list[tuple[int, int, int, tuple[int, ...]]]) -> list[tuple[Any, ...]]:
+    """Each shape with a contiguous input, and those of two-dimensional samples also with a
+    strided one (on a strided input of more dimensions ``F.linear`` takes another path, which
+    ``_BatchedLinear`` does not follow and no model takes)."""
+    return [(*shape, False) for shape in shapes] + [(*s, True) for s in shapes if not s[3]]
+
+
+def _member_linear_case(
+    batch: int, in_dim: int, out_dim: int, lead: tuple[int, ...], strided: bool
+) -> tuple[list[Tensor], Tensor, tuple[Tensor, ...], Tensor]:
+    """Three members' inputs, weights, biases (views of table rows) and upstream gradients;
+    the vmapped outputs and the gradients by autograd through them (a population's update)."""
+    generator = torch.Generator().manual_seed(batch * in_dim + out_dim)
+    members = 3
+    rows = torch.randn(members, out_dim * in_dim + out_dim + 16, generator=generator)
+    weight = rows[:, : out_dim * in_dim].view(members, out_dim, in_dim)
+    bias = rows[:, out_dim * in_dim : out_dim * in_dim + out_dim]
+    x = torch.randn(members, batch * (2 if strided else 1), *lead, in_dim, generator=generator)
+    x = x[:, ::2] if strided else x
+    upstream = torch.randn(members, batch, *lead, out_dim, generator=generator)
+
+    def loss(x: Tensor, weight: Tensor, bias: Tensor, upstream: Tensor) -> Tensor:
+        return (torch.relu(linear(x, weight, bias, True)) * upstream).sum()
+
+    leaves = [t.detach().requires_grad_() for t in (x, weight, bias)]
+    outputs = vmap(lambda x, w, b: linear(x, w, b, True))(*leaves)
+    through = torch.autograd.grad(vmap(loss)(*leaves, upstream).sum(), leaves)
+    return leaves, outputs, through, upstream
+
+
+@pytest.mark.parametrize(
+    ("batch", "in_dim", "out_dim", "lead", "strided"), _with_strides(POPULATION_SHAPES)
+)
+def test_member_linear_layers_give_every_member_its_own_outputs_and_gradients(
+    batch: int, in_dim: int, out_dim: int, lead: tuple[int, ...], strided: bool
+) -> None:
+    """``linear(..., member_batched=True)`` under ``vmap``, its gradients by autograd through
+    the vmapped pass (a population's update), gives each member bit for bit the output and
+    gradients of its own ``F.linear`` with autograd (a single run's). The members' weights
+    and biases are views of the rows of a larger table; ``strided``: the input is every other
+    sample of a larger batch (a strided view, as a window's newest step is)."""
+    leaves, outputs, through, upstream = _member_linear_case(batch, in_dim, out_dim, lead, strided)
+    for k in range(len(outputs)):
+        own = [leaves[0][k].detach().requires_grad_()]  # the member's input, same strides
+        own += [t[k].detach().clone().requires_grad_() for t in leaves[1:]]
+        out = torch.nn.functional.linear(*own)
+        assert torch.equal(outputs[k], out)
+        alone = torch.autograd.grad((torch.relu(out) * upstream[k]).sum(), own)
+        for name, mine, theirs in zip(("x", "weight", "bias"), through, alone, strict=True):
+            assert torch.equal(mine[k], theirs), name
+
+
+@pytest.mark.parametrize(
+    ("batch", "in_dim", "out_dim", "lead", "strided"),
+    _with_strides(POPULATION_SHAPES + OTHER_SHAPES),
+)
+def test_member_linear_layers_backward_is_the_single_runs_formula_batched(
+    batch: int, in_dim: int, out_dim: int, lead: tuple[int, ...], strided: bool
+) -> None:
+    """At every size, also where a batched matmul rounds differently from an unbatched one,
+    the population's linear layer gives exactly what ``torch.func`` gives for the single run's
+    own backward pass batched over the members (``vmap(grad(...))``)."""
+    leaves, outputs, through, upstream = _member_linear_case(batch, in_dim, out_dim, lead, strided)
+
+    def single_loss(x: Tensor, weight: Tensor, bias: Tensor, upstream: Tensor) -> Tensor:
+        return (torch.relu(torch.nn.functional.linear(x, weight, bias)) * upstream).sum()
+
+    batched = vmap(grad(single_loss, argnums=(0, 1, 2)))(*(t.detach() for t in leaves), upstream)
+    assert torch.equal(outputs, vmap(torch.nn.functional.linear)(*(t.detach() for t in leaves)))
+    for name, mine, theirs in zip(("x", "weight", "bias"), through, batched, strict=True):
+        assert torch.equal(mine, theirs), name
+
+
+def test_a_member_linear_layer_outside_vmap_is_the_plain_layer() -> None:
+    """The population's linear layers called directly: ``F.linear``'s outputs and gradients."""
+    torch.manual_seed(0)
+    plain = MLP(6, [16, 8])
+    batched = MLP(6, [16, 8])
+    batched.load_state_dict(plain.state_dict())
+    assert batch_members_exactly(batched) == 1
+    x = torch.randn(32, 6)
+    out_plain, out_batched = plain(x), batched(x)
+    assert torch.equal(out_plain, out_batched)
+    out_plain.sum().backward()
+    out_batched.sum().backward()
+    for (name, p), q in zip(plain.named_parameters(), batched.parameters(), strict=True):
+        assert p.grad is not None and q.grad is not None
+        assert torch.equal(p.grad, q.grad), name

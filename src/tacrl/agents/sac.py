@@ -512,7 +512,7 @@ LossFn = TypeVar("LossFn", bound=Callable[..., Any])
 
 def compiled(loss: LossFn) -> LossFn:
     """``loss`` through ``torch.compile`` (``sac.compile``): a lone agent's loss module, or a
-    population's vmapped loss. Compiled on first call, once per input shape;
+    population's ``vmap(grad(...))`` of it. Compiled on first call, once per input shape;
     AOTAutograd compiles the backward pass too."""
     # The GRU encoder keeps its parameters in an nn.GRU (their names are the layout's) but
     # never calls it; dynamo would split the graph at the module unless allowed.

@@ -111,8 +111,13 @@ class _BatchedLinear(torch.autograd.Function):
     """``K`` members' ``F.linear``: ``x: [K, ..., in]``, ``weight: [K, out, in]``, ``bias:
     [K, out]`` (or None) to ``[K, ..., out]``, as ``vmap`` of ``F.linear`` computes it
     (``baddbmm`` over the members), with each member's backward pass as autograd computes a
-    single run's: ``grad @ weight``, ``grad^T @ x`` and the sum of ``grad`` over the samples
-    (bit for bit, tested against single layers at random sizes)."""
+    single run's: ``grad @ weight``, ``grad^T @ x`` and the sum of ``grad`` over the samples.
+    Bit for bit what ``torch.func``'s ``vmap`` of the single run's backward gives (tested at
+    sizes where a batched matmul itself rounds differently too), and so a single run's own
+    numbers wherever the batched matmul rounds as the unbatched one (tested at the sizes of
+    the population tests and benchmarks). Not for a strided input of more than two
+    dimensions, on which ``F.linear`` multiplies and then adds the bias: no model passes one
+    (the transformer copies its newest step)."""
 
     @staticmethod
     def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:

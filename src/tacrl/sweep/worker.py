@@ -58,12 +58,12 @@ from tacrl.sweep.plan import (
 INJECT_ENV = "TACRL_SWEEP_INJECT_FAILURE"
 # By model family: a unit of fewer runs than this trains them one after another as single
 # runs, since a small population is slower than its runs alone. Where the population starts to
-# pay depends on the model and on the CPU (benchmarks/README.md, "Populations"): against a
-# single run, populations of 3 / 4 / 6 gave on an AVX-512 Xeon 1.10 / 1.24 / 1.45x (MLP) and
-# 1.02 / 1.12 / 1.17x (GRU); on an AVX2 EPYC 0.63-0.83 / 0.70-1.02 / 1.01-1.72x (MLP),
-# 0.55-0.61 / 0.76-1.13 / 0.83-1.00x (GRU) and, for the transformer, 1.16-1.22x already at 3
-# (0.74-0.90x at 2). ``tacrl sweep --min-population`` overrides it.
-MIN_POPULATION = {"mlp": 6, "rnn": 6, "tx": 3}
+# pay depends on the model and on the CPU (benchmarks/README.md, "Populations"). With the
+# gradients taken by autograd through the vmapped loss (twelfth session, AVX2 EPYC), against a
+# single run, populations of 3 / 4 / 6 gave 0.61 / 0.81 / 1.10x (MLP), 0.95 / 1.21 / 1.69x
+# (GRU) and 0.99 / 1.26 / 1.53x (transformer; 0.69x at 2). ``tacrl sweep --min-population``
+# overrides it.
+MIN_POPULATION = {"mlp": 6, "rnn": 4, "tx": 3}
 PROGRESS_EVERY_S = 1.0
 
 
