@@ -226,26 +226,23 @@ class PopulationLearner:
         self.sequential = first.config.update_order == "sequential"
         # Transformer dropout draws inside the loss: vmap must allow (and batch) random ops.
         randomness = "different" if first.model.encoder == "tx" else "error"
+        parts = ("critic", "actor") if self.sequential else ("joint",)
+
+        def over_members(fn: Callable[..., Any], part: str) -> Callable[..., Any]:
+            # (params, target, data, hyper, frozen critic): the actor part's frozen critic is
+            # each member's own in sequential order, else absent.
+            frozen_dim = 0 if part == "actor" and self.sequential else None
+            return vmap(fn, in_dims=(0, 0, 0, 0, frozen_dim), randomness=randomness)
+
         # The members' losses as one vmapped forward pass; their gradients by plain autograd
         # through it (the gradient of the sum of the members' losses gives each member's row
         # its own loss's gradient, as no operation mixes members). torch.func's grad transform
         # around the loss instead wraps every op of the forward and backward pass: at small
         # populations that per-op cost is most of an update's time.
         self._losses = {
-            part: vmap(
-                partial(functional_loss, self.template, part),
-                in_dims=(0, 0, 0, 0, 0 if part == "actor" and self.sequential else None),
-                randomness=randomness,
-            )
-            for part in (("critic", "actor") if self.sequential else ("joint",))
+            part: over_members(partial(functional_loss, self.template, part), part)
+            for part in parts
         }
-        self._acting = partial(functional_call, _Acting(self.template.actor))
-        self._actor_views = self.layout.views(
-            self.table.params, [n for n in self.layout.names if n.startswith("actor.")]
-        )
-        # None: not yet checked against the members' own passes (see act). Acting never draws
-        # dropout (the transformer's applies only with gradients on), so no model is excluded.
-        self._batched_acting: bool | None = None
         # Compiled (sac.compile): vmap(grad(loss)) as one traced function, forward and backward
         # in one graph. Inductor fuses its elementwise chains over [K, B, width] (memory-bound
         # one op at a time at K 32), and tracing removes torch.func's per-op cost. Compiling
@@ -254,17 +251,22 @@ class PopulationLearner:
         self._compiled_gradients = (
             {
                 part: compiled(
-                    vmap(
-                        grad(partial(functional_loss, self.template, part), has_aux=True),
-                        in_dims=(0, 0, 0, 0, 0 if part == "actor" and self.sequential else None),
-                        randomness=randomness,
+                    over_members(
+                        grad(partial(functional_loss, self.template, part), has_aux=True), part
                     )
                 )
-                for part in self._losses
+                for part in parts
             }
             if first.config.compile
             else None
         )
+        self._acting = partial(functional_call, _Acting(self.template.actor))
+        self._actor_views = self.layout.views(
+            self.table.params, [n for n in self.layout.names if n.startswith("actor.")]
+        )
+        # None: not yet checked against the members' own passes (see act). Acting never draws
+        # dropout (the transformer's applies only with gradients on), so no model is excluded.
+        self._batched_acting: bool | None = None
 
     def replace(self, k: int, agent: SAC) -> None:
         """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""
