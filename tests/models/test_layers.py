@@ -40,8 +40,9 @@ SHAPES = [(32, 16, 1), (32, 4, 16), (128, 64, 1), (128, 64, 4), (128, 64, 64), (
 def test_folded_members_get_exactly_their_own_outputs_and_gradients(
     batch: int, in_dim: int, out_dim: int, transposed: bool, as_table: bool
 ) -> None:
-    """Under ``vmap(grad(...))`` the folded ``baddbmm`` gives each member bit for bit the
-    output and gradients of its own unbatched ``baddbmm`` with autograd, on every CPU (torch's
+    """Under ``vmap``, its gradients by autograd through the vmapped pass (a population's
+    update), the folded ``baddbmm`` gives each member bit for bit the output and gradients of
+    its own unbatched ``baddbmm`` with autograd, on every CPU (torch's
     own batching rule does not on some: AVX2 MKL, one-unit outputs, and the input gradient of
     a first layer of 4 inputs). ``as_table``: the members' weights and biases are views of the
     rows of a larger table, as in a population (the member dimension then does not merge as a
@@ -73,7 +74,6 @@ def test_folded_members_get_exactly_their_own_outputs_and_gradients(
     def loss(bias: Tensor, x: Tensor, weight: Tensor, upstream: Tensor) -> Tensor:
         return _loss(True)(bias, spread(x), weight, upstream)
 
-    batched = vmap(grad(loss, argnums=(0, 1, 2)))(bias, x, weight, upstream)
     outputs = vmap(lambda b, x, w: ensemble_affine(b, spread(x), w, True))(bias, x, weight)
     # As a population takes its gradients: autograd through the vmapped forward pass.
     leaves = [t.detach().requires_grad_() for t in (bias, x, weight)]
@@ -89,10 +89,24 @@ def test_folded_members_get_exactly_their_own_outputs_and_gradients(
         alone = torch.autograd.grad(
             (torch.relu(out) * upstream[k]).sum(), [leaves[0], leaves[1], own_weight]
         )
-        for name, mine, theirs in zip(("bias", "x", "weight"), batched, alone, strict=True):
-            assert torch.equal(mine[k], theirs), name
         for name, mine, theirs in zip(("bias", "x", "weight"), through, alone, strict=True):
-            assert torch.equal(mine[k], theirs), f"{name}, autograd through vmap"
+            assert torch.equal(mine[k], theirs), name
+
+
+def test_member_batched_layers_refuse_other_transforms() -> None:
+    """Under ``grad`` (per-sample gradients, ``vmap(grad(...))``) the member-batched layers
+    would unwrap the wrong level: they stop with a message instead."""
+    layer = EnsembleLinear(2, 4, 3)
+    layer.fold_vmapped = True
+    x = torch.randn(5, 2, 6, 4)
+
+    def loss(x: Tensor) -> Tensor:
+        return layer(x).sum()
+
+    with pytest.raises(RuntimeError, match="only inside the population's vmap"):
+        vmap(grad(loss))(x)
+    with pytest.raises(RuntimeError, match="only inside the population's vmap"):
+        vmap(vmap(lambda x: linear(x, torch.ones(3, 4), None, True)))(torch.randn(2, 5, 4))
 
 
 def test_a_folded_layer_outside_vmap_is_the_plain_layer() -> None:

@@ -20,10 +20,12 @@ not depend on the thread count (tested).
 
 How: the kernel works on ``M`` weight sets at once (``[M, ...]`` tensors). A single run passes
 one weight set without the leading ``M`` (read as ``M = 1``), through the kernel's own C++
-autograd node (``forward_autograd``); under ``torch.func.vmap`` (populations, per-sample
-gradients) the Python ``autograd.Function``'s ``vmap`` rule folds the vmapped dimension into
-``M``, so a population member runs exactly the arithmetic it runs alone. The backward pass is
-itself a Function with a ``vmap`` rule, so ``vmap(grad(...))`` works.
+autograd node (``forward_autograd``). A population's loss (``vmap`` with autograd outside it)
+passes its members as ``M`` to that node (:func:`~tacrl.models.layers.over_members`); under
+other torch.func transforms (per-sample gradients, ``vmap(grad(...))``) the Python
+``autograd.Function``'s ``vmap`` rule folds the vmapped dimension into ``M``, and the backward
+pass is itself a Function with a ``vmap`` rule. Either way a population member runs exactly
+the arithmetic it runs alone.
 
 Building: ``torch.utils.cpp_extension.load`` compiles the sources in ``kernels/`` (the GRU
 layer, and the replay window gather of :mod:`tacrl.buffers`) with the
@@ -53,6 +55,7 @@ import torch
 from torch import Tensor
 
 from tacrl.config import GRU_KERNELS
+from tacrl.models.layers import in_members_vmap, over_members
 
 _SOURCES = Path(__file__).with_name("kernels")
 _SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp")
@@ -392,6 +395,12 @@ def _op_backward(
 _forward_op.register_autograd(_op_backward, setup_context=_op_setup_context)
 
 
+def _members_layer(*members: Tensor) -> tuple[Tensor, Tensor]:
+    """The layer's states and last state for ``[M, ...]`` operands, recorded for autograd."""
+    states, _, last = _kernel().forward_autograd(*members)
+    return states, last
+
+
 def gru_layer(
     x: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor, keep_sequence: bool
 ) -> Tensor:
@@ -400,7 +409,12 @@ def gru_layer(
     Same contract as the written-out ``encoders._gru_layer``."""
     args = (x, w_ih, w_hh, b_ih, b_hh)
     compiling = torch.compiler.is_compiling()
-    if compiling or _wrapped(*args):
+    if not compiling and _wrapped(*args) and in_members_vmap():
+        # A population's loss, autograd outside its vmap: the members are the kernel's M weight
+        # sets, through its C++ autograd node (the Functions' vmap rules, reached through
+        # torch.func's Python machinery, made a one-member 3RL update 1.8x slower).
+        states, last = over_members(_members_layer, *args)
+    elif compiling or _wrapped(*args):
         # With the weight sets' dimension M made explicit, which the vmap rules fold into.
         members = tuple(a[None] for a in args)
         if compiling:  # sac.compile: the kernel as one node of the graph

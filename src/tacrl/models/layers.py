@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch._C._functorch import (
+    TransformType,
+    _add_batch_dim,
+    _unwrap_batched,
+    get_interpreter_stack,
+)
+from torch._functorch.pyfunctorch import coerce_cinterpreter
 from torch.func import grad, vmap
 from torch.nn import functional as F
 
@@ -41,18 +48,18 @@ class MLP(nn.Module):
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None, member_batched: bool) -> Tensor:
-    """``F.linear(x, weight, bias)``; with ``member_batched``, through :class:`_MemberLinear`
-    (a population's loss, whose gradients autograd takes through its vmapped forward pass:
-    the members' gradients are then a single run's, see there)."""
+    """``F.linear(x, weight, bias)``; with ``member_batched``, every member's product at once
+    through :class:`_BatchedLinear` (a population's loss, whose gradients autograd takes
+    through its vmapped forward pass: the members' gradients are then a single run's)."""
     if member_batched:
-        return _MemberLinear.apply(x, weight, bias)
+        return over_members(_BatchedLinear.apply, x, weight, bias)
     return F.linear(x, weight, bias)
 
 
 def batch_members_exactly(module: nn.Module) -> int:
     """Make every linear layer of ``module`` (the template network a population's vmapped
     loss runs, its gradients taken by autograd through it) evaluate through
-    :class:`_MemberLinear`; returns how many modules changed."""
+    :class:`_BatchedLinear`; returns how many modules changed."""
     changed = 0
     for sub in module.modules():
         if hasattr(sub, "member_batched"):
@@ -61,50 +68,51 @@ def batch_members_exactly(module: nn.Module) -> int:
     return changed
 
 
-class _MemberLinear(torch.autograd.Function):
-    """``F.linear`` whose ``vmap`` rule computes every member's product as one batched matmul
-    (:class:`_BatchedLinear`) with a single run's backward formulas.
+def in_members_vmap() -> bool:
+    """Whether the caller runs inside exactly one ``vmap`` and no other torch.func transform:
+    a population's loss, whose gradients autograd takes from outside (:func:`over_members`)."""
+    stack = get_interpreter_stack()
+    return stack is not None and len(stack) == 1 and stack[0].key() == TransformType.Vmap
 
-    Why: a population takes its gradients by autograd through the vmapped forward pass, so
-    each op's backward is the formula of the batched op that ``vmap`` emitted, not the
-    single run's formula batched. For ``F.linear`` these differ: autograd's ``mm`` backward
-    computes the weight gradient as ``grad^T @ x`` (its layout choice for a transposed
-    operand), the batched ``bmm`` backward as ``(x^T @ grad)^T``: the same sums, which BLAS
-    rounds differently at some sizes (a first layer of 8 inputs on an AVX2 EPYC)."""
 
-    @staticmethod
-    def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        return F.linear(x, weight, bias)
+def over_members(compute: Callable[..., Any], *operands: Tensor | None) -> Any:
+    """``compute`` of every member's operands at once, inside a population's vmapped loss:
+    ``compute`` takes each operand with the members in front (``[K, ...]``; an operand that is
+    not vmapped is broadcast) and returns a tensor or a tuple of tensors ``[K, ...]``, which
+    come back as the members' own. Called directly (outside ``vmap``): one member.
 
-    @staticmethod
-    def setup_context(
-        ctx: Any, inputs: tuple[Tensor, Tensor, Tensor | None], output: Tensor
-    ) -> None:
-        x, weight, _ = inputs
-        ctx.save_for_backward(x, weight)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
-        # Outside vmap (not a population's path): one member's _BatchedLinear formulas.
-        x, weight = ctx.saved_tensors
-        grads = _BatchedLinear.gradients(
-            x.unsqueeze(0), weight.unsqueeze(0), grad.unsqueeze(0), ctx.needs_input_grad
+    Why not an ``autograd.Function`` with a ``vmap`` rule: torch.func reaches such a rule
+    through Python (argument binding by ``inspect``, pytrees, two Function applications), about
+    0.4 ms per layer call, forward and backward: half of a one-member MLP update
+    (``benchmarks/README.md``, thirteenth session). Here the operands are unwrapped
+    and ``compute`` runs below the vmap level, as torch.func runs a ``vmap`` rule, with
+    autograd recording its ops on the unwrapped tensors (autograd runs outside the ``vmap``).
+    Under any other transform (``grad``, nested ``vmap``) it refuses: no model calls it there."""
+    stack = get_interpreter_stack()
+    if not stack:
+        out = compute(*(None if t is None else t.unsqueeze(0) for t in operands))
+        return tuple(o.squeeze(0) for o in out) if isinstance(out, tuple) else out.squeeze(0)
+    if not in_members_vmap():
+        raise RuntimeError(
+            "a population's member-batched layer runs only inside the population's vmap of its "
+            "loss, with autograd outside it (not under grad or a nested vmap)"
         )
-        return tuple(None if g is None else g.squeeze(0) for g in grads)
-
-    @staticmethod
-    def vmap(
-        info: Any, in_dims: tuple[int | None, ...], x: Tensor, weight: Tensor, bias: Tensor | None
-    ) -> tuple[Tensor, int]:
-        K = info.batch_size
-
-        def leading(t: Tensor, dim: int | None) -> Tensor:
-            return t.unsqueeze(0).expand(K, *t.shape) if dim is None else t.movedim(dim, 0)
-
-        x, weight = leading(x, in_dims[0]), leading(weight, in_dims[1])
-        if bias is not None:
-            bias = leading(bias, in_dims[2])
-        return _BatchedLinear.apply(x, weight, bias), 0
+    interpreter = coerce_cinterpreter(stack[0])
+    level, members = interpreter.level(), interpreter.batch_size()
+    leading: list[Tensor | None] = []
+    for t in operands:
+        if t is None:
+            leading.append(None)
+            continue
+        value, dim = _unwrap_batched(t, level)
+        leading.append(
+            value.expand(members, *value.shape) if dim is None else value.movedim(dim, 0)
+        )
+    with interpreter.lower():
+        out = compute(*leading)
+    if isinstance(out, tuple):
+        return tuple(_add_batch_dim(o, 0, level) for o in out)
+    return _add_batch_dim(out, 0, level)
 
 
 class _BatchedLinear(torch.autograd.Function):
@@ -112,15 +120,23 @@ class _BatchedLinear(torch.autograd.Function):
     [K, out]`` (or None) to ``[K, ..., out]``, as ``vmap`` of ``F.linear`` computes it
     (``baddbmm`` over the members), with each member's backward pass as autograd computes a
     single run's: ``grad @ weight``, ``grad^T @ x`` and the sum of ``grad`` over the samples.
-    Bit for bit what ``torch.func``'s ``vmap`` of the single run's backward gives (tested at
-    sizes where a batched matmul itself rounds differently too), and so a single run's own
-    numbers wherever the batched matmul rounds as the unbatched one (tested at the sizes of
-    the population tests and benchmarks). Not for a strided input of more than two
-    dimensions, on which ``F.linear`` multiplies and then adds the bias: no model passes one
-    (the transformer copies its newest step)."""
+
+    Why a backward of its own: a population takes its gradients by autograd through the
+    vmapped forward pass, so each op's backward is the formula of the batched op, not the
+    single run's formula batched. For ``F.linear`` these differ: autograd's ``mm`` backward
+    computes the weight gradient as ``grad^T @ x``, the batched ``bmm`` backward as
+    ``(x^T @ grad)^T``: the same sums, which BLAS rounds differently at some sizes (a first
+    layer of 8 inputs on an AVX2 EPYC). So this gives bit for bit what ``torch.func``'s
+    ``vmap`` of the single run's backward gives (tested at sizes where a batched matmul itself
+    rounds differently too), and a single run's own numbers wherever the batched matmul rounds
+    as the unbatched one (tested at the sizes of the population tests and benchmarks). Not for
+    a strided input of more than two dimensions, on which ``F.linear`` multiplies and then adds
+    the bias: no model passes one (the transformer copies its newest step). Applied only
+    outside torch.func transforms (:func:`over_members`), so in the plain ``ctx`` style."""
 
     @staticmethod
-    def forward(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        ctx.save_for_backward(x, weight)
         flat = x.reshape(x.shape[0], -1, x.shape[-1])
         if bias is None:
             out = torch.bmm(flat, weight.transpose(1, 2))
@@ -129,23 +145,9 @@ class _BatchedLinear(torch.autograd.Function):
         return out.view(*x.shape[:-1], weight.shape[1])
 
     @staticmethod
-    def setup_context(
-        ctx: Any, inputs: tuple[Tensor, Tensor, Tensor | None], output: Tensor
-    ) -> None:
-        x, weight, _ = inputs
-        ctx.save_for_backward(x, weight)
-
-    @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
         x, weight = ctx.saved_tensors
-        return _BatchedLinear.gradients(x, weight, grad, ctx.needs_input_grad)
-
-    @staticmethod
-    def gradients(
-        x: Tensor, weight: Tensor, grad: Tensor, needed: tuple[bool, ...]
-    ) -> tuple[Tensor | None, ...]:
-        """The gradients of ``x``, ``weight`` and the bias (None where not ``needed``)."""
-        need_x, need_weight, need_bias = needed
+        need_x, need_weight, need_bias = ctx.needs_input_grad
         flat_grad = grad.reshape(grad.shape[0], -1, grad.shape[-1])  # [K, N, out]
         grad_x = torch.bmm(flat_grad, weight).view(x.shape) if need_x else None
         grad_weight = None
@@ -155,54 +157,19 @@ class _BatchedLinear(torch.autograd.Function):
         return grad_x, grad_weight, flat_grad.sum(1) if need_bias else None
 
 
-def _fold_members(t: Tensor, dim: int | None, members: int) -> Tensor:
-    """``t``'s vmapped dimension ``dim`` (None: not vmapped, broadcast) folded into its batch of
-    matrices: ``[K, N, r, c]`` to ``[K * N, r, c]``. A transposed view stays one: merging the
-    member dimension of a table's rows copies them, and a copy in the other layout would send
-    the matmul to another BLAS kernel than the single run's (see :class:`_FoldedBaddbmm`)."""
-    t = t.unsqueeze(0).expand(members, *t.shape) if dim is None else t.movedim(dim, 0)
+def _fold_members(t: Tensor) -> Tensor:
+    """``t``'s member dimension folded into its batch of matrices: ``[K, N, r, c]`` to
+    ``[K * N, r, c]``. A transposed view stays one: merging the member dimension of a table's
+    rows copies them, and a copy in the other layout would send the matmul to another BLAS
+    kernel than the single run's (see :func:`_folded_baddbmm`)."""
     if t.stride(-2) == 1 and t.stride(-1) != 1:
         return t.transpose(-1, -2).reshape(-1, t.shape[-1], t.shape[-2]).transpose(-1, -2)
     return t.reshape(-1, *t.shape[-2:])
 
 
-class _FoldedBmm(torch.autograd.Function):
-    """``torch.bmm(a, b)`` whose ``vmap`` rule folds the members into the batch of matrices,
-    keeping each operand's layout (:func:`_fold_members`): the products of
-    :class:`_FoldedBaddbmm`'s backward pass, which ``vmap`` batches too."""
-
-    @staticmethod
-    def forward(a: Tensor, b: Tensor) -> Tensor:
-        return torch.bmm(a, b)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
-        ctx.save_for_backward(*inputs)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
-        a, b = ctx.saved_tensors
-        need_a, need_b = ctx.needs_input_grad
-        return (
-            _FoldedBmm.apply(grad, b.transpose(1, 2)) if need_a else None,
-            _FoldedBmm.apply(a.transpose(1, 2), grad) if need_b else None,
-        )
-
-    @staticmethod
-    def vmap(
-        info: Any, in_dims: tuple[int | None, ...], a: Tensor, b: Tensor
-    ) -> tuple[Tensor, int]:
-        K = info.batch_size
-        matrices = a.shape[1 if in_dims[0] is not None else 0]
-        out = _FoldedBmm.apply(
-            *(_fold_members(t, d, K) for t, d in zip((a, b), in_dims, strict=True))
-        )
-        return out.view(K, matrices, *out.shape[1:]), 0
-
-
-class _FoldedBaddbmm(torch.autograd.Function):
-    """``torch.baddbmm(bias, x, weight)`` whose ``vmap`` rule folds the vmapped dimension into
-    the batch of matrices: ``K`` members' ``E`` matrices are one ``baddbmm`` of ``K * E``.
+def _folded_baddbmm(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
+    """``K`` members' ``baddbmm(bias, x, weight)`` of ``E`` matrices each (``[K, E, ...]``
+    operands) as one ``baddbmm`` of ``K * E`` matrices, every operand keeping its layout.
 
     Why: torch's batching rules merge the member dimension into the batch of matrices with a
     ``reshape``, which copies a table row's weights (members are rows of a larger table, so
@@ -210,55 +177,26 @@ class _FoldedBaddbmm(torch.autograd.Function):
     pass (``grad @ weight^T``) into a plain matrix; for some sizes (the one-unit Q head, the
     input gradient of a first layer of a few units) the BLAS then takes another kernel than
     the single run's, and on some CPUs (seen with MKL on AVX2, not on AVX-512) rounds
-    differently. Here every operand keeps its layout and a ``baddbmm`` over more matrices
-    computes each exactly as over fewer (tested). The backward pass is the formula autograd
-    uses for ``baddbmm`` (with ``alpha = beta = 1``), its products folded the same way
-    (:class:`_FoldedBmm`, which also serves a backward pass that ``vmap`` batches), so a single
-    run's numbers are the same through this function or without it."""
-
-    @staticmethod
-    def forward(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
-        return torch.baddbmm(bias, x, weight)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Tensor, Tensor, Tensor], output: Tensor) -> None:
-        _, x, weight = inputs
-        ctx.save_for_backward(x, weight)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
-        x, weight = ctx.saved_tensors
-        need_bias, need_x, need_weight = ctx.needs_input_grad
-        return (
-            grad.sum(1, keepdim=True) if need_bias else None,
-            _FoldedBmm.apply(grad, weight.transpose(1, 2)) if need_x else None,
-            _FoldedBmm.apply(x.transpose(1, 2), grad) if need_weight else None,
-        )
-
-    @staticmethod
-    def vmap(
-        info: Any, in_dims: tuple[int | None, ...], bias: Tensor, x: Tensor, weight: Tensor
-    ) -> tuple[Tensor, int]:
-        K = info.batch_size
-        ensemble = x.shape[1 if in_dims[1] is not None else 0]
-        inputs = (_fold_members(t, d, K) for t, d in zip((bias, x, weight), in_dims, strict=True))
-        out = _FoldedBaddbmm.apply(*inputs)
-        return out.view(K, ensemble, *out.shape[1:]), 0
+    differently. Here a ``baddbmm`` over more matrices computes each exactly as over fewer
+    (tested), and autograd's ``baddbmm`` backward runs on the folded operands, in their
+    layouts."""
+    members, ensemble = x.shape[:2]
+    out = torch.baddbmm(_fold_members(bias), _fold_members(x), _fold_members(weight))
+    return out.view(members, ensemble, *out.shape[1:])
 
 
 def ensemble_affine(bias: Tensor, x: Tensor, weight: Tensor, fold_vmapped: bool) -> Tensor:
-    """``baddbmm(bias, x, weight)``; with ``fold_vmapped``, through :class:`_FoldedBaddbmm`
-    (a population's loss under ``vmap``: the members compute exactly what they compute
-    alone). A single run calls ``baddbmm`` directly: the function's Python autograd node
-    costs more than the native one, and gives the same numbers."""
+    """``baddbmm(bias, x, weight)``; with ``fold_vmapped``, every member's at once through
+    :func:`_folded_baddbmm` (a population's loss under ``vmap``: the members compute exactly
+    what they compute alone)."""
     if fold_vmapped:
-        return _FoldedBaddbmm.apply(bias, x, weight)
+        return over_members(_folded_baddbmm, bias, x, weight)
     return torch.baddbmm(bias, x, weight)
 
 
 def fold_where_vmap_rounds_differently(module: nn.Module, batch_size: int) -> int:
     """Make each ensemble layer of ``module`` (the template network a population calls under
-    ``vmap``) evaluate through :class:`_FoldedBaddbmm` if torch's own ``vmap`` of its
+    ``vmap``) evaluate through :func:`_folded_baddbmm` if torch's own ``vmap`` of its
     ``baddbmm`` does not give every member exactly its unbatched forward pass and gradients
     at ``batch_size`` samples (:func:`vmaps_exactly`). Returns how many layers fold: on an
     AVX-512 Xeon none were needed (with the earlier, contiguous probe); on an AVX2 EPYC the
