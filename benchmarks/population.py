@@ -4,7 +4,9 @@ Measured side by side in one invocation, on the quadratic benchmark at the synth
 sizes (hidden [64, 64], batch 128, history 8, dims 8 and 32), one torch thread:
 
 - tacrl single run (``Runner``), ER (MLP), 3RL (ER + GRU) and ER-TX (ER + transformer, the
-  default ``tx_*`` settings, dropout 0.1; dims 8 only);
+  default ``tx_*`` settings, dropout 0.1; dims 8 only), timed again just before every
+  population, whose speed-up is taken against that run (the shared machine drifts by up to
+  1.6x within minutes; the single run's row is the median of those timings);
 - populations of K = 1, 8, 32, 128 members (``Population``, seeds 0..K-1), same configs
   (ER-TX: K = 1, 8, 32, the sizes the study's populations have), and at dims 8 the small
   populations of K = 2, 3, 4 and 6 that most of the study's populations are;
@@ -19,7 +21,7 @@ machine's measured sgemm peak (same invocation), bytes of state per member, and 
 cost of the paper's synthetic study from populations that grouping sampled paper configs
 produces (``--study``).
 
-    .venv/bin/python benchmarks/population.py            # the tables (about 40 minutes)
+    .venv/bin/python benchmarks/population.py            # the tables (about 45 minutes)
     .venv/bin/python benchmarks/population.py --quick    # a smoke run
 """
 
@@ -55,6 +57,7 @@ from tacrl.sweep.worker import MIN_POPULATION, model_family
 from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100
+WIDTH_ROUNDS = 3  # interleaved rounds of the single runs across widths (their median)
 MODEL_NAMES = {"er": "MLP", "3rl": "RNN", "er-tx": "TX"}  # the measured methods' models
 # The study's units by size, for the projection's tallies: (name, smallest size), largest first.
 SIZE_BUCKETS = (("32", 32), ("8 to 31", 8), ("3 to 7", 3), ("alone (1 or 2)", 1))
@@ -207,7 +210,7 @@ def member_bytes(method: str, dims: int, buffer_size: int) -> dict[str, int]:
 
 
 def project_study(
-    measured: dict[tuple[str, int], dict[int | str, float]],
+    speedups: dict[tuple[str, int], dict[int, float]],
     by_width_rates: dict[str, dict[int, float]],
     runs: int,
     max_size: int,
@@ -221,7 +224,8 @@ def project_study(
     groups them (:func:`tacrl.sweep.plan.group_units`: at most ``max_size`` members, the replay
     memory budget of a sweep with one worker per core of this machine), each costed.
 
-    Cost model, from measurements (``measured``: the K sweep at dims 8; ``by_width_rates``:
+    Cost model, from measurements (``speedups``: each population size's rate over the single
+    run's, from the K sweep at dims 8; ``by_width_rates``:
     single-run rates at hidden widths 8 to 128, batch 128): a single run's step costs
     ``c0 + c1 * f`` seconds, ``f`` its update's matmul FLOPs (``c0``, ``c1`` fitted per family,
     on the width measurements: small networks cost far more than their FLOPs say). The
@@ -243,19 +247,16 @@ def project_study(
     units = group_units(planned, list(configs.values()), max_size, memory, by_width)
     step_cost, speedup = {}, {}
     families = {"mlp": "er", "rnn": "3rl", "tx": "er-tx"}
-    if "er-tx" not in by_width_rates or ("er-tx", 8) not in measured:
+    if "er-tx" not in by_width_rates or ("er-tx", 8) not in speedups:
         families["tx"] = "3rl"  # measurements from before ER-TX was measured
     for family, method in families.items():
         widths = sorted(by_width_rates[method])
         flops = [update_flops(method, 8, (h, h), 128, 8) for h in widths]
         c1, c0 = np.polyfit(flops, [1 / by_width_rates[method][h] for h in widths], 1)
         step_cost[family] = (max(c0, 0.0), max(c1, 0.0))
-        rates = measured[(method, 8)]
-        sizes = population_sizes(rates, MIN_POPULATION[family])
-        speedup[family] = (
-            np.log(sizes),
-            np.array([rates[k] / rates["single"] for k in sizes]),
-        )
+        ratios = speedups[(method, 8)]
+        sizes = population_sizes(ratios, MIN_POPULATION[family])
+        speedup[family] = (np.log(sizes), np.array([ratios[k] for k in sizes]))
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     family_seconds: dict[str, float] = defaultdict(float)
@@ -352,14 +353,14 @@ def project_study(
     }
 
 
-def population_sizes(rates: dict[int | str, float], least: int) -> list[int]:
+def population_sizes(rates: dict[int, float], least: int) -> list[int]:
     """The measured population sizes the projection interpolates the speed-up between: those
     of ``least`` members (the family's ``MIN_POPULATION``) or more, the sizes a sweep trains as
     populations. A population of one (about 0.25x a single run) never trains in a sweep, and
     interpolating from it misprices the small populations. Rates measured before the small
     sizes were (only 1, 8, 32, 128) keep the old interpolation, from K = 1, rather than
     charging every population under 8 at the rate of 8."""
-    sizes = sorted(k for k in rates if isinstance(k, int))
+    sizes = sorted(rates)
     if any(least <= k < 8 for k in sizes):
         return [k for k in sizes if k >= least]
     return sizes
@@ -386,6 +387,7 @@ def population_row(
         "K": size,
         **({"compiled": True} if compiled else {}),
         "member_steps_per_s": round(rate, 1),
+        "adjacent_single_steps_per_s": round(single, 1),
         "x_tacrl_single": round(rate / single, 2),
         "x_sb3": round(rate / sb3, 2) if method == "er" else None,
         "update_gflops_per_s": round(rate * flops / 1e9, 2),
@@ -412,16 +414,23 @@ def main() -> None:
     args = parser.parse_args()
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
-        measured: dict[tuple[str, int], dict[int | str, float]] = defaultdict(dict)
+        singles = {
+            (row["method"], row["dims"]): row["member_steps_per_s"]
+            for row in saved["rows"]
+            if row["K"] == "single run"
+        }
+        speedups: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
         for row in saved["rows"]:
-            eager = not row.get("compiled")  # the projection is of the eager default
-            if eager and (isinstance(row["K"], int) or row["K"] == "single run"):
-                size = row["K"] if isinstance(row["K"], int) else "single"
-                measured[(row["method"], row["dims"])][size] = row["member_steps_per_s"]
+            # The projection is of the eager default. Since the thirteenth session each
+            # population's row has the single run timed just before it (the machine drifts).
+            if isinstance(row["K"], int) and not row.get("compiled"):
+                key = (row["method"], row["dims"])
+                single = row.get("adjacent_single_steps_per_s", singles[key])
+                speedups[key][row["K"]] = row["member_steps_per_s"] / single
         widths = {m: {int(h): r for h, r in v.items()} for m, v in saved["single_by_width"].items()}
         for by_width in (True, False):
             study = project_study(
-                measured,
+                speedups,
                 widths,
                 args.study_runs,
                 32,
@@ -440,21 +449,25 @@ def main() -> None:
 
     peak = matmul_peak()
     rows: list[dict[str, Any]] = []
-    measured = defaultdict(dict)
+    speedups: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
     for dims in dims_list:
         sb3 = time_sb3(dims, steps)
         for method in ("er", "3rl", "er-tx") if dims == 8 else ("er", "3rl"):
-            single = time_single(method, dims, steps)
-            measured[(method, dims)]["single"] = single
             flops = update_flops(method, dims)
-
             swept = sorted({*sizes, *(small_sizes if dims == 8 else ())})
+            singles = []
             for size in swept if method != "er-tx" else [k for k in swept if k <= 32]:
+                # Each population against the single run timed just before it: this shared
+                # machine drifts by up to 1.6x within minutes (twelfth session), a single run
+                # takes seconds, and the ratio is what the projection uses.
+                single = time_single(method, dims, steps)
+                singles.append(single)
                 # Fewer lockstep steps for the largest populations: the rate is steady.
                 n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
                 rate = time_population(method, dims, size, n)
-                measured[(method, dims)][size] = rate
+                speedups[(method, dims)][size] = rate / single
                 rows.append(population_row(method, dims, size, rate, single, sb3, flops, peak))
+            single = float(np.median(singles))
             rows.append(
                 {
                     "model": MODEL_NAMES[method],
@@ -489,14 +502,17 @@ def main() -> None:
         for method in ("finetuning", "er")
     }
     # Single runs across widths: the per-step cost of small networks (the study's cost model).
-    widths = {
-        method: {h: time_single(method, 8, steps, h) for h in (8, 16, 64, 128)}
-        for method in ("er", "3rl", "er-tx")
-    }
+    # The median of interleaved rounds: the machine drifts between minutes.
+    rounds: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for _ in range(1 if args.quick else WIDTH_ROUNDS):
+        for method in ("er", "3rl", "er-tx"):
+            for h in (8, 16, 64, 128):
+                rounds[method][h].append(time_single(method, 8, steps, h))
+    widths = {m: {h: float(np.median(r)) for h, r in by_h.items()} for m, by_h in rounds.items()}
     study = (
         None
         if args.quick
-        else [project_study(measured, widths, 82_160, 32, 0, w) for w in (True, False)]
+        else [project_study(speedups, widths, 82_160, 32, 0, w) for w in (True, False)]
     )
 
     print(f"sgemm peak (1 thread, 1024^3): {peak / 1e9:.1f} GFLOP/s")
