@@ -121,7 +121,7 @@ def test_local_sweep_records_an_injected_failure_and_finishes_the_others(
 ) -> None:
     out = tmp_path / "sweep"
     # --min-population 3: the three runs of each method train as a population (by default
-    # MLP and GRU units train as populations from 6 runs on).
+    # MLP and GRU units train as populations from 4 runs on).
     args = ["--workers", "2", "--retries", "1", "--min-population", "3"]
     done = _sweep(
         [str(spec_file), "--samples", "6", "--out", str(out), *args],
@@ -169,7 +169,7 @@ def test_units_under_the_model_familys_minimum_train_their_runs_one_after_anothe
     unit = next(u for u in units if manifest.runs[int(u.run_ids[0][1:])].config["method"] == "er")
     runs = [next(r for r in manifest.runs if r.run_id == rid) for rid in unit.run_ids]
     assert len(runs) == 3 and model_family(runs[0].run_config()) == "mlp"
-    assert MIN_POPULATION == {"mlp": 6, "rnn": 4, "tx": 3}
+    assert MIN_POPULATION == {"mlp": 4, "rnn": 4, "tx": 3}
     built: list[int] = []
 
     class CountingPopulation(worker.Population):
@@ -178,7 +178,7 @@ def test_units_under_the_model_familys_minimum_train_their_runs_one_after_anothe
             super().__init__(configs, *args, **kwargs)
 
     monkeypatch.setattr(worker, "Population", CountingPopulation)
-    # Three MLP runs: under the default minimum of 6, one after another.
+    # Three MLP runs: under the default minimum of 4, one after another.
     statuses = worker.run_unit(worker.WorkerSettings(str(out)), unit, runs)
     assert built == [] and set(statuses.values()) == {"completed"}
     # The same unit from scratch with a minimum of 3: one population.

@@ -87,7 +87,9 @@ def over_members(compute: Callable[..., Any], *operands: Tensor | None) -> Any:
     (``benchmarks/README.md``, thirteenth session). Here the operands are unwrapped
     and ``compute`` runs below the vmap level, as torch.func runs a ``vmap`` rule, with
     autograd recording its ops on the unwrapped tensors (autograd runs outside the ``vmap``).
-    Under any other transform (``grad``, nested ``vmap``) it refuses: no model calls it there."""
+    The calls are torch.func internals (``torch._C._functorch``), the ones its own helper for
+    ``vmap`` rules makes (``custom_function_call_vmap_helper``). Under any other transform
+    (``grad``, nested ``vmap``) it refuses: no model calls it there."""
     stack = get_interpreter_stack()
     if not stack:
         out = compute(*(None if t is None else t.unsqueeze(0) for t in operands))

@@ -59,11 +59,11 @@ INJECT_ENV = "TACRL_SWEEP_INJECT_FAILURE"
 # By model family: a unit of fewer runs than this trains them one after another as single
 # runs, since a small population is slower than its runs alone. Where the population starts to
 # pay depends on the model and on the CPU (benchmarks/README.md, "Populations"). With the
-# gradients taken by autograd through the vmapped loss (twelfth session, AVX2 EPYC), against a
-# single run, populations of 3 / 4 / 6 gave 0.61 / 0.81 / 1.10x (MLP), 0.95 / 1.21 / 1.69x
-# (GRU) and 0.99 / 1.26 / 1.53x (transformer; 0.69x at 2). ``tacrl sweep --min-population``
-# overrides it.
-MIN_POPULATION = {"mlp": 6, "rnn": 4, "tx": 3}
+# member-batched layers below the vmap level (thirteenth session, AVX2 EPYC), against the
+# single run timed just before each, populations of 3 / 4 / 6 gave 0.91 / 1.34 / 1.48x (MLP),
+# 0.97 / 1.16 / 1.27x (GRU) and 1.09 / 1.29 / 1.66x (transformer; 0.88x at 2).
+# ``tacrl sweep --min-population`` overrides it.
+MIN_POPULATION = {"mlp": 4, "rnn": 4, "tx": 3}
 PROGRESS_EVERY_S = 1.0
 
 
