@@ -569,3 +569,35 @@ def test_a_compiled_population(method: str) -> None:
 def test_a_population_refuses_to_compile_the_fused_gru_kernel() -> None:
     with pytest.raises(ConfigError, match=r"model\.gru_kernel: python"):
         Population([_config("3rl", seed, sac__compile=True) for seed in (0, 1)])
+
+
+def test_population_updates_reach_the_members_below_the_vmap_level(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A population's GRU layers run on the members as the fused kernel's weight sets
+    (``layers.over_members``), never through the Functions' ``vmap`` rules, whose Python route
+    made a small population's update up to 1.65x slower; the members stay exact."""
+    from tacrl.models import fused_gru
+
+    built, why = fused_gru.available()
+    if not built:
+        pytest.skip(f"the fused GRU kernel cannot be built here: {why}")
+    calls = []
+    members_layer = fused_gru._members_layer
+
+    def counted(*members: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        calls.append(members[0].shape[0])
+        return members_layer(*members)
+
+    def refused(*args: Any) -> Any:
+        raise AssertionError("a population's GRU layer went through a Function's vmap rule")
+
+    monkeypatch.setattr(fused_gru, "_members_layer", counted)
+    monkeypatch.setattr(fused_gru._TransformableForward, "apply", refused)
+    configs = [_config("3rl", seed) for seed in (0, 1)]
+    for cfg in configs:  # the per-sample gradients of the diagnostics are vmap(grad(...))
+        cfg.diagnostics_every = 0
+    results = run_population(configs, progress=False)
+    assert calls and set(calls) == {2}  # every call carries both members
+    for cfg, result in zip(configs, results, strict=True):
+        _assert_same(result.train, _solo(cfg)[1])
