@@ -15,7 +15,7 @@ from torch._C._functorch import (
     get_interpreter_stack,
 )
 from torch._functorch.pyfunctorch import coerce_cinterpreter
-from torch.func import grad, vmap
+from torch.func import vmap
 from torch.nn import functional as F
 
 
@@ -247,7 +247,12 @@ def vmaps_exactly(weight: Tensor, batch_size: int, members: int = 3) -> bool:
             x = x.unsqueeze(0).expand(ensemble, -1, -1)
         return (torch.relu(torch.baddbmm(bias, x, weight)) * upstream).sum()
 
-    gradients = grad(probe_loss, argnums=(0, 1, 2))
+    def own_gradients(bias: Tensor, x: Tensor, weight: Tensor, upstream: Tensor) -> tuple:
+        # A single run's: autograd (torch.func.grad here would import torch._dynamo, about
+        # 2 s at a population's start).
+        leaves = [t.detach().requires_grad_() for t in (bias, x, weight)]
+        return torch.autograd.grad(probe_loss(*leaves, upstream), leaves)
+
     for x in (draw(batch_size, in_dim), draw(ensemble, batch_size, in_dim)):
         inputs = (bias, x, weights, upstream)
         # As a population takes its gradients: by autograd through the vmapped forward pass.
@@ -257,7 +262,9 @@ def vmaps_exactly(weight: Tensor, batch_size: int, members: int = 3) -> bool:
         outputs = outputs.detach()
         for k in range(members):
             own = tuple(t[k] for t in inputs)
-            if not all(torch.equal(a, b[k]) for a, b in zip(gradients(*own), batched, strict=True)):
+            if not all(
+                torch.equal(a, b[k]) for a, b in zip(own_gradients(*own), batched, strict=True)
+            ):
                 return False
             if not torch.equal(probe_loss(*own), outputs[k]):
                 return False
