@@ -579,9 +579,6 @@ def test_population_updates_reach_the_members_below_the_vmap_level(
     made a small population's update up to 1.65x slower; the members stay exact."""
     from tacrl.models import fused_gru
 
-    built, why = fused_gru.available()
-    if not built:
-        pytest.skip(f"the fused GRU kernel cannot be built here: {why}")
     calls = []
     members_layer = fused_gru._members_layer
 
@@ -594,7 +591,8 @@ def test_population_updates_reach_the_members_below_the_vmap_level(
 
     monkeypatch.setattr(fused_gru, "_members_layer", counted)
     monkeypatch.setattr(fused_gru._TransformableForward, "apply", refused)
-    configs = [_config("3rl", seed) for seed in (0, 1)]
+    # "fused": where the kernel cannot be built the run stops with the reason (never skipped)
+    configs = [_config("3rl", seed, model__gru_kernel="fused") for seed in (0, 1)]
     for cfg in configs:  # the per-sample gradients of the diagnostics are vmap(grad(...))
         cfg.diagnostics_every = 0
     results = run_population(configs, progress=False)

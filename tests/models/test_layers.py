@@ -118,12 +118,15 @@ def test_a_folded_layer_outside_vmap_is_the_plain_layer() -> None:
     for layer in folded.modules():
         if isinstance(layer, EnsembleLinear):
             layer.fold_vmapped = True
-    x = torch.randn(2, 32, 6)
-    out_plain, out_folded = plain(x), folded(x)
-    assert torch.equal(out_plain, out_folded)
+    _assert_same_outputs_and_gradients(plain, folded, torch.randn(2, 32, 6))
+
+
+def _assert_same_outputs_and_gradients(plain: nn.Module, other: nn.Module, x: Tensor) -> None:
+    out_plain, out_other = plain(x), other(x)
+    assert torch.equal(out_plain, out_other)
     out_plain.sum().backward()
-    out_folded.sum().backward()
-    for (name, p), q in zip(plain.named_parameters(), folded.parameters(), strict=True):
+    out_other.sum().backward()
+    for (name, p), q in zip(plain.named_parameters(), other.parameters(), strict=True):
         assert p.grad is not None and q.grad is not None
         assert torch.equal(p.grad, q.grad), name
 
@@ -236,11 +239,4 @@ def test_a_member_linear_layer_outside_vmap_is_the_plain_layer() -> None:
     batched = MLP(6, [16, 8])
     batched.load_state_dict(plain.state_dict())
     assert batch_members_exactly(batched) == 1
-    x = torch.randn(32, 6)
-    out_plain, out_batched = plain(x), batched(x)
-    assert torch.equal(out_plain, out_batched)
-    out_plain.sum().backward()
-    out_batched.sum().backward()
-    for (name, p), q in zip(plain.named_parameters(), batched.parameters(), strict=True):
-        assert p.grad is not None and q.grad is not None
-        assert torch.equal(p.grad, q.grad), name
+    _assert_same_outputs_and_gradients(plain, batched, torch.randn(32, 6))
