@@ -409,17 +409,18 @@ def gru_layer(
     Same contract as the written-out ``encoders._gru_layer``."""
     args = (x, w_ih, w_hh, b_ih, b_hh)
     compiling = torch.compiler.is_compiling()
-    if not compiling and _wrapped(*args) and in_members_vmap():
+    wrapped = not compiling and _wrapped(*args)
+    if wrapped and in_members_vmap():
         # A population's loss, autograd outside its vmap: the members are the kernel's M weight
         # sets, through its C++ autograd node (the Functions' vmap rules, reached through
-        # torch.func's Python machinery, made a one-member 3RL update 1.8x slower).
+        # torch.func's Python machinery, made a one-member 3RL update 1.65x slower).
         states, last = over_members(_members_layer, *args)
-    elif compiling or _wrapped(*args):
+    elif compiling or wrapped:
         # With the weight sets' dimension M made explicit, which the vmap rules fold into.
         members = tuple(a[None] for a in args)
         if compiling:  # sac.compile: the kernel as one node of the graph
             states, _, last = _forward_op(*members)
-        else:  # vmap / grad of torch.func (populations, per-sample gradients)
+        else:  # other torch.func transforms (per-sample gradients: vmap(grad(...)))
             states, _, last = _TransformableForward.apply(*members)
         states, last = states[0], last[0]
     # One weight set: the kernel reads the tensors without M (no views, no autograd nodes).
