@@ -228,7 +228,7 @@ class PopulationLearner:
         randomness = "different" if first.model.encoder == "tx" else "error"
         parts = ("critic", "actor") if self.sequential else ("joint",)
 
-        def over_members(fn: Callable[..., Any], part: str) -> Callable[..., Any]:
+        def vmapped(fn: Callable[..., Any], part: str) -> Callable[..., Any]:
             # (params, target, data, hyper, frozen critic): the actor part's frozen critic is
             # each member's own in sequential order, else absent.
             frozen_dim = 0 if part == "actor" and self.sequential else None
@@ -240,8 +240,7 @@ class PopulationLearner:
         # around the loss instead wraps every op of the forward and backward pass: at small
         # populations that per-op cost is most of an update's time.
         self._losses = {
-            part: over_members(partial(functional_loss, self.template, part), part)
-            for part in parts
+            part: vmapped(partial(functional_loss, self.template, part), part) for part in parts
         }
         # Compiled (sac.compile): vmap(grad(loss)) as one traced function, forward and backward
         # in one graph. Inductor fuses its elementwise chains over [K, B, width] (memory-bound
@@ -251,9 +250,7 @@ class PopulationLearner:
         self._compiled_gradients = (
             {
                 part: compiled(
-                    over_members(
-                        grad(partial(functional_loss, self.template, part), has_aux=True), part
-                    )
+                    vmapped(grad(partial(functional_loss, self.template, part), has_aux=True), part)
                 )
                 for part in parts
             }
