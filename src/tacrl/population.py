@@ -69,7 +69,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.func import functional_call, grad, vmap
+from torch.func import grad, vmap
 from tqdm.auto import tqdm
 
 from tacrl.agents.sac import (
@@ -89,6 +89,7 @@ from tacrl.diagnostics import applied_gradient
 from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
 from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
+from tacrl.models.functional import Rebinding, members_vmap
 from tacrl.models.layers import batch_members_exactly, fold_where_vmap_rounds_differently
 from tacrl.registry import resolve
 from tacrl.runner import ActRequest, Runner, RunResult, install_stop_handlers, restore_handlers
@@ -228,11 +229,13 @@ class PopulationLearner:
         randomness = "different" if first.model.encoder == "tx" else "error"
         parts = ("critic", "actor") if self.sequential else ("joint",)
 
-        def vmapped(fn: Callable[..., Any], part: str) -> Callable[..., Any]:
+        def vmapped(
+            fn: Callable[..., Any], part: str, over: Callable[..., Any] = members_vmap
+        ) -> Callable[..., Any]:
             # (params, target, data, hyper, frozen critic): the actor part's frozen critic is
             # each member's own in sequential order, else absent.
             frozen_dim = 0 if part == "actor" and self.sequential else None
-            return vmap(fn, in_dims=(0, 0, 0, 0, frozen_dim), randomness=randomness)
+            return over(fn, in_dims=(0, 0, 0, 0, frozen_dim), randomness=randomness)
 
         # The members' losses as one vmapped forward pass; their gradients by plain autograd
         # through it (the gradient of the sum of the members' losses gives each member's row
@@ -250,14 +253,21 @@ class PopulationLearner:
         self._compiled_gradients = (
             {
                 part: compiled(
-                    vmapped(grad(partial(functional_loss, self.template, part), has_aux=True), part)
+                    vmapped(
+                        grad(partial(functional_loss, self.template, part), has_aux=True),
+                        part,
+                        vmap,
+                    )
                 )
                 for part in parts
             }
             if first.config.compile
             else None
         )
-        self._acting = partial(functional_call, _Acting(self.template.actor))
+        acting = Rebinding(_Acting(self.template.actor))
+        self._acting = members_vmap(
+            lambda views, inputs: acting.call(views, *inputs), in_dims=(0, 0), randomness="error"
+        )
         self._actor_views = self.layout.views(
             self.table.params, [n for n in self.layout.names if n.startswith("actor.")]
         )
@@ -310,9 +320,7 @@ class PopulationLearner:
         self, obs: Tensor, task: Tensor | None, window: Tensor | None, noise: Tensor
     ) -> Tensor:
         """Every member's actor on its ``[K, 1, ...]`` inputs: ``[K, 1, A]`` actions."""
-        dims = (0, None if task is None else 0, None if window is None else 0, 0)
-        batched = vmap(self._acting, in_dims=(0, dims), randomness="error")
-        return batched(self._actor_views, (obs, task, window, noise))
+        return self._acting(self._actor_views, (obs, task, window, noise))
 
     def _batched_acting_is_exact(
         self, obs: Tensor, task: Tensor | None, window: Tensor | None

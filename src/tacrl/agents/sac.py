@@ -35,11 +35,11 @@ from typing import Any, TypeVar
 
 import torch
 from torch import Tensor, nn
-from torch.func import functional_call
 
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
 from tacrl.errors import DivergenceError
+from tacrl.models.functional import Rebinding
 from tacrl.models.networks import Actor, ModelSpec, TwinCritic, build_actor_critic
 
 ADAM_BETAS = (0.9, 0.999)
@@ -69,6 +69,10 @@ class SACNetworks(nn.Module):
         self.critic = critic
         self.critic_target = copy.deepcopy(critic)
         self.log_alpha = nn.Parameter(torch.tensor(log_alpha))
+        # Calls on other parameters: the whole loss on a table's rows (functional_loss) and
+        # the actor loss's frozen critic.
+        self.rebinding = Rebinding(self)
+        self.critic_rebinding = Rebinding(critic)
 
     def forward(
         self,
@@ -153,11 +157,8 @@ class SACNetworks(nn.Module):
                 if critic_context is not None and not self.critic.encoder.stochastic:
                     frozen_context = critic_context.detach()
             action, log_prob = self.actor.sample(data["obs"], task, history, data["noise"])
-            q_pi = functional_call(
-                self.critic,
-                frozen_critic,
-                (data["obs"], action, task, history, frozen_context),
-                tie_weights=False,
+            q_pi = self.critic_rebinding.call(
+                frozen_critic, data["obs"], action, task, history, frozen_context
             ).amin(0)
             actor_loss = weighted_sum(alpha * log_prob - q_pi) / count
             # Entropy coefficient: move the policy entropy towards the target (default -|A|).
@@ -530,9 +531,7 @@ def functional_loss(
     frozen_critic: dict[str, Tensor] | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """:meth:`SACNetworks.forward` as a pure function of the parameters (for ``torch.func``)."""
-    return functional_call(
-        nets, (trained, target), (data, hyper, part, frozen_critic), tie_weights=False
-    )
+    return nets.rebinding.call((trained, target), data, hyper, part, frozen_critic)
 
 
 @dataclass(frozen=True)
