@@ -25,7 +25,10 @@ another order (the last layer draws them for the newest token alone), so that ca
 stream changed. They were re-recorded once more (same machine kind) when the last layer's
 newest token became a contiguous copy before its query projection (``F.linear`` then adds the
 bias inside the matmul, as a population's batched linear layer does): float rounding only, at
-most 2.6e-6 relative on the logged quantities, 1.6e-8 on returns.
+most 2.6e-6 relative on the logged quantities, 1.6e-8 on returns. And once more (same machine
+kind) when attention became products and sums instead of batched matmuls (faster for windows
+of a few steps): float rounding only, at most 2.4e-6 relative on the logged quantities, 1.4e-8
+on returns.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

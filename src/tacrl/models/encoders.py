@@ -216,7 +216,7 @@ class TransformerEncoder(ContextEncoder):
       at evaluation.
     - Layers: ``nn.TransformerEncoderLayer`` (post-norm, GELU, ``batch_first``), as the
       reference, holding the parameters (names and initialisation unchanged). The forward
-      pass is written out here (:meth:`_layer`): attention as two matmuls and a softmax, so
+      pass is written out here (:meth:`_layer`): attention as products, sums and a softmax, so
       that ``vmap`` batches it for populations (torch 2.13 has no batching rule for the CPU
       flash attention ``nn.MultiheadAttention`` calls, and would loop over members), and the
       last layer computes only the newest token, the only one the context reads. The
@@ -352,12 +352,17 @@ class TransformerEncoder(ContextEncoder):
             return t.reshape(batch, n, heads, head_width).transpose(1, 2)
 
         key, value = key_value.chunk(2, dim=-1)
-        scores = split_heads(query, queries) @ split_heads(key, length).transpose(-1, -2)
+        # Attention over a window of a few steps as products and sums, not matmuls: batched
+        # matmuls of [n, d_head] x [d_head, L] matrices cost more per sample than their
+        # arithmetic (a population's vmap multiplies members x batch x heads of them).
+        # [B, H, n, 1, d_head] * [B, H, 1, L, d_head], summed over d_head: [B, H, n, L].
+        scores = split_heads(query, queries).unsqueeze(-2) * split_heads(key, length).unsqueeze(-3)
+        scores = scores.sum(-1)
         scores = (scores / math.sqrt(head_width)).masked_fill(padding[:, None, None, :], -math.inf)
         weights = F.dropout(scores.softmax(dim=-1), self.dropout, training=stochastic)
-        mixed = (
-            (weights @ split_heads(value, length)).transpose(1, 2).reshape(batch, queries, width)
-        )
+        # [B, H, n, L, 1] * [B, H, 1, L, d_head], summed over L: [B, H, n, d_head].
+        mixed = (weights.unsqueeze(-1) * split_heads(value, length).unsqueeze(-3)).sum(-2)
+        mixed = mixed.transpose(1, 2).reshape(batch, queries, width)
         mixed = self._linear(mixed, attention.out_proj)
         x = _layer_norm(x + F.dropout(mixed, self.dropout, training=stochastic), layer.norm1)
         hidden = self._linear(x, layer.linear1)
