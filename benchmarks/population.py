@@ -60,6 +60,10 @@ BURNIN = 100
 WIDTH_ROUNDS = 3  # interleaved rounds of the single runs across widths (their median)
 MODEL_NAMES = {"er": "MLP", "3rl": "RNN", "er-tx": "TX"}  # the measured methods' models
 # The study's units by size, for the projection's tallies: (name, smallest size), largest first.
+# The projection's groupings (by width, by total steps): tacrl sweep's default first, then
+# each with one change (--step-grouping, --no-width-grouping).
+GROUPINGS = ((True, False), (True, True), (False, False))
+
 SIZE_BUCKETS = (("32", 32), ("8 to 31", 8), ("3 to 7", 3), ("alone (1 or 2)", 1))
 
 
@@ -218,6 +222,7 @@ def project_study(
     by_width: bool = True,
     spec: str = "paper-synthetic",
     max_steps: int | None = None,
+    by_steps: bool = False,
 ) -> dict[str, Any]:
     """Days of one core of this machine for ``runs`` runs of a sweep spec (the paper's study by
     default): all of them sampled from the spec and grouped into populations as ``tacrl sweep``
@@ -244,8 +249,8 @@ def project_study(
     planned = [PlannedRun(run_id(s.index), s.index, s.config, s.meta) for s in sampled]
     configs = {p.run_id: p.run_config() for p in planned}
     memory = memory_budget(SweepOptions(), os.cpu_count() or 1)
-    units = group_units(planned, list(configs.values()), max_size, memory, by_width)
-    step_cost, speedup = {}, {}
+    units = group_units(planned, list(configs.values()), max_size, memory, by_width, by_steps)
+    step_cost, speedup, tail_speedup = {}, {}, {}
     families = {"mlp": "er", "rnn": "3rl", "tx": "er-tx"}
     if "er-tx" not in by_width_rates or ("er-tx", 8) not in speedups:
         families["tx"] = "3rl"  # measurements from before ER-TX was measured
@@ -257,6 +262,8 @@ def project_study(
         ratios = speedups[(method, 8)]
         sizes = population_sizes(ratios, MIN_POPULATION[family])
         speedup[family] = (np.log(sizes), np.array([ratios[k] for k in sizes]))
+        every = sorted(ratios)  # a population's tail, once members have finished: any size
+        tail_speedup[family] = (np.log(every), np.array([ratios[k] for k in every]))
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     family_seconds: dict[str, float] = defaultdict(float)
@@ -296,11 +303,12 @@ def project_study(
         c0, c1 = step_cost[family]
         member_step = c0 + c1 * flops_cache[key] * batch / 128
         k = len(members)
-        gain = 1.0
         if k >= MIN_POPULATION[family]:
-            log_sizes, gains = speedup[family]
-            gain = float(np.interp(np.log(k), log_sizes, gains))
-        seconds = first.total_steps * k * member_step / gain
+            seconds = population_seconds(
+                [c.total_steps for c in members], member_step, speedup[family], tail_speedup[family]
+            )
+        else:  # trained one after another
+            seconds = sum(c.total_steps for c in members) * member_step
         total_seconds += seconds
         family_seconds[family] += seconds
         bucket = next(name for name, low in SIZE_BUCKETS if k >= low)
@@ -330,7 +338,9 @@ def project_study(
         "longest_population_days": longest / 86400,
         "paper_days": 10260,
         "grouped_by_width": by_width,
-        "cost_model": "K * (c0 + c1 * padded FLOPs) / speedup(K) per lockstep step",
+        "grouped_by_total_steps": by_steps,
+        "cost_model": "K * (c0 + c1 * padded FLOPs) / speedup(K) per lockstep step, K the "
+        "members still training",
         "tx_costed_as": families["tx"],
         "days_by_family": {f: round(d / 86400, 1) for f, d in family_seconds.items()},
         # Where the days go by population size: days and share of the runs.
@@ -351,6 +361,28 @@ def project_study(
             )
         },
     }
+
+
+def population_seconds(
+    total_steps: list[int],
+    member_step: float,
+    speedup: tuple[np.ndarray, np.ndarray],
+    tail_speedup: tuple[np.ndarray, np.ndarray],
+) -> float:
+    """Seconds of a population whose members train ``total_steps`` each, at ``member_step``
+    seconds a member-step alone: in lockstep, each finished member leaving the batch, so a
+    stretch of the run with ``j`` members left costs ``j * member_step / speedup(j)`` a step
+    (``speedup``: interpolated in log K between the sizes that train as populations; the
+    batch of a population that falls under those sizes as members finish: ``tail_speedup``,
+    every measured size)."""
+    steps = [*sorted(total_steps, reverse=True), 0]
+    seconds = 0.0
+    for j in range(len(total_steps), 0, -1):
+        stretch = steps[j - 1] - steps[j]
+        if stretch:
+            log_sizes, gains = speedup if np.log(j) >= speedup[0][0] else tail_speedup
+            seconds += stretch * j * member_step / float(np.interp(np.log(j), log_sizes, gains))
+    return seconds
 
 
 def population_sizes(rates: dict[int, float], least: int) -> list[int]:
@@ -428,7 +460,7 @@ def main() -> None:
                 single = row.get("adjacent_single_steps_per_s", singles[key])
                 speedups[key][row["K"]] = row["member_steps_per_s"] / single
         widths = {m: {int(h): r for h, r in v.items()} for m, v in saved["single_by_width"].items()}
-        for by_width in (True, False):
+        for by_width, by_steps in GROUPINGS:
             study = project_study(
                 speedups,
                 widths,
@@ -438,6 +470,7 @@ def main() -> None:
                 by_width,
                 args.study_spec,
                 args.study_max_steps,
+                by_steps,
             )
             print(json.dumps(study, indent=2))
         return
@@ -512,7 +545,7 @@ def main() -> None:
     study = (
         None
         if args.quick
-        else [project_study(speedups, widths, 82_160, 32, 0, w) for w in (True, False)]
+        else [project_study(speedups, widths, 82_160, 32, 0, w, by_steps=t) for w, t in GROUPINGS]
     )
 
     print(f"sgemm peak (1 thread, 1024^3): {peak / 1e9:.1f} GFLOP/s")

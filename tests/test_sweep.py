@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -20,6 +21,7 @@ from tacrl.config import RunConfig
 from tacrl.errors import ConfigError
 from tacrl.population import check_compatible
 from tacrl.registry import resolve
+from tacrl.runner import Runner
 from tacrl.sweep import worker
 from tacrl.sweep.execute import SweepOptions, plan_units
 from tacrl.sweep.plan import Manifest, PlannedRun, group_units, read_ledger, run_state
@@ -103,6 +105,21 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
     compiled += [_config("3rl", sac__compile=True) for _ in range(2)]
     units = group_units(_runs(compiled), compiled, max_size=32)
     assert sorted(len(u.run_ids) for u in units) == [1, 1, 2, 3]
+
+
+def test_runs_of_different_total_steps_share_units_longest_first() -> None:
+    steps = [1000, 4000, 2000, 4000, 1000, 2000, 4000]
+    configs = [_config("er") for _ in steps]
+    for config, n in zip(configs, steps, strict=True):
+        config.total_steps = n
+    units = group_units(_runs(configs), configs, max_size=3)
+    # Longest first, cut in threes: the members of a unit finish close together.
+    held = [[configs[int(r[1:])].total_steps for r in u.run_ids] for u in units]
+    assert sorted(held, key=lambda s: -sum(s)) == [[4000] * 3, [2000, 2000, 1000], [1000]]
+    assert sorted(u.total_steps for u in units) == [1000, 5000, 12000]
+    by_steps = group_units(_runs(configs), configs, max_size=3, by_steps=True)
+    held = [[configs[int(r[1:])].total_steps for r in u.run_ids] for u in by_steps]
+    assert sorted(held) == [[1000, 1000], [2000, 2000], [4000] * 3]
 
 
 def _sweep(args: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -189,6 +206,36 @@ def test_units_under_the_model_familys_minimum_train_their_runs_one_after_anothe
     assert built == [3] and set(statuses.values()) == {"completed"}
     with pytest.raises(ConfigError, match="min-population"):
         SweepOptions(min_population=0).check()
+
+
+def test_a_unit_of_runs_of_different_lengths_trains_each_as_alone(
+    spec_file: Path, tmp_path: Path
+) -> None:
+    """The default grouping puts runs of different total steps in one population: the short
+    ones leave the batch when done, the long ones go on, and each gives its single run's
+    numbers (to float rounding: the population steps one batched quadratic env, whose
+    rewards agree with the gymnasium env's to 1e-15 relative, see test_population)."""
+    spec = spec_file.read_text().replace("  total_steps: 240\n", "")
+    spec = spec.replace("  method: [er, 3rl]", "  method: [er]\n  total_steps: [120, 240]")
+    spec_file.write_text(spec)
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(spec_file), "--samples", "4", "--out", str(out), "--dry-run"]) == 0
+    manifest = Manifest.read(out)
+    units = plan_units(out, manifest, SweepOptions())
+    assert len(units) == 1 and len(units[0].run_ids) == 4  # a population (MLP minimum 4)
+    runs = [next(r for r in manifest.runs if r.run_id == rid) for rid in units[0].run_ids]
+    assert sorted(r.run_config().total_steps for r in runs) == [120, 120, 240, 240]
+    statuses = worker.run_unit(worker.WorkerSettings(str(out)), units[0], runs)
+    assert set(statuses.values()) == {"completed"}
+    for run in runs:
+        alone = Runner(run.run_config(), progress=False).run()
+        metrics = pd.read_csv(out / "runs" / run.run_id / "metrics.csv")
+        assert metrics["step"].max() == run.run_config().total_steps
+        np.testing.assert_allclose(
+            metrics.select_dtypes("number").to_numpy(),
+            alone.metrics.select_dtypes("number").to_numpy(),
+            rtol=1e-6,
+        )
 
 
 def test_killed_sweep_resumes_without_rerunning_finished_runs(

@@ -423,6 +423,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         population_size=args.population_size,
         memory_per_unit_gb=args.memory_per_unit,
         by_width=not args.no_width_grouping,
+        by_steps=args.step_grouping,
         retries=args.retries,
         threads_per_unit=args.threads_per_unit,
         min_population=args.min_population,
@@ -637,7 +638,7 @@ def make_parser() -> argparse.ArgumentParser:
         "--min-population",
         type=int,
         help="fewest runs trained as one population; smaller units train their runs one after "
-        "another (default: by model, 6 for MLP models, 4 for the GRU, 3 for the transformer)",
+        "another (default: by model, 4 for MLP models and the GRU, 3 for the transformer)",
     )
     swp.add_argument(
         "--memory-per-unit",
@@ -648,6 +649,12 @@ def make_parser() -> argparse.ArgumentParser:
         "--no-width-grouping",
         action="store_true",
         help="let runs of different hidden widths share a population (padded to the widest)",
+    )
+    swp.add_argument(
+        "--step-grouping",
+        action="store_true",
+        help="only runs of the same total steps share a population (default: a finished "
+        "member leaves the batch, and populations are larger)",
     )
     swp.add_argument(
         "--retries", type=int, default=2, help="further attempts of a failed run (default: 2)"

@@ -58,6 +58,7 @@ class SweepOptions:
     population_size: int = 32  # most runs in one unit
     memory_per_unit_gb: float | None = None  # replay memory of one unit (None: RAM / workers)
     by_width: bool = True  # group by hidden width too (less padding, smaller populations)
+    by_steps: bool = False  # group by total steps too (no member finishes early; smaller)
     retries: int = 2  # further attempts of a failed run
     threads_per_unit: int = 1  # torch threads of a unit's process
     # fewest runs trained as one population (None: by model, tacrl.sweep.worker.MIN_POPULATION)
@@ -142,7 +143,14 @@ def run_sweep(
     def units_of(run_ids: list[str], alone: bool) -> list[Unit]:
         runs = [planned[rid] for rid in run_ids]
         size = 1 if alone else options.population_size
-        return group_units(runs, [configs[r] for r in run_ids], size, memory, options.by_width)
+        return group_units(
+            runs,
+            [configs[r] for r in run_ids],
+            size,
+            memory,
+            options.by_width,
+            options.by_steps,
+        )
 
     pending: deque[Unit] = deque(units_of(todo, alone=False))
     # Every run's category, read once here and then kept up to date unit by unit (reading all
@@ -442,6 +450,7 @@ def plan_units(sweep_dir: Path, manifest: Manifest, options: SweepOptions) -> li
         options.population_size,
         memory_budget(options, workers),
         options.by_width,
+        options.by_steps,
     )
 
 

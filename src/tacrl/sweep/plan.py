@@ -206,12 +206,17 @@ def run_state(sweep_dir: Path, rid: str) -> RunState:
 # --- units: shape-compatible runs trained as one population ---------------------------------
 
 
-def population_key(config: RunConfig, by_width: bool = True) -> tuple[Any, ...]:
+def population_key(
+    config: RunConfig, by_width: bool = True, by_steps: bool = False
+) -> tuple[Any, ...]:
     """Runs with equal keys can share a population (:func:`tacrl.population.check_compatible`
-    accepts them): the shared fields, the number of hidden layers, the number of tasks for
-    models with per-task parameters, and, to keep the lockstep full, the total steps. With
-    ``by_width`` the hidden widths too: padding narrower members to the widest costs compute,
-    and the paper's study projects cheaper grouped by width (``benchmarks/README.md``)."""
+    accepts them): the shared fields, the number of hidden layers and the number of tasks for
+    models with per-task parameters. With ``by_width`` the hidden widths too: padding narrower
+    members to the widest costs compute, and the paper's study projects cheaper grouped by
+    width (``benchmarks/README.md``). With ``by_steps`` the total steps too, so that no member
+    finishes before the others; without, a finished member leaves the batch and the others go
+    on, and the populations are larger (the paper's study: 22 runs on average, against 6 by
+    total steps) and cheaper (``benchmarks/README.md``, fourteenth session)."""
     key: list[Any] = [
         (path, repr(get_field(config, path)))
         for path, condition in SHARED_FIELDS.items()
@@ -220,7 +225,8 @@ def population_key(config: RunConfig, by_width: bool = True) -> tuple[Any, ...]:
     key.append(("layers", len(config.model.hidden_sizes)))
     if config.model.encoder == "taskid" or config.model.head in ("multi", "tamh"):
         key.append(("num_tasks", config.benchmark.num_tasks))
-    key.append(("total_steps", config.total_steps))
+    if by_steps:
+        key.append(("total_steps", config.total_steps))
     if by_width:
         key.append(("hidden_sizes", tuple(config.model.hidden_sizes)))
     return tuple(key)
@@ -249,19 +255,28 @@ def group_units(
     max_size: int,
     memory_bytes: float = float("inf"),
     by_width: bool = True,
+    by_steps: bool = False,
 ) -> list[Unit]:
     """Shape-compatible runs (:func:`population_key`) cut into units of at most ``max_size``
     members and ``memory_bytes`` of replay (:func:`replay_bytes`; a single run over the
-    budget is a unit of its own), members sorted by width and batch so that padding stays
-    small; the largest units first, so the longest work starts first."""
+    budget is a unit of its own), members sorted by total steps (longest first: members of a
+    unit finish close together), then by width and batch, so that padding stays small; the
+    largest units first, so the longest work starts first."""
     if max_size < 1:
         raise ConfigError(f"population-size: must be >= 1, got {max_size}")
     groups: dict[tuple, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
     for run, config in zip(runs, configs, strict=True):
-        groups[population_key(config, by_width)].append((run, config))
+        groups[population_key(config, by_width, by_steps)].append((run, config))
     units: list[Unit] = []
     for members in groups.values():
-        members.sort(key=lambda m: (m[1].model.hidden_sizes, m[1].sac.batch_size, m[0].index))
+        members.sort(
+            key=lambda m: (
+                -m[1].total_steps,
+                m[1].model.hidden_sizes,
+                m[1].sac.batch_size,
+                m[0].index,
+            )
+        )
         # A population cannot compile the fused GRU kernel's loss: such runs are units of one.
         size = 1 if compiles_fused_gru(members[0][1]) else max_size
         current: list[tuple[PlannedRun, RunConfig]] = []
