@@ -4,11 +4,12 @@ A population runs one copy of the networks (its template) on the rows of its par
 every member at once, under ``torch.func.vmap``. Its eager loss pays Python for each call:
 ``torch.func.functional_call`` swaps every parameter in and out through a generic accessor, and
 ``vmap`` flattens and rebuilds its arguments and outputs through pytrees, checking each leaf.
-In a cProfile of a one-member MLP population the two took about a fifth of its time
-(``benchmarks/README.md``, fourteenth session). :class:`Rebinding` and :func:`members_vmap`
-do the same for the structures the population passes (dicts, tuples and tensors), with the
-slots and checks worked out once. Under ``torch.compile`` both hand over to torch.func's own,
-which Dynamo traces.
+In a cProfile of a one-member MLP population (which inflates many small Python calls) the two
+took about a fifth of its time. :class:`Rebinding` and :func:`members_vmap` do the same for
+the structures the population passes (dicts, tuples and tensors), with the slots and checks
+worked out once: the population's acting got 0.3-0.4 ms faster per lockstep step at K = 1 to
+8, and its update a little (``benchmarks/README.md``, fourteenth session). Under
+``torch.compile`` both hand over to torch.func's own, which Dynamo traces.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def members_vmap(
     ``None`` for the whole of it, or a tuple matching a tuple argument), returning a tensor or
     a dict or tuple of them: the same calls into torch.func as its ``vmap`` (the nesting level,
     the batched inputs, the outputs unwrapped at dimension 0), without its pytree pass and
-    per-leaf checks, which cost about 0.9 ms a call. Under ``torch.compile``: torch.func's.
+    per-leaf checks. Under ``torch.compile``: torch.func's.
     """
 
     def run(*args: Any) -> Any:
