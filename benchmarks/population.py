@@ -51,9 +51,8 @@ from tacrl.population import Population
 from tacrl.registry import resolve
 from tacrl.runner import Runner
 from tacrl.sweep.execute import SweepOptions, memory_budget
-from tacrl.sweep.plan import PlannedRun, group_units, run_id
+from tacrl.sweep.plan import MIN_POPULATION, PlannedRun, group_units, model_family, run_id
 from tacrl.sweep.spec import load_spec
-from tacrl.sweep.worker import MIN_POPULATION, model_family
 from throughput import StepClock  # the same per-step clock as the SB3 comparison
 
 BURNIN = 100

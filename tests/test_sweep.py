@@ -24,8 +24,15 @@ from tacrl.registry import resolve
 from tacrl.runner import Runner
 from tacrl.sweep import worker
 from tacrl.sweep.execute import SweepOptions, plan_units
-from tacrl.sweep.plan import Manifest, PlannedRun, group_units, read_ledger, run_state
-from tacrl.sweep.worker import MIN_POPULATION, model_family
+from tacrl.sweep.plan import (
+    MIN_POPULATION,
+    Manifest,
+    PlannedRun,
+    group_units,
+    model_family,
+    read_ledger,
+    run_state,
+)
 
 SPEC = """
 name: tiny
@@ -108,18 +115,30 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
 
 
 def test_runs_of_different_total_steps_share_units_longest_first() -> None:
+    def held(steps: list[int], **options: object) -> list[list[int]]:
+        configs = [_config("er") for _ in steps]
+        for config, n in zip(configs, steps, strict=True):
+            config.total_steps = n
+        units = group_units(_runs(configs), configs, **options)  # type: ignore[arg-type]
+        assert sum(len(u.run_ids) for u in units) == len(configs)
+        return sorted([configs[int(r[1:])].total_steps for r in u.run_ids] for u in units)
+
     steps = [1000, 4000, 2000, 4000, 1000, 2000, 4000]
-    configs = [_config("er") for _ in steps]
-    for config, n in zip(configs, steps, strict=True):
-        config.total_steps = n
-    units = group_units(_runs(configs), configs, max_size=3)
     # Longest first, cut in threes: the members of a unit finish close together.
-    held = [[configs[int(r[1:])].total_steps for r in u.run_ids] for u in units]
-    assert sorted(held, key=lambda s: -sum(s)) == [[4000] * 3, [2000, 2000, 1000], [1000]]
-    assert sorted(u.total_steps for u in units) == [1000, 5000, 12000]
-    by_steps = group_units(_runs(configs), configs, max_size=3, by_steps=True)
-    held = [[configs[int(r[1:])].total_steps for r in u.run_ids] for u in by_steps]
-    assert sorted(held) == [[1000, 1000], [2000, 2000], [4000] * 3]
+    assert held(steps, max_size=3, min_population=2) == [
+        [1000],
+        [2000, 2000, 1000],
+        [4000] * 3,
+    ]
+    # With the MLP minimum of 4, the two runs of 2,000 steps would go on as a population of
+    # two after the 1,000-step run finishes: they form a unit of their own (trained alone).
+    assert held(steps, max_size=3) == [[1000, 1000], [2000, 2000], [4000] * 3]
+    assert held(steps, max_size=3, by_steps=True) == [[1000, 1000], [2000, 2000], [4000] * 3]
+    assert held([4000, 1000, 1000, 1000, 1000], max_size=32) == [[1000] * 4, [4000]]
+    assert held([4000, 4000, 4000, 4000, 1000], max_size=32) == [[4000] * 4 + [1000]]
+    assert held([4000, 1000, 1000], max_size=32, min_population=1) == [[4000, 1000, 1000]]
+    # One run of 4,000 steps left over after a full unit: alone too.
+    assert held([4000] * 33 + [1000] * 10, max_size=32) == [[1000] * 10, [4000], [4000] * 32]
 
 
 def _sweep(args: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -221,11 +240,13 @@ def test_a_unit_of_runs_of_different_lengths_trains_each_as_alone(
     out = tmp_path / "sweep"
     assert main(["sweep", str(spec_file), "--samples", "4", "--out", str(out), "--dry-run"]) == 0
     manifest = Manifest.read(out)
-    units = plan_units(out, manifest, SweepOptions())
-    assert len(units) == 1 and len(units[0].run_ids) == 4  # a population (MLP minimum 4)
+    # A minimum of 2: the two longer runs go on as a population after the shorter finish.
+    units = plan_units(out, manifest, SweepOptions(min_population=2))
+    assert len(units) == 1 and len(units[0].run_ids) == 4
     runs = [next(r for r in manifest.runs if r.run_id == rid) for rid in units[0].run_ids]
     assert sorted(r.run_config().total_steps for r in runs) == [120, 120, 240, 240]
-    statuses = worker.run_unit(worker.WorkerSettings(str(out)), units[0], runs)
+    settings = worker.WorkerSettings(str(out), min_population=2)
+    statuses = worker.run_unit(settings, units[0], runs)
     assert set(statuses.values()) == {"completed"}
     for run in runs:
         alone = Runner(run.run_config(), progress=False).run()

@@ -61,7 +61,7 @@ class SweepOptions:
     by_steps: bool = False  # group by total steps too (no member finishes early; smaller)
     retries: int = 2  # further attempts of a failed run
     threads_per_unit: int = 1  # torch threads of a unit's process
-    # fewest runs trained as one population (None: by model, tacrl.sweep.worker.MIN_POPULATION)
+    # fewest runs trained as one population (None: by model, tacrl.sweep.plan.MIN_POPULATION)
     min_population: int | None = None
     address: str | None = None  # ray: cluster address (None: start a local instance)
     cpus_per_unit: float = 1.0  # ray: resources each unit's task declares
@@ -150,6 +150,7 @@ def run_sweep(
             memory,
             options.by_width,
             options.by_steps,
+            options.min_population,
         )
 
     pending: deque[Unit] = deque(units_of(todo, alone=False))
@@ -451,6 +452,7 @@ def plan_units(sweep_dir: Path, manifest: Manifest, options: SweepOptions) -> li
         memory_budget(options, workers),
         options.by_width,
         options.by_steps,
+        options.min_population,
     )
 
 

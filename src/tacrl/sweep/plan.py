@@ -206,6 +206,23 @@ def run_state(sweep_dir: Path, rid: str) -> RunState:
 # --- units: shape-compatible runs trained as one population ---------------------------------
 
 
+# By model family: a unit of fewer runs than this trains them one after another as single
+# runs, since a small population is slower than its runs alone. Where the population starts to
+# pay depends on the model and on the CPU (benchmarks/README.md, "Populations"). With the
+# member-batched layers below the vmap level (thirteenth session, AVX2 EPYC), against the
+# single run timed just before each, populations of 3 / 4 / 6 gave 0.91 / 1.34 / 1.48x (MLP),
+# 0.97 / 1.16 / 1.27x (GRU) and 1.09 / 1.29 / 1.66x (transformer; 0.88x at 2).
+# ``tacrl sweep --min-population`` overrides it.
+MIN_POPULATION = {"mlp": 4, "rnn": 4, "tx": 3}
+
+
+def model_family(config: RunConfig) -> str:
+    """``"rnn"`` (GRU), ``"tx"`` (transformer) or ``"mlp"`` (no history encoder): the key of
+    :data:`MIN_POPULATION`."""
+    encoder = config.model.encoder
+    return encoder if encoder in ("rnn", "tx") else "mlp"
+
+
 def population_key(
     config: RunConfig, by_width: bool = True, by_steps: bool = False
 ) -> tuple[Any, ...]:
@@ -256,12 +273,19 @@ def group_units(
     memory_bytes: float = float("inf"),
     by_width: bool = True,
     by_steps: bool = False,
+    min_population: int | None = None,
 ) -> list[Unit]:
     """Shape-compatible runs (:func:`population_key`) cut into units of at most ``max_size``
     members and ``memory_bytes`` of replay (:func:`replay_bytes`; a single run over the
     budget is a unit of its own), members sorted by total steps (longest first: members of a
     unit finish close together), then by width and batch, so that padding stays small; the
-    largest units first, so the longest work starts first."""
+    largest units first, so the longest work starts first.
+
+    A unit is also cut after its longest runs when they are fewer than ``min_population``
+    (None: :data:`MIN_POPULATION` of the model family) and shorter runs would follow: those few
+    would train on as a population of one or two after the others finish, slower than alone
+    (0.5-0.9x a single run), so they form a unit of their own, which trains them one after
+    another."""
     if max_size < 1:
         raise ConfigError(f"population-size: must be >= 1, got {max_size}")
     groups: dict[tuple, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
@@ -279,11 +303,16 @@ def group_units(
         )
         # A population cannot compile the fused GRU kernel's loss: such runs are units of one.
         size = 1 if compiles_fused_gru(members[0][1]) else max_size
+        least = min_population or MIN_POPULATION[model_family(members[0][1])]
         current: list[tuple[PlannedRun, RunConfig]] = []
         used = 0
         for member in members:
             cost = replay_bytes(member[1])
-            if current and (len(current) >= size or used + cost > memory_bytes):
+            if current and (
+                len(current) >= size
+                or used + cost > memory_bytes
+                or _few_longest_before(current, member[1], least)
+            ):
                 units.append(_unit(current))
                 current, used = [], 0
             current.append(member)
@@ -292,6 +321,15 @@ def group_units(
             units.append(_unit(current))
     units.sort(key=lambda u: (-u.total_steps, u.unit_id))
     return units
+
+
+def _few_longest_before(
+    current: list[tuple[PlannedRun, RunConfig]], shorter: RunConfig, least: int
+) -> bool:
+    """Whether ``current`` (sorted longest first) holds only runs of its longest total steps,
+    fewer than ``least``, and ``shorter`` is shorter: with it, they would train on alone."""
+    longest = current[0][1].total_steps
+    return len(current) < least and current[-1][1].total_steps == longest > shorter.total_steps
 
 
 def _unit(members: list[tuple[PlannedRun, RunConfig]]) -> Unit:

@@ -40,30 +40,23 @@ from typing import Any
 
 import torch
 
-from tacrl.config import RunConfig
 from tacrl.population import Population
 from tacrl.runner import Runner
 from tacrl.sweep.plan import (
     FINAL_STATUSES,
     MANIFEST,
+    MIN_POPULATION,
     PlannedRun,
     Unit,
     append_ledger,
     beat,
     mark_inflight,
+    model_family,
     run_dir,
     run_state,
 )
 
 INJECT_ENV = "TACRL_SWEEP_INJECT_FAILURE"
-# By model family: a unit of fewer runs than this trains them one after another as single
-# runs, since a small population is slower than its runs alone. Where the population starts to
-# pay depends on the model and on the CPU (benchmarks/README.md, "Populations"). With the
-# member-batched layers below the vmap level (thirteenth session, AVX2 EPYC), against the
-# single run timed just before each, populations of 3 / 4 / 6 gave 0.91 / 1.34 / 1.48x (MLP),
-# 0.97 / 1.16 / 1.27x (GRU) and 1.09 / 1.29 / 1.66x (transformer; 0.88x at 2).
-# ``tacrl sweep --min-population`` overrides it.
-MIN_POPULATION = {"mlp": 4, "rnn": 4, "tx": 3}
 PROGRESS_EVERY_S = 1.0
 
 
@@ -94,13 +87,6 @@ class _Throttle:
         if self.report is not None and self.pending:
             self.report(self.pending)
         self.pending = 0
-
-
-def model_family(config: RunConfig) -> str:
-    """``"rnn"`` (GRU), ``"tx"`` (transformer) or ``"mlp"`` (no history encoder): the key of
-    :data:`MIN_POPULATION`."""
-    encoder = config.model.encoder
-    return encoder if encoder in ("rnn", "tx") else "mlp"
 
 
 @dataclass(frozen=True)
