@@ -232,8 +232,9 @@ def population_key(
     members to the widest costs compute, and the paper's study projects cheaper grouped by
     width (``benchmarks/README.md``). With ``by_steps`` the total steps too, so that no member
     finishes before the others; without, a finished member leaves the batch and the others go
-    on, and the populations are larger (the paper's study: 22 runs on average, against 6 by
-    total steps) and cheaper (``benchmarks/README.md``, fourteenth session)."""
+    on, and the populations are larger (the paper's study: 69% of its runs in populations of
+    32, against 17% by total steps) and cheaper (``benchmarks/README.md``, fourteenth
+    session)."""
     key: list[Any] = [
         (path, repr(get_field(config, path)))
         for path, condition in SHARED_FIELDS.items()
