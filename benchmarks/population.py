@@ -58,11 +58,10 @@ from throughput import StepClock  # the same per-step clock as the SB3 compariso
 BURNIN = 100
 WIDTH_ROUNDS = 3  # interleaved rounds of the single runs across widths (their median)
 MODEL_NAMES = {"er": "MLP", "3rl": "RNN", "er-tx": "TX"}  # the measured methods' models
-# The study's units by size, for the projection's tallies: (name, smallest size), largest first.
 # The projection's groupings (by width, by total steps): tacrl sweep's default first, then
 # each with one change (--step-grouping, --no-width-grouping).
 GROUPINGS = ((True, False), (True, True), (False, False))
-
+# The study's units by size, for the projection's tallies: (name, smallest size), largest first.
 SIZE_BUCKETS = (("32", 32), ("8 to 31", 8), ("3 to 7", 3), ("alone (1 or 2)", 1))
 
 
