@@ -30,6 +30,12 @@ kind) when attention became products and sums instead of batched matmuls (faster
 of a few steps): float rounding only, at most 2.4e-6 relative on the logged quantities, 1.4e-8
 on returns.
 
+Every case was re-recorded on an AVX2 EPYC (so all carry its fingerprint now) when the twin
+critic's Q-value layer became products and a sum instead of a matmul of one output column
+(``layers.EnsembleScalarLinear``): float rounding only, at most 2.9e-6 relative on the logged
+quantities and 9.3e-8 on returns against the numbers before (those of the cases an AVX-512 Xeon
+had recorded include that machine's own rounding).
+
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 
     TACRL_RECORD_REFERENCE=1 .venv/bin/python -m pytest tests/test_reference_results.py

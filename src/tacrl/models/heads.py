@@ -38,7 +38,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from tacrl.models.layers import EnsembleLinear, EnsembleMultiLinear, MultiLinear, linear
+from tacrl.models.layers import EnsembleMultiLinear, EnsembleScalarLinear, MultiLinear, linear
 
 # Range of the policy's log-std (clamped by the actor); TAMH ranks heads on the clamped values,
 # i.e. on the entropy of the policy that would actually be executed.
@@ -99,10 +99,10 @@ class SingleCriticHead(CriticHead):
 
     def __init__(self, ensemble_size: int, hidden_dim: int) -> None:
         super().__init__()
-        self.linear = EnsembleLinear(ensemble_size, hidden_dim, 1)
+        self.linear = EnsembleScalarLinear(ensemble_size, hidden_dim)
 
     def forward(self, features: Tensor, task: Tensor | None) -> Tensor:
-        return self.linear(features).squeeze(-1)
+        return self.linear(features)
 
 
 def _require_task(task: Tensor | None, name: str) -> Tensor:

@@ -202,9 +202,13 @@ def fold_where_vmap_rounds_differently(module: nn.Module, batch_size: int) -> in
     ``baddbmm`` does not give every member exactly its unbatched forward pass and gradients
     at ``batch_size`` samples (:func:`vmaps_exactly`). Returns how many layers fold: on an
     AVX-512 Xeon none were needed (with the earlier, contiguous probe); on an AVX2 EPYC the
-    one-unit Q heads fold, and at 4 inputs (dims 2) the critics' first layers."""
+    multi-head critics' Q layers fold, and at 4 inputs (dims 2) the critics' first layers at
+    some batch sizes (the one-unit Q layer, :class:`EnsembleScalarLinear`, is elementwise and
+    is not probed)."""
     folded = 0
     for layer in module.modules():
+        if isinstance(layer, EnsembleScalarLinear):
+            continue  # elementwise: exact under vmap
         if isinstance(layer, EnsembleLinear | EnsembleMultiLinear):
             weight = layer.weight if isinstance(layer, EnsembleLinear) else layer.weight.mT
             layer.fold_vmapped = not vmaps_exactly(weight, batch_size)
@@ -290,6 +294,26 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return ensemble_affine(self.bias, x, self.weight, self.fold_vmapped)
+
+
+class EnsembleScalarLinear(EnsembleLinear):
+    """An :class:`EnsembleLinear` with one output unit, ``x: [E, B, in] -> [E, B]``: the twin
+    critic's Q-value layer (parameters, names and initialisation as ``EnsembleLinear(E, in,
+    1)``, so checkpoints are unchanged).
+
+    Computed as products and a sum over the features, not as a matmul: a matrix times a single
+    column has no fast BLAS kernel. ``baddbmm`` of ``[B, 64] x [64, 1]`` and the two products
+    of its backward pass ran at 1-2 GFLOP/s, 2% of this CPU's matmul peak, and in a
+    population's loss (``[K * E]`` such products) they took 14% of a 32-member update; the
+    elementwise form is memory-bound, about 5x faster at either size. Elementwise products
+    and a sum over the last dimension round each member's numbers as alone, so this layer
+    needs no folding under ``vmap``."""
+
+    def __init__(self, ensemble_size: int, in_dim: int) -> None:
+        super().__init__(ensemble_size, in_dim, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x * self.weight.mT).sum(-1) + self.bias.squeeze(-1)
 
 
 class EnsembleMLP(nn.Module):
