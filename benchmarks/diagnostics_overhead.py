@@ -48,12 +48,12 @@ def main() -> None:
         runner.diagnostics = diagnostics
         start = time.perf_counter()
         for _ in range(every):
-            runner._train_step()
+            runner.train_step()
             runner.end_step(False)
         return time.perf_counter() - start
 
     while runner.step < every or runner.step % every:  # past warm-up and burn-in, aligned
-        runner._train_step()
+        runner.train_step()
         runner.end_step(False)
     agent = runner.strategy.agent
     start = time.perf_counter()

@@ -70,7 +70,7 @@ def training_steps_per_s(
     }
     for runner in runners.values():
         for _ in range(100):
-            runner._train_step()
+            runner.train_step()
             runner.step += 1
     seconds = dict.fromkeys(runners, 0.0)
     done = dict.fromkeys(runners, 0)
@@ -79,7 +79,7 @@ def training_steps_per_s(
             n = steps * (block + 1) // rounds - steps * block // rounds
             start = time.perf_counter()
             for _ in range(n):
-                runner._train_step()
+                runner.train_step()
                 runner.step += 1
             if runner.device.type == "cuda":
                 torch.cuda.synchronize()
@@ -96,7 +96,7 @@ def gradient_conflict_seconds(method: str, device: str, threads: int) -> float:
 
     runner = Runner(_config(method, 10, device, threads), progress=False)
     for _ in range(60):
-        runner._train_step()
+        runner.train_step()
         runner.step += 1
     agent = runner.strategy.agent
     batch = runner.strategy.sample_batch(runner.config.sac.batch_size)

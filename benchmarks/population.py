@@ -248,7 +248,7 @@ def project_study(
     configs = {p.run_id: p.run_config() for p in planned}
     memory = memory_budget(SweepOptions(), os.cpu_count() or 1)
     units = group_units(planned, list(configs.values()), max_size, memory, by_width, by_steps)
-    step_cost, speedup, tail_speedup = {}, {}, {}
+    step_cost, speedup = {}, {}
     families = {"mlp": "er", "rnn": "3rl", "tx": "er-tx"}
     if "er-tx" not in by_width_rates or ("er-tx", 8) not in speedups:
         families["tx"] = "3rl"  # measurements from before ER-TX was measured
@@ -260,8 +260,6 @@ def project_study(
         ratios = speedups[(method, 8)]
         sizes = population_sizes(ratios, MIN_POPULATION[family])
         speedup[family] = (np.log(sizes), np.array([ratios[k] for k in sizes]))
-        every = sorted(ratios)  # a population's tail, once members have finished: any size
-        tail_speedup[family] = (np.log(every), np.array([ratios[k] for k in every]))
     flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     family_seconds: dict[str, float] = defaultdict(float)
@@ -303,7 +301,10 @@ def project_study(
         k = len(members)
         if k >= MIN_POPULATION[family]:
             seconds = population_seconds(
-                [c.total_steps for c in members], member_step, speedup[family], tail_speedup[family]
+                [c.total_steps for c in members],
+                member_step,
+                speedup[family],
+                MIN_POPULATION[family],
             )
         else:  # trained one after another
             seconds = sum(c.total_steps for c in members) * member_step
@@ -365,21 +366,21 @@ def population_seconds(
     total_steps: list[int],
     member_step: float,
     speedup: tuple[np.ndarray, np.ndarray],
-    tail_speedup: tuple[np.ndarray, np.ndarray],
+    least: int,
 ) -> float:
     """Seconds of a population whose members train ``total_steps`` each, at ``member_step``
     seconds a member-step alone: in lockstep, each finished member leaving the batch, so a
     stretch of the run with ``j`` members left costs ``j * member_step / speedup(j)`` a step
-    (``speedup``: interpolated in log K between the sizes that train as populations; the
-    batch of a population that falls under those sizes as members finish: ``tail_speedup``,
-    every measured size)."""
+    (``speedup``: interpolated in log K between the sizes that train as populations); once
+    fewer than ``least`` (the family's ``MIN_POPULATION``) are left, they go on alone, one
+    after another (``Population(solo_below=...)``, as a sweep trains them): ``j *
+    member_step``."""
     steps = [*sorted(total_steps, reverse=True), 0]
     seconds = 0.0
     for j in range(len(total_steps), 0, -1):
         stretch = steps[j - 1] - steps[j]
-        if stretch:
-            log_sizes, gains = speedup if np.log(j) >= speedup[0][0] else tail_speedup
-            seconds += stretch * j * member_step / float(np.interp(np.log(j), log_sizes, gains))
+        gain = float(np.interp(np.log(j), *speedup)) if j >= least else 1.0
+        seconds += stretch * j * member_step / gain
     return seconds
 
 

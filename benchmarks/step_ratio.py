@@ -59,14 +59,14 @@ def main() -> None:
     }
     for runner in runners.values():  # past the warm-up, with a few hundred updates done
         for _ in range(300):
-            runner._train_step()
+            runner.train_step()
             runner.step += 1
     ms_per_step: dict[str, list[float]] = {m: [] for m in methods}
     for _ in range(args.blocks):
         for method, runner in runners.items():
             start = time.perf_counter()
             for _ in range(args.block_steps):
-                runner._train_step()
+                runner.train_step()
                 runner.step += 1
             ms_per_step[method].append((time.perf_counter() - start) / args.block_steps * 1e3)
     sac, rl3 = (statistics.median(ms_per_step[m]) for m in methods)

@@ -671,7 +671,7 @@ def update_flops(method: str, hidden: int, s: Settings) -> float:
     cfg = tacrl_config(method, hidden, s, gru_kernel="python")
     runner = Runner(cfg, out_dir=None, progress=False)
     while runner.step < s.warmup + 1:
-        runner._train_step()
+        runner.train_step()
         runner.step += 1
     batch = runner.strategy.sample_batch(s.batch_size)
     counter = FlopCounterMode(display=False)

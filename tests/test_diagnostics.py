@@ -222,14 +222,14 @@ def test_a_resumed_run_records_the_same_diagnostics(tmp_path: Path) -> None:
     cfg = _tiny_config(20)
     cfg.checkpoint_every = 1000  # on (checkpoints are written at the interruption)
     runner = Runner(cfg, tmp_path / "run", progress=False)
-    original = runner._train_step
+    original = runner.train_step
 
     def step_then_stop() -> None:
         original()
         if runner.step + 1 == 50:
             runner._stop_signal = signal.SIGTERM
 
-    runner._train_step = step_then_stop  # type: ignore[method-assign]
+    runner.train_step = step_then_stop  # type: ignore[method-assign]
     assert runner.run().summary["status"] == "interrupted"
     assert runner.diagnostics.abs_grad_sum is not None  # a running epoch was saved
     result = Runner(cfg, tmp_path / "run", resume=True, progress=False).run()

@@ -23,7 +23,7 @@ def test_each_task_has_its_own_agent_and_old_agents_stay_frozen() -> None:
     agents = [strategy.agent_for_task(t) for t in range(3)]
     assert len({id(a) for a in agents}) == 3
     snapshots = []
-    original = runner._train_step
+    original = runner.train_step
 
     def step_and_snapshot() -> None:
         original()
@@ -35,7 +35,7 @@ def test_each_task_has_its_own_agent_and_old_agents_stay_frozen() -> None:
                 ]
             )
 
-    runner._train_step = step_and_snapshot  # type: ignore[method-assign]
+    runner.train_step = step_and_snapshot  # type: ignore[method-assign]
     result = runner.run()
     assert result.summary["status"] == "completed"
 

@@ -459,6 +459,88 @@ def test_a_population_resumes_exactly_after_sigkill(tmp_path: Path) -> None:
         assert summary["status"] == "completed"
 
 
+def _of_lengths(method: str, lengths: list[int]) -> list[RunConfig]:
+    configs = [_config(method, seed) for seed in range(len(lengths))]
+    for cfg, steps in zip(configs, lengths, strict=True):
+        cfg.total_steps = steps
+    return configs
+
+
+def _counting_solo_steps(monkeypatch: pytest.MonkeyPatch) -> dict[int, int]:
+    """Seed -> the steps its runner trained alone (``Runner.train_step``, which a population
+    calls only for members that go on alone)."""
+    counts: dict[int, int] = {}
+    original = Runner.train_step
+
+    def counted(self: Runner) -> None:
+        counts[self.config.seed] = counts.get(self.config.seed, 0) + 1
+        original(self)
+
+    monkeypatch.setattr(Runner, "train_step", counted)
+    return counts
+
+
+@pytest.mark.parametrize("method", ["er", "independent"])
+def test_members_left_under_solo_below_go_on_alone_as_their_single_runs(
+    method: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Runs of different total steps in one population: once fewer than ``solo_below`` are
+    still training, they go on alone, one after another, and every member gives its single
+    run's numbers bit for bit (Independent: the task switch at step 160, inside the tail,
+    swaps agents that have left the population's table)."""
+    configs = _of_lengths(method, [120, 120, 240, 200])
+    counts = _counting_solo_steps(monkeypatch)
+    results = Population(configs, progress=False, solo_below=3).run()
+    assert counts == {2: 120, 3: 80}  # from step 120, when two of the four are left
+    monkeypatch.undo()
+    for cfg, result in zip(configs, results, strict=True):
+        metrics, train = _solo(cfg)
+        _assert_same(result.metrics, metrics)
+        _assert_same(result.train, train)
+        assert result.summary["status"] == "completed"
+
+
+def test_a_stop_while_members_go_on_alone_checkpoints_each_and_resumes_exactly(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A SIGTERM while the first of two remaining members trains alone: it finishes its step
+    and checkpoints, the one waiting for its turn takes one step and checkpoints too; both
+    stop ``interrupted`` and, resumed, end with their single runs' numbers."""
+    configs = _of_lengths("er", [120, 120, 240, 200])
+    for cfg in configs:
+        cfg.checkpoint_every = 50
+    dirs = [tmp_path / f"m{k}" for k in range(4)]
+    population = Population(configs, dirs, progress=False, solo_below=3)
+    original = Runner.train_step
+
+    def stop_at_170(self: Runner) -> None:
+        original(self)
+        if self.config.seed == 2 and self.step == 169:  # the step that ends at 170
+            population._request_stop(signal.SIGTERM)
+
+    monkeypatch.setattr(Runner, "train_step", stop_at_170)
+    results = population.run()
+    monkeypatch.undo()
+    assert [r.summary["status"] for r in results] == [
+        "completed",
+        "completed",
+        "interrupted",
+        "interrupted",
+    ]
+    assert [r.summary["steps_done"] for r in results[2:]] == [170, 121]
+    resumed = Population(configs, dirs, progress=False, resume=True, solo_below=3).run()
+    for cfg, result in zip(configs, resumed, strict=True):
+        metrics, train = _solo(cfg)
+        _assert_same(result.metrics, metrics)
+        _assert_same(result.train, train)
+        assert result.summary["status"] == "completed"
+
+
+def test_solo_below_with_the_batched_env_is_refused() -> None:
+    with pytest.raises(ConfigError, match="solo_below"):
+        Population([_config("er")], progress=False, batched_env=True, solo_below=2)
+
+
 def test_cli_seeds_write_one_run_directory_per_member(tmp_path: Path, capsys: Any) -> None:
     out = tmp_path / "pop"
     common = ["--method", "er", "--tasks", "2", "--dims", "2", "--steps", "120"]

@@ -148,7 +148,7 @@ def test_in_process_checkpoint_resume_matches(tmp_path: Path) -> None:
         resumed = Runner(cfg, out, resume=True, progress=False)
         resumed.config.checkpoint_every = 0
         target = resumed.step + 37  # ...then stop again every 37 steps
-        original = resumed._train_step
+        original = resumed.train_step
 
         def step_then_maybe_stop(
             runner: Runner = resumed, target: int = target, original=original
@@ -157,7 +157,7 @@ def test_in_process_checkpoint_resume_matches(tmp_path: Path) -> None:
             if runner.step + 1 == target:
                 runner._stop_signal = signal.SIGTERM
 
-        resumed._train_step = step_then_maybe_stop  # type: ignore[method-assign]
+        resumed.train_step = step_then_maybe_stop  # type: ignore[method-assign]
         result = resumed.run()
         if result.summary["status"] == "completed":
             break

@@ -125,20 +125,12 @@ def test_runs_of_different_total_steps_share_units_longest_first() -> None:
 
     steps = [1000, 4000, 2000, 4000, 1000, 2000, 4000]
     # Longest first, cut in threes: the members of a unit finish close together.
-    assert held(steps, max_size=3, min_population=2) == [
-        [1000],
-        [2000, 2000, 1000],
-        [4000] * 3,
-    ]
-    # With the MLP minimum of 4, the two runs of 2,000 steps would go on as a population of
-    # two after the 1,000-step run finishes: they form a unit of their own (trained alone).
-    assert held(steps, max_size=3) == [[1000, 1000], [2000, 2000], [4000] * 3]
+    assert held(steps, max_size=3) == [[1000], [2000, 2000, 1000], [4000] * 3]
     assert held(steps, max_size=3, by_steps=True) == [[1000, 1000], [2000, 2000], [4000] * 3]
-    assert held([4000, 1000, 1000, 1000, 1000], max_size=32) == [[1000] * 4, [4000]]
-    assert held([4000, 4000, 4000, 4000, 1000], max_size=32) == [[4000] * 4 + [1000]]
-    assert held([4000, 1000, 1000], max_size=32, min_population=1) == [[4000, 1000, 1000]]
-    # One run of 4,000 steps left over after a full unit: alone too.
-    assert held([4000] * 33 + [1000] * 10, max_size=32) == [[1000] * 10, [4000], [4000] * 32]
+    # A unit's longest runs stay with the shorter ones, however few: once those finish, the
+    # worker's population trains the rest alone (Population's solo_below).
+    assert held([4000, 1000, 1000, 1000, 1000], max_size=32) == [[4000] + [1000] * 4]
+    assert held([4000] * 33 + [1000] * 10, max_size=32) == [[4000] + [1000] * 10, [4000] * 32]
 
 
 def _sweep(args: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -228,33 +220,44 @@ def test_units_under_the_model_familys_minimum_train_their_runs_one_after_anothe
 
 
 def test_a_unit_of_runs_of_different_lengths_trains_each_as_alone(
-    spec_file: Path, tmp_path: Path
+    spec_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The default grouping puts runs of different total steps in one population: the short
-    ones leave the batch when done, the long ones go on, and each gives its single run's
-    numbers (to float rounding: the population steps one batched quadratic env, whose
-    rewards agree with the gymnasium env's to 1e-15 relative, see test_population)."""
+    ones leave the batch when done, and the long ones, fewer than the minimum population of
+    3, go on alone (their own act and update); each gives its single run's numbers (to float
+    rounding: the sampled batch sizes differ, and a smaller batch padded to the population's
+    largest sums its loss over zero padding, docs/population.md; bit for bit with equal
+    batch sizes)."""
     spec = spec_file.read_text().replace("  total_steps: 240\n", "")
     spec = spec.replace("  method: [er, 3rl]", "  method: [er]\n  total_steps: [120, 240]")
     spec_file.write_text(spec)
     out = tmp_path / "sweep"
     assert main(["sweep", str(spec_file), "--samples", "4", "--out", str(out), "--dry-run"]) == 0
     manifest = Manifest.read(out)
-    # A minimum of 2: the two longer runs go on as a population after the shorter finish.
-    units = plan_units(out, manifest, SweepOptions(min_population=2))
+    units = plan_units(out, manifest, SweepOptions(min_population=3))
     assert len(units) == 1 and len(units[0].run_ids) == 4
     runs = [next(r for r in manifest.runs if r.run_id == rid) for rid in units[0].run_ids]
     assert sorted(r.run_config().total_steps for r in runs) == [120, 120, 240, 240]
-    settings = worker.WorkerSettings(str(out), min_population=2)
+    alone: dict[int, int] = {}  # total steps -> steps trained alone (Runner.train_step)
+    original = Runner.train_step
+
+    def counted(self: Runner) -> None:
+        alone[self.config.total_steps] = alone.get(self.config.total_steps, 0) + 1
+        original(self)
+
+    monkeypatch.setattr(Runner, "train_step", counted)
+    settings = worker.WorkerSettings(str(out), min_population=3)
     statuses = worker.run_unit(settings, units[0], runs)
+    monkeypatch.undo()
     assert set(statuses.values()) == {"completed"}
+    assert alone == {240: 2 * 120}  # both long runs, from step 120 on
     for run in runs:
-        alone = Runner(run.run_config(), progress=False).run()
+        single = Runner(run.run_config(), progress=False).run()
         metrics = pd.read_csv(out / "runs" / run.run_id / "metrics.csv")
         assert metrics["step"].max() == run.run_config().total_steps
         np.testing.assert_allclose(
             metrics.select_dtypes("number").to_numpy(),
-            alone.metrics.select_dtypes("number").to_numpy(),
+            single.metrics.select_dtypes("number").to_numpy(),
             rtol=1e-6,
         )
 

@@ -513,6 +513,13 @@ class Population:
     ``configs`` (one per member) must be able to share a population (:func:`check_compatible`);
     ``out_dirs``: each member's run directory (None: nothing written). Hidden sizes are padded
     to the widest member per layer and batches to the largest batch size.
+
+    ``solo_below``: once fewer members than this are still training (members of different
+    total steps finish at different times), they go on as single runs, one after another, each
+    with its own update (:meth:`~tacrl.runner.Runner.train_step`): a population of one or two
+    is slower than its members alone (``benchmarks/README.md``, "Populations"). Their numbers
+    stay their single runs' (a member's steps so far were its single run's too). 0: never (a
+    sweep passes its minimum population).
     """
 
     def __init__(
@@ -524,6 +531,7 @@ class Population:
         resume: bool | Sequence[bool] = False,
         progress: bool = True,
         batched_env: bool = False,
+        solo_below: int = 0,
     ) -> None:
         resolved = [resolve(c) for c in configs]  # every config is checked before any work
         check_compatible(resolved)
@@ -564,6 +572,12 @@ class Population:
                 f"{resolved[0].benchmark.name!r}"
             )
         self.batched_env = batched_env
+        if solo_below < 0:
+            raise ConfigError(f"population: solo_below must be >= 0, got {solo_below}")
+        if solo_below and batched_env:
+            # A member alone steps its own env, whose state the batched env does not keep.
+            raise ConfigError("population: solo_below needs the members' own envs, not batched_env")
+        self.solo_below = solo_below
 
     def run(self, on_steps: Callable[[int], None] | None = None) -> list[RunResult]:
         """Train every member to its ``total_steps``; write and return their results.
@@ -587,10 +601,11 @@ class Population:
         total = sum(m.runner.config.total_steps - m.runner.step for m in running)
         bar = tqdm(total=total, disable=not self.progress, unit="member-step", dynamic_ncols=True)
         previous = install_stop_handlers(self._request_stop)
-        learner = self._learner(running)
+        batched = max(self.solo_below, 1)  # the fewest members trained as a population
+        learner = self._learner(running) if len(running) >= batched else None
         envs, envs_tasks = self._batched_env(running)
         try:
-            while running:
+            while learner is not None:
                 for k, m in enumerate(running):
                     if m.runner.strategy.agent is not learner.agents[k]:
                         learner.replace(k, m.runner.strategy.agent)  # Independent's switch
@@ -665,14 +680,37 @@ class Population:
                     # finished, diverged and failed members leave the batch
                     running = [m for m in running if m.result is None]
                     learner.release()
-                    if running:
-                        learner = self._learner(running)
-                        envs, envs_tasks = self._batched_env(running)
+                    learner = self._learner(running) if len(running) >= batched else None
+                    envs, envs_tasks = self._batched_env(running)
+            for m in running:  # fewer than solo_below left: each alone, one after another
+                self._train_alone(m, bar, on_steps)
         finally:
             bar.close()
-            learner.release()
+            if learner is not None:
+                learner.release()
             restore_handlers(previous)
         return self._results(members)
+
+    def _train_alone(self, m: _Member, bar: tqdm, on_steps: Callable[[int], None] | None) -> None:
+        """Train member ``m`` to its end as a single run trains (its own act and update). On
+        a stop request it finishes its step, checkpoints and stops with status
+        ``interrupted``, as a member of the population does (so does every member still
+        waiting for its turn)."""
+        runner = m.runner
+        while m.result is None:
+            self._guard(m, runner.train_step)
+            if m.result is not None:
+                return
+            interrupted = self._guard(m, runner.end_step, self._stop_signal is not None)
+            if m.result is not None:
+                return
+            bar.update(1)
+            if on_steps is not None:
+                on_steps(1)
+            if interrupted:
+                m.result = runner.stop("interrupted", time.perf_counter() - m.started, m.start_step)
+            elif runner.step >= runner.config.total_steps:
+                self._guard(m, self._finish, m)
 
     @staticmethod
     def _finish(m: _Member) -> None:
@@ -708,7 +746,7 @@ class Population:
     ) -> tuple[BatchedQuadratic | None, list[list[QuadraticTask]]]:
         """The running members' training envs as one :class:`BatchedQuadratic` (if asked for),
         with each member's tasks; running episodes carry on where they are."""
-        if not self.batched_env:
+        if not self.batched_env or not running:
             return None, []
         configs = [m.runner.config.benchmark for m in running]
         tasks = [sample_quadratic_tasks(b.num_tasks, b.dims, b.task_seed) for b in configs]

@@ -230,7 +230,7 @@ class Runner:
         )
         try:
             while self.step < cfg.total_steps:
-                self._train_step()
+                self.train_step()
                 interrupted = self.end_step(self._stop_signal is not None)
                 bar.update(1)
                 if on_steps is not None:
@@ -250,7 +250,7 @@ class Runner:
             restore_handlers(previous_handlers)
         return self.finish(time.perf_counter() - started, start_step)
 
-    def _train_step(self) -> None:
+    def train_step(self) -> None:
         """One environment step and (after the burn-in) one update, as the phases below that a
         population (:mod:`tacrl.population`) runs for many runs at once."""
         request = self.begin_step()

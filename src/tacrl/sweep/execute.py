@@ -150,7 +150,6 @@ def run_sweep(
             memory,
             options.by_width,
             options.by_steps,
-            options.min_population,
         )
 
     pending: deque[Unit] = deque(units_of(todo, alone=False))
@@ -452,7 +451,6 @@ def plan_units(sweep_dir: Path, manifest: Manifest, options: SweepOptions) -> li
         memory_budget(options, workers),
         options.by_width,
         options.by_steps,
-        options.min_population,
     )
 
 

@@ -274,19 +274,14 @@ def group_units(
     memory_bytes: float = float("inf"),
     by_width: bool = True,
     by_steps: bool = False,
-    min_population: int | None = None,
 ) -> list[Unit]:
     """Shape-compatible runs (:func:`population_key`) cut into units of at most ``max_size``
     members and ``memory_bytes`` of replay (:func:`replay_bytes`; a single run over the
     budget is a unit of its own), members sorted by total steps (longest first: members of a
     unit finish close together), then by width and batch, so that padding stays small; the
-    largest units first, so the longest work starts first.
-
-    A unit is also cut after its longest runs when they are fewer than ``min_population``
-    (None: :data:`MIN_POPULATION` of the model family) and shorter runs would follow: those few
-    would train on as a population of one or two after the others finish, slower than alone
-    (0.5-0.9x a single run), so they form a unit of their own, which trains them one after
-    another."""
+    largest units first, so the longest work starts first. Once a unit's shorter runs have
+    finished, its longest go on alone if fewer than the family's minimum population are left
+    (``Population(solo_below=...)``, which the worker passes)."""
     if max_size < 1:
         raise ConfigError(f"population-size: must be >= 1, got {max_size}")
     groups: dict[tuple, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
@@ -304,16 +299,11 @@ def group_units(
         )
         # A population cannot compile the fused GRU kernel's loss: such runs are units of one.
         size = 1 if compiles_fused_gru(members[0][1]) else max_size
-        least = min_population or MIN_POPULATION[model_family(members[0][1])]
         current: list[tuple[PlannedRun, RunConfig]] = []
         used = 0
         for member in members:
             cost = replay_bytes(member[1])
-            if current and (
-                len(current) >= size
-                or used + cost > memory_bytes
-                or _few_longest_before(current, member[1], least)
-            ):
+            if current and (len(current) >= size or used + cost > memory_bytes):
                 units.append(_unit(current))
                 current, used = [], 0
             current.append(member)
@@ -322,15 +312,6 @@ def group_units(
             units.append(_unit(current))
     units.sort(key=lambda u: (-u.total_steps, u.unit_id))
     return units
-
-
-def _few_longest_before(
-    current: list[tuple[PlannedRun, RunConfig]], shorter: RunConfig, least: int
-) -> bool:
-    """Whether ``current`` (sorted longest first) holds only runs of its longest total steps,
-    fewer than ``least``, and ``shorter`` is shorter: with it, they would train on alone."""
-    longest = current[0][1].total_steps
-    return len(current) < least and current[-1][1].total_steps == longest > shorter.total_steps
 
 
 def _unit(members: list[tuple[PlannedRun, RunConfig]]) -> Unit:

@@ -184,7 +184,11 @@ def _train(
                 if result.summary["status"] == "interrupted":
                     return  # SIGTERM/SIGINT: the unit stops, the next runs wait for a re-run
         return
-    population = Population(configs, dirs, overwrite=True, resume=resume, progress=False)
+    # Members of different total steps finish at different times: once fewer than the minimum
+    # are left, they go on alone, one after another.
+    population = Population(
+        configs, dirs, overwrite=True, resume=resume, progress=False, solo_below=min_population
+    )
     for index, runner in population.runners.items():
         start_steps[runs[index].run_id] = runner.step
         _inject(runner, injected.get(runs[index].run_id))
