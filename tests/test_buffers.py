@@ -172,12 +172,12 @@ def _bits_of(x: torch.Tensor | None) -> torch.Tensor:
 def test_kernel_and_torch_gather_give_the_same_bits(
     with_task: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The compiled window gather against the torch ops on one store (a wrapped ring, slots,
+    """The compiled replay gather against the torch ops on one store (a wrapped ring, slots,
     episodes of 1-30 steps, negative and NaN values where the mask zeroes them: products, so
-    -0.0 and NaN): every field of the batch, bit for bit, for windows of 1, 4 and 15 steps and
-    batches of 1 to 300 rows (the larger ones split over threads)."""
+    -0.0 and NaN): every field of the batch, bit for bit, without windows and for windows of
+    1, 4 and 15 steps, batches of 1 to 300 rows (the larger ones split over threads)."""
     # CI machines have a C++ compiler (tests/models/test_gru.py): the kernel must be there.
-    assert buffers._window_kernel() is not None, "the compiled kernel does not build here"
+    assert buffers._gather_kernel() is not None, "the compiled kernel does not build here"
     gen = torch.Generator().manual_seed(11)
     store = ReplayStore(500, OBS, ACT, CPU)
     episode = 0
@@ -191,19 +191,23 @@ def test_kernel_and_torch_gather_give_the_same_bits(
         episode += 1
     assert store.tail != 0 and store.slot_count() > 0  # wrapped, with slots
     nan_seen = False
-    for h, n in ((1, 1), (4, 37), (15, 300)):
-        rows = store.sample_rows(n, torch.Generator().manual_seed(h))
+    for h, n in ((None, 50), (1, 1), (4, 37), (15, 300)):
+        rows = store.sample_rows(n, torch.Generator().manual_seed(h or 0))
         fused = store.gather(rows, h, with_task)
         with monkeypatch.context() as patch:
-            patch.setattr(buffers, "_window_kernel", lambda: None)
+            patch.setattr(buffers, "_gather_kernel", lambda: None)
             plain = store.gather(rows, h, with_task)
-        for name in ("obs", "action", "reward", "next_obs", "terminated", "history"):
+        names = ["obs", "action", "reward", "next_obs", "terminated"]
+        if h is None:
+            assert fused.history is fused.next_history is plain.history is None
+        else:
+            names += ["history", "next_history"]
+            assert fused.history is not None
+            nan_seen |= bool(fused.history.isnan().any())
+        for name in names:
             got, want = getattr(fused, name), getattr(plain, name)
             assert got.dtype == want.dtype and got.shape == want.shape, name
             assert torch.equal(_bits_of(got), _bits_of(want)), name
-        assert torch.equal(_bits_of(fused.next_history), _bits_of(plain.next_history))
-        assert fused.history is not None
-        nan_seen |= bool(fused.history.isnan().any())
         assert (fused.task is None) == (plain.task is None) == (not with_task)
         if with_task:
             assert torch.equal(fused.task, plain.task) and fused.task.dtype == torch.long
@@ -212,7 +216,7 @@ def test_kernel_and_torch_gather_give_the_same_bits(
 
 def test_kernel_gather_stops_at_a_corrupted_row_index() -> None:
     # CI machines have a C++ compiler (tests/models/test_gru.py): the kernel must be there.
-    assert buffers._window_kernel() is not None, "the compiled kernel does not build here"
+    assert buffers._gather_kernel() is not None, "the compiled kernel does not build here"
     store = ReplayStore(8, OBS, ACT, CPU)
     _fill(store, [(0, 0, 5)])
     store.prev_src[2] = 10**6
@@ -552,9 +556,9 @@ def test_gather_matches_the_added_transitions_through_eviction_and_absorb(
     if not numpy_writes:
         monkeypatch.setattr(ReplayStore, "_on_host", lambda self: False)
     if not kernel:
-        monkeypatch.setattr(buffers, "_window_kernel", lambda: None)
+        monkeypatch.setattr(buffers, "_gather_kernel", lambda: None)
     else:
-        assert buffers._window_kernel() is not None, "the compiled kernel does not build here"
+        assert buffers._gather_kernel() is not None, "the compiled kernel does not build here"
     rng = random.Random(seed)
     gen = torch.Generator().manual_seed(seed)
     h = rng.choice([1, 3, 6])

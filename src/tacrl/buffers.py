@@ -148,8 +148,8 @@ def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
 
 
 @functools.cache
-def _window_kernel() -> Callable[..., list[Tensor]] | None:
-    """The compiled window gather (built with the fused GRU kernel, on first use), or None
+def _gather_kernel() -> Callable[..., list[Tensor]] | None:
+    """The compiled replay gather (built with the fused GRU kernel, on first use), or None
     where it cannot be built (then the torch ops gather the same numbers)."""
     ok, _ = fused_gru.available()
     return fused_gru._kernel().replay_gather if ok else None
@@ -418,13 +418,14 @@ class ReplayStore:
         zeros. The next window is the same window shifted by one with ``(s', a, r)`` of row ``j``
         appended.
 
-        With windows, on the CPU, the batch is one call of the compiled kernel
-        (``kernels/windows.cpp``, built with the fused GRU's) where it builds: the same bits
-        as the torch ops below (tested), without their thirty-odd calls (about 170 of a 3RL
-        step's 4,700 us at [64, 64]).
+        On the CPU the batch is one call of the compiled kernel (``kernels/windows.cpp``,
+        built with the fused GRU's) where it builds: the same bits as the torch ops below
+        (tested), without their calls: thirty-odd with windows (about 170 of a 3RL step's
+        4,700 us at [64, 64]), eight without, which cost a population more than one call per
+        member and store.
         """
-        if history_length is not None and rows.is_cpu:
-            kernel = _window_kernel()
+        if rows.is_cpu:
+            kernel = _gather_kernel()
             if kernel is not None:
                 return self._kernel_gather(kernel, rows, history_length, with_task)
         packed = _take(self.rows, rows)  # [B, O + A + 1]
@@ -462,7 +463,7 @@ class ReplayStore:
         self,
         kernel: Callable[..., list[Tensor]],
         rows: Tensor,
-        history_length: int,
+        history_length: int | None,
         with_task: bool,
     ) -> Batch:
         packed, next_obs, terminated, task, history, next_history = kernel(
@@ -474,10 +475,11 @@ class ReplayStore:
             self.terminated,
             self.task,
             rows.long().contiguous(),
-            history_length,
+            history_length or 0,
             self.obs_dim,
             with_task,
         )
+        windows = history_length is not None
         return Batch(
             obs=packed[:, self._obs],
             action=packed[:, self._act],
@@ -485,8 +487,8 @@ class ReplayStore:
             next_obs=next_obs,
             terminated=terminated,
             task=task if with_task else None,
-            history=history,
-            next_history=next_history,
+            history=history if windows else None,
+            next_history=next_history if windows else None,
         )
 
     def chronological_rows(self) -> Tensor:
