@@ -206,13 +206,14 @@ def run_state(sweep_dir: Path, rid: str) -> RunState:
 # --- units: shape-compatible runs trained as one population ---------------------------------
 
 
-# By model family: a unit of fewer runs than this trains them one after another as single
-# runs, since a small population is slower than its runs alone. Where the population starts to
-# pay depends on the model and on the CPU (benchmarks/README.md, "Populations"). With the
-# member-batched layers below the vmap level (thirteenth session, AVX2 EPYC), against the
-# single run timed just before each, populations of 3 / 4 / 6 gave 0.91 / 1.34 / 1.48x (MLP),
-# 0.97 / 1.16 / 1.27x (GRU) and 1.09 / 1.29 / 1.66x (transformer; 0.88x at 2).
-# ``tacrl sweep --min-population`` overrides it.
+# By model family: a unit of fewer runs than this trains them one after another as single runs, and
+# a population's members go on alone once fewer than this are left (the worker's
+# ``Population(solo_below=...)``), since a small population is slower than its runs alone. Where the
+# population starts to pay depends on the model and on the CPU (benchmarks/README.md,
+# "Populations"). With the member-batched layers below the vmap level (thirteenth session, AVX2
+# EPYC), against the single run timed just before each, populations of 3 / 4 / 6 gave 0.91 / 1.34 /
+# 1.48x (MLP), 0.97 / 1.16 / 1.27x (GRU) and 1.09 / 1.29 / 1.66x (transformer; 0.88x at 2). ``tacrl
+# sweep --min-population`` overrides it.
 MIN_POPULATION = {"mlp": 4, "rnn": 4, "tx": 3}
 
 
@@ -232,8 +233,8 @@ def population_key(
     members to the widest costs compute, and the paper's study projects cheaper grouped by
     width (``benchmarks/README.md``). With ``by_steps`` the total steps too, so that no member
     finishes before the others; without, a finished member leaves the batch and the others go
-    on, and the populations are larger (the paper's study: 69% of its runs in populations of
-    32, against 17% by total steps) and cheaper (``benchmarks/README.md``, fourteenth
+    on, and the populations are larger (the paper's study: 71% of its runs in populations of
+    32, against 17% by total steps) and cheaper (``benchmarks/README.md``, fifteenth
     session)."""
     key: list[Any] = [
         (path, repr(get_field(config, path)))
