@@ -88,7 +88,9 @@ METHODS = [
 @pytest.mark.parametrize("method", METHODS)
 def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
-    clipping and replay cap give exactly the numbers of the same configs run alone."""
+    clipping and replay cap give exactly the numbers of the same configs run alone, acting
+    through one vmap of their actors once every member acts (the products of one action are
+    each member's own matmul: ``layers._members_matmul``)."""
     tx = {"model__tx_dropout": 0.0} if method.endswith("tx") else {}
     configs = [
         _config(method, 0, **tx),
@@ -97,7 +99,18 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     ]
     if method == "er":
         configs.append(_config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100))
-    results = run_population(configs, progress=False)
+    decisions: list[bool | None] = []
+    original = PopulationLearner.act
+
+    def act(learner: PopulationLearner, requests: dict[int, Any]) -> dict[int, torch.Tensor]:
+        actions = original(learner, requests)
+        decisions.append(learner._batched_acting)
+        return actions
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(PopulationLearner, "act", act)
+        results = run_population(configs, progress=False)
+    assert True in decisions and False not in decisions
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)
         _assert_same(result.metrics, metrics)
@@ -245,8 +258,9 @@ def test_updates_move_every_member_exactly_as_its_single_run(
 def test_batched_acting_gives_every_member_its_own_action(dims: int, hidden: list[int]) -> None:
     """The learner's acting (one vmap over the table when its probe finds it exact, else a
     pass per member) gives each member exactly the action of its own ``act``, step after
-    step, and draws each member's noise from its own generator only. (Seen on CPUs with MKL:
-    the first case acts member by member, the benchmark's sizes in the second batched.)"""
+    step, and draws each member's noise from its own generator only. (Both batch on this
+    AVX2 EPYC; until the products of one action were each member's own matmul, the first
+    acted member by member.)"""
     configs = [
         _config("er", seed, model__hidden_sizes=hidden, benchmark__dims=dims) for seed in range(3)
     ]

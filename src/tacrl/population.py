@@ -294,11 +294,12 @@ class PopulationLearner:
         Each member draws its noise from its own generator, as alone. When every member acts
         (the common case after the warm-up), the actions are one ``vmap`` of the actor over
         the table's rows, if that gives every member exactly the action of its own forward
-        pass. Whether it does depends on the layer sizes, not on the values: torch computes a
-        small batched product (``in * out < 400`` for a row) with its own loop, not with the
-        BLAS kernel of the unbatched matmul, and rounds differently. So it is probed once per
-        learner (:meth:`_batched_acting_is_exact`); where it differs, every member acts through
-        its own modules, one pass each.
+        pass. The template's layers compute a small product (``in * out < 400`` for a row,
+        which torch's batched matmul would compute with a loop of its own) as each member's
+        own matmul, from memory aligned as a single run's (``layers._members_matmul``), so it
+        does wherever the BLAS rounds a matrix alike in both; that is probed once per learner
+        (:meth:`_batched_acting_is_exact`), and where it differs every member acts through its
+        own modules, one pass each.
         """
         K = len(self.agents)
         if len(requests) < K or self._batched_acting is False:
@@ -343,11 +344,13 @@ class PopulationLearner:
             )
             batched = self._act_batched(probe_obs, task, probe_window, noise)
             for k, agent in enumerate(self.agents):
+                # Copies: a member's own inputs are tensors of their own (64-byte aligned),
+                # not rows of a stack, and MKL can round otherwise from a misaligned operand.
                 own = agent.actor.act(
-                    probe_obs[k],
-                    None if task is None else task[k],
-                    None if probe_window is None else probe_window[k],
-                    noise[k],
+                    probe_obs[k].clone(),
+                    None if task is None else task[k].clone(),
+                    None if probe_window is None else probe_window[k].clone(),
+                    noise[k].clone(),
                 )
                 if not torch.equal(own, batched[k]):
                     return False

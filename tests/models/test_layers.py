@@ -15,6 +15,8 @@ from tacrl.models.layers import (
     EnsembleLinear,
     EnsembleMLP,
     EnsembleMultiLinear,
+    MultiLinear,
+    _aligned_members,
     batch_members_exactly,
     ensemble_affine,
     fold_where_vmap_rounds_differently,
@@ -166,6 +168,12 @@ def _with_strides(shapes: list[tuple[int, int, int, tuple[int, ...]]]) -> list[t
     return [(*shape, False) for shape in shapes] + [(*s, True) for s in shapes if not s[3]]
 
 
+def _fresh(t: Tensor) -> Tensor:
+    """A copy of ``t`` with its strides in memory of its own (64-byte aligned, as a single
+    run's activations are; in a population a member's rows of a stacked tensor need not be)."""
+    return torch.empty_strided(t.shape, t.stride(), dtype=t.dtype).copy_(t)
+
+
 def _member_linear_case(
     batch: int, in_dim: int, out_dim: int, lead: tuple[int, ...], strided: bool
 ) -> tuple[list[Tensor], Tensor, tuple[Tensor, ...], Tensor]:
@@ -197,12 +205,13 @@ def test_member_linear_layers_give_every_member_its_own_outputs_and_gradients(
 ) -> None:
     """``linear(..., member_batched=True)`` under ``vmap``, its gradients by autograd through
     the vmapped pass (a population's update), gives each member bit for bit the output and
-    gradients of its own ``F.linear`` with autograd (a single run's). The members' weights
-    and biases are views of the rows of a larger table; ``strided``: the input is every other
-    sample of a larger batch (a strided view, as a window's newest step is)."""
+    gradients of its own ``F.linear`` with autograd (a single run's, on its input in memory of
+    its own). The members' weights and biases are views of the rows of a larger table;
+    ``strided``: the input is every other sample of a larger batch (a strided view, as a
+    window's newest step is)."""
     leaves, outputs, through, upstream = _member_linear_case(batch, in_dim, out_dim, lead, strided)
     for k in range(len(outputs)):
-        own = [leaves[0][k].detach().requires_grad_()]  # the member's input, same strides
+        own = [_fresh(leaves[0][k].detach()).requires_grad_()]  # its input, same strides
         own += [t[k].detach().clone().requires_grad_() for t in leaves[1:]]
         out = torch.nn.functional.linear(*own)
         assert torch.equal(outputs[k], out)
@@ -227,9 +236,85 @@ def test_member_linear_layers_backward_is_the_single_runs_formula_batched(
         return (torch.relu(torch.nn.functional.linear(x, weight, bias)) * upstream).sum()
 
     batched = vmap(grad(single_loss, argnums=(0, 1, 2)))(*(t.detach() for t in leaves), upstream)
-    assert torch.equal(outputs, vmap(torch.nn.functional.linear)(*(t.detach() for t in leaves)))
+    # The forward pass: the batched F.linear from members that start aligned (as a single
+    # run's input does; the layer copies misaligned ones).
+    x, weight, bias = (t.detach() for t in leaves)
+    aligned = _aligned_members(x.reshape(x.shape[0], -1, in_dim)).reshape(x.shape)
+    assert torch.equal(outputs, vmap(torch.nn.functional.linear)(aligned, weight, bias))
     for name, mine, theirs in zip(("x", "weight", "bias"), through, batched, strict=True):
         assert torch.equal(mine, theirs), name
+
+
+# Products of a policy's action (one row, or a window of 3 tuples of 5): fewer multiplications
+# than layers.NAIVE_BMM_BELOW, which torch's bmm computes with a loop of its own, and member
+# rows of the stacked input that start misaligned (8 or 15 floats apart).
+ACTING_SHAPES = [(1, 16, 16), (1, 8, 16), (3, 5, 16), (1, 16, 4), (1, 64, 16), (3, 17, 16)]
+
+
+def _table_rows(members: int, used: int, generator: torch.Generator) -> Tensor:
+    """``members`` parameter rows of at least ``used`` floats, each starting 64-byte aligned
+    (as an agent table's rows: ``Layout.size`` rounds up to 16 floats)."""
+    return torch.randn(members, -(-used // 16) * 16, generator=generator)
+
+
+@pytest.mark.parametrize(("rows", "in_dim", "out_dim"), ACTING_SHAPES)
+def test_member_linear_layers_act_as_each_members_own_layer(
+    rows: int, in_dim: int, out_dim: int
+) -> None:
+    """Without gradients (a population's acting), the population's linear layer under
+    ``vmap`` gives each member bit for bit its own ``F.linear`` of its input as a tensor of
+    its own (64-byte aligned, as a single run's fresh activations are), at the sizes where
+    torch's batched matmul takes a loop of its own and from member rows that start
+    misaligned in the stacked input."""
+    generator = torch.Generator().manual_seed(rows * in_dim + out_dim)
+    members = 4
+    table = _table_rows(members, out_dim * in_dim + out_dim, generator)
+    weight = table[:, : out_dim * in_dim].view(members, out_dim, in_dim)
+    bias = table[:, out_dim * in_dim : out_dim * in_dim + out_dim]
+    x = torch.randn(members, rows, in_dim, generator=generator)
+    with torch.no_grad():
+        outputs = vmap(lambda x, w, b: linear(x, w, b, True))(x, weight, bias)
+        for k in range(members):
+            own = torch.nn.functional.linear(x[k].clone(), weight[k], bias[k])
+            assert torch.equal(outputs[k], own), k
+
+
+@pytest.mark.parametrize(("rows", "heads"), [(1, 2), (1, 5), (3, 2)])
+def test_member_multi_head_layers_act_as_each_members_own_layer(rows: int, heads: int) -> None:
+    """:class:`MultiLinear` (the MH and TAMH actors' heads) in a population's template,
+    without gradients under ``vmap``: each member's outputs of every head, bit for bit those
+    of its own layer on its own input (``vmap``'s own rule for ``addmm`` adds the bias after
+    the product, which at one row rounds otherwise)."""
+    generator = torch.Generator().manual_seed(rows * 10 + heads)
+    members, in_dim, out_dim = 4, 64, 16
+    table = _table_rows(members, heads * (in_dim + 1) * out_dim, generator)
+    weight = table[:, : heads * in_dim * out_dim].view(members, heads, in_dim, out_dim)
+    bias = table[:, heads * in_dim * out_dim : heads * (in_dim + 1) * out_dim]
+    bias = bias.view(members, heads, out_dim)
+    template = _ForwardAll(MultiLinear(heads, in_dim, out_dim))
+    assert batch_members_exactly(template) == 1
+    alone = _ForwardAll(MultiLinear(heads, in_dim, out_dim))
+    x = torch.randn(members, rows, in_dim, generator=generator)
+
+    def heads_of(module: nn.Module, w: Tensor, b: Tensor, x: Tensor) -> Tensor:
+        return torch.func.functional_call(module, {"layer.weight": w, "layer.bias": b}, (x,))
+
+    with torch.no_grad():
+        outputs = vmap(lambda w, b, x: heads_of(template, w, b, x))(weight, bias, x)
+        for k in range(members):
+            own = heads_of(alone, weight[k], bias[k], x[k].clone())
+            assert torch.equal(outputs[k], own), k
+
+
+class _ForwardAll(nn.Module):
+    """A :class:`MultiLinear`'s :meth:`~MultiLinear.forward_all` as a module's forward."""
+
+    def __init__(self, layer: MultiLinear) -> None:
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.layer.forward_all(x)
 
 
 def test_a_member_linear_layer_outside_vmap_is_the_plain_layer() -> None:

@@ -59,7 +59,8 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None, member_batched: bool)
 def batch_members_exactly(module: nn.Module) -> int:
     """Make every linear layer of ``module`` (the template network a population's vmapped
     loss runs, its gradients taken by autograd through it) evaluate through
-    :class:`_BatchedLinear`; returns how many modules changed."""
+    :class:`_BatchedLinear`, and every :class:`MultiLinear`'s products without gradients
+    through :func:`_members_matmul`; returns how many modules changed."""
     changed = 0
     for sub in module.modules():
         if hasattr(sub, "member_batched"):
@@ -117,6 +118,43 @@ def over_members(compute: Callable[..., Any], *operands: Tensor | None) -> Any:
     return _add_batch_dim(out, 0, level)
 
 
+# torch's CPU ``bmm``/``baddbmm`` multiplies a batch whose matrices have fewer than this many
+# products (rows x contraction x columns) with a loop of its own, and larger ones with the BLAS
+# matmul of each matrix, the kernel a single run's ``mm``/``addmm`` calls
+# (``bmm_out_or_baddbmm_`` in ATen's LinearAlgebra.cpp).
+NAIVE_BMM_BELOW = 400
+
+
+def _members_matmul(a: Tensor, b: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``bias[k] + a[k] @ b[k]`` for every member ``k`` (``a: [K, n, m]``, ``b: [K, m, p]``,
+    ``bias: [K, p]`` or None), rounded as each member's own ``addmm`` (``mm``) rounds: one
+    ``baddbmm`` (``bmm``) where torch computes it with the BLAS kernel of the single matmul,
+    else one ``addmm`` per member. The small case is a policy's action (one row: a
+    transformer's 16-wide layers on its newest step multiply ``1 x 16 x 16`` products), which
+    a population batches over its members only where that is exact."""
+    n, m, p = a.shape[1], a.shape[2], b.shape[2]
+    if a.is_cpu and n * m * p < NAIVE_BMM_BELOW:
+        if bias is None:
+            return torch.stack([torch.mm(a[k], b[k]) for k in range(a.shape[0])])
+        return torch.stack([torch.addmm(bias[k], a[k], b[k]) for k in range(a.shape[0])])
+    if bias is None:
+        return torch.bmm(a, b)
+    return torch.baddbmm(bias.unsqueeze(1), a, b)
+
+
+def _aligned_members(x: Tensor) -> Tensor:
+    """``x: [K, n, m]`` with every member's matrix starting 64-byte aligned, as a single run's
+    fresh activation starts: ``x`` where it does, else a contiguous copy whose members are
+    padded to a multiple of 16 floats apart. MKL can round a small product otherwise from a
+    misaligned operand (seen on an AVX2 EPYC: a window of 3 tuples of 17 inputs, whose
+    members' rows in the stacked window start 51 floats apart)."""
+    members, n, m = x.shape
+    if not x.is_cpu or (x.stride(0) % 16 == 0 and x.data_ptr() % 64 == 0):
+        return x
+    size = -(-n * m // 16) * 16
+    return x.new_empty(members, size).as_strided((members, n, m), (size, m, 1)).copy_(x)
+
+
 class _BatchedLinear(torch.autograd.Function):
     """``K`` members' ``F.linear``: ``x: [K, ..., in]``, ``weight: [K, out, in]``, ``bias:
     [K, out]`` (or None) to ``[K, ..., out]``, as ``vmap`` of ``F.linear`` computes it
@@ -139,11 +177,8 @@ class _BatchedLinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         ctx.save_for_backward(x, weight)
-        flat = x.reshape(x.shape[0], -1, x.shape[-1])
-        if bias is None:
-            out = torch.bmm(flat, weight.transpose(1, 2))
-        else:
-            out = torch.baddbmm(bias.unsqueeze(1), flat, weight.transpose(1, 2))
+        flat = _aligned_members(x.reshape(x.shape[0], -1, x.shape[-1]))
+        out = _members_matmul(flat, weight.transpose(1, 2), bias)
         return out.view(*x.shape[:-1], weight.shape[1])
 
     @staticmethod
@@ -151,11 +186,11 @@ class _BatchedLinear(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         need_x, need_weight, need_bias = ctx.needs_input_grad
         flat_grad = grad.reshape(grad.shape[0], -1, grad.shape[-1])  # [K, N, out]
-        grad_x = torch.bmm(flat_grad, weight).view(x.shape) if need_x else None
+        grad_x = _members_matmul(flat_grad, weight).view(x.shape) if need_x else None
         grad_weight = None
         if need_weight:
             flat_x = x.reshape(x.shape[0], -1, x.shape[-1])
-            grad_weight = torch.bmm(flat_grad.transpose(1, 2), flat_x)
+            grad_weight = _members_matmul(flat_grad.transpose(1, 2), flat_x)
         return grad_x, grad_weight, flat_grad.sum(1) if need_bias else None
 
 
@@ -359,6 +394,7 @@ class MultiLinear(nn.Module):
         self.num_heads, self.in_dim, self.out_dim = num_heads, in_dim, out_dim
         self.weight = nn.Parameter(torch.empty(num_heads, in_dim, out_dim))
         self.bias = nn.Parameter(torch.empty(num_heads, out_dim))
+        self.member_batched = False  # see batch_members_exactly
         for k in range(num_heads):
             self.reset_head(k)
 
@@ -371,9 +407,21 @@ class MultiLinear(nn.Module):
 
     def forward_all(self, x: Tensor) -> Tensor:
         """``x: [B, in]`` to every head's output ``[B, K, out]`` (one GEMM)."""
+        if self.member_batched and not torch.is_grad_enabled():
+            # A population's acting and SAC targets: vmap's rule for addmm adds the bias after
+            # the product, which at one row (an action) rounds otherwise than this addmm.
+            return over_members(self._members_forward_all, x, self.weight, self.bias)
         flat_weight = self.weight.permute(1, 0, 2).reshape(self.in_dim, -1)  # [in, K * out]
         out = torch.addmm(self.bias.reshape(-1), x, flat_weight)
         return out.view(x.shape[0], self.num_heads, self.out_dim)
+
+    def _members_forward_all(self, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        """:meth:`forward_all` of every member at once (``x: [M, B, in]``, ``weight: [M, K,
+        in, out]``, ``bias: [M, K, out]``), each member's product rounded as its own addmm."""
+        members = x.shape[0]
+        flat_weight = weight.permute(0, 2, 1, 3).reshape(members, self.in_dim, -1)
+        out = _members_matmul(_aligned_members(x), flat_weight, bias.reshape(members, -1))
+        return out.view(members, x.shape[1], self.num_heads, self.out_dim)
 
     def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
         """``x: [B, in]``, ``index: [B]`` (long) to ``[B, out]``: head ``index[b]`` on ``x[b]``."""
