@@ -32,7 +32,7 @@ from tacrl.agents.sac import AgentTable, Layout
 from tacrl.population import Population, PopulationLearner
 from tacrl.runner import Runner
 
-RUNNER_PHASES = ("begin_step", "finish_step", "training_batch", "record_update", "end_step")
+RUNNER_PHASES = ("begin_step", "finish_step", "training_draws", "record_update", "end_step")
 
 
 @contextmanager

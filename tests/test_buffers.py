@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tacrl import buffers
-from tacrl.buffers import ReplayStore, Transition, _balanced_fifo_keep
+from tacrl.buffers import ReplayDraws, ReplayStore, Transition, _balanced_fifo_keep
 
 OBS, ACT = 2, 1
 CPU = torch.device("cpu")
@@ -214,6 +214,60 @@ def test_kernel_and_torch_gather_give_the_same_bits(
     assert nan_seen
 
 
+def _filled_store(seed: int, capacity: int, episodes: int) -> ReplayStore:
+    gen = torch.Generator().manual_seed(seed)
+    store = ReplayStore(capacity, OBS, ACT, CPU)
+    for episode in range(episodes):
+        for step in range(int(torch.randint(1, 30, (1,), generator=gen))):
+            store.add(_transition(episode % 3, episode, step, gen))
+    return store
+
+
+@pytest.mark.parametrize(("history", "with_task"), [(None, True), (4, False), (None, False)])
+def test_members_gather_is_each_members_own_batch(history: int | None, with_task: bool) -> None:
+    """:func:`buffers.gather_members` (a population's replay batches in one call) gives every
+    member bit for bit the batch of its own draws (two stores, as ER's, or one), zeros after
+    its samples up to the population's batch and for a member without draws, and windows of
+    a shorter history (a transformer member's) at the end of the population's, zeros in
+    front."""
+    assert buffers._gather_kernel() is not None, "the compiled kernel does not build here"
+    stores = [_filled_store(seed, 200, 30) for seed in range(3)]
+    gen = torch.Generator().manual_seed(3)
+    longest = None if history is None else history + 2
+    draws = {
+        0: ReplayDraws(
+            [
+                (stores[0], stores[0].sample_rows(20, gen)),
+                (stores[1], stores[1].sample_rows(12, gen)),
+            ],
+            history,
+            with_task,
+        ),
+        2: ReplayDraws([(stores[2], stores[2].sample_rows(9, gen))], longest, with_task),
+    }
+    fields = buffers.gather_members(draws, 4, 32, longest or 0)
+    assert fields is not None
+    names = ["obs", "action", "reward", "next_obs", "terminated"]
+    names += ["task"] if with_task else []
+    names += ["history", "next_history"] if history is not None else []
+    assert sorted(fields) == sorted(names)
+    for k in range(4):
+        own = draws[k].batch() if k in draws else None
+        n = 0 if own is None else len(own)
+        for name in names:
+            got = fields[name][k]
+            assert got.shape[0] == 32, name
+            assert not got[n:].any(), name  # padding: zeros
+            if own is None:
+                continue
+            want = getattr(own, name)
+            if name in ("history", "next_history"):
+                missing = got.shape[1] - want.shape[1]
+                assert not got[:n, :missing].any(), name
+                got = got[:, missing:]
+            assert got.dtype == want.dtype and torch.equal(_bits_of(got[:n]), _bits_of(want)), name
+
+
 def test_kernel_gather_stops_at_a_corrupted_row_index() -> None:
     # CI machines have a C++ compiler (tests/models/test_gru.py): the kernel must be there.
     assert buffers._gather_kernel() is not None, "the compiled kernel does not build here"
@@ -222,6 +276,9 @@ def test_kernel_gather_stops_at_a_corrupted_row_index() -> None:
     store.prev_src[2] = 10**6
     with pytest.raises(RuntimeError, match="row index is outside the store"):
         store.gather(torch.tensor([3]), 4, with_task=False)
+    draws = ReplayDraws([(store, torch.tensor([3]))], 4, with_task=False)
+    with pytest.raises(RuntimeError, match="row index is outside the store"):
+        buffers.gather_members({0: draws}, 2, 4, 4)
 
 
 def test_slot_rows_grow_and_writes_go_to_the_grown_tensor() -> None:

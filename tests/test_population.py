@@ -22,6 +22,7 @@ import pandas as pd
 import pytest
 import torch
 
+from tacrl import buffers
 from tacrl.batch import Batch
 from tacrl.cli import main
 from tacrl.config import RunConfig
@@ -304,6 +305,22 @@ def test_members_at_the_benchmark_sizes_act_batched_and_match_their_single_runs(
         _assert_same(result.train, train)
 
 
+@pytest.mark.parametrize("method", ["er", "3rl"])
+def test_the_members_replay_batches_in_one_gather_train_as_their_own_gathers(
+    method: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A population gathers its members' replay batches in one call of the compiled gather;
+    where that kernel is not available each member's batch is gathered with torch ops and
+    stacked: the members train to the same bits either way (ER's two stores, 3RL's windows)."""
+    configs = [_config(method, seed) for seed in range(2)]
+    gathered = run_population(configs, progress=False)
+    monkeypatch.setattr(buffers, "_gather_kernel", lambda: None)
+    stacked = run_population(configs, progress=False)
+    for one, other in zip(gathered, stacked, strict=True):
+        _assert_same(one.metrics, other.metrics)
+        _assert_same(one.train, other.train)
+
+
 def test_members_never_see_each_others_data() -> None:
     """Each member's replay buffer holds exactly what its single run's holds."""
     configs = [_config("er", 0), _config("er", 1, benchmark__task_seed=5)]
@@ -409,6 +426,7 @@ def test_a_member_whose_env_raises_fails_alone(tmp_path: Path) -> None:
 KILL_SCRIPT = """
 import os, signal, sys
 from tacrl.runner import Runner
+from tacrl import buffers
 from tacrl.batch import Batch
 from tacrl.cli import main
 end_step = Runner.end_step

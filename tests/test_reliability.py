@@ -243,16 +243,17 @@ def test_nan_in_a_loss_stops_the_run_as_diverged(tmp_path: Path) -> None:
     cfg.checkpoint_every = 40
     out = tmp_path / "run"
     runner = Runner(cfg, out, progress=False)
-    original = runner.strategy.sample_batch
+    original = runner.strategy.draw_rows
 
     def poisoned(batch_size: int):  # type: ignore[no-untyped-def]
-        batch = original(batch_size)
+        draws = original(batch_size)
         if runner.step == 123:
+            batch = draws.batch()  # gathered once: the update gets this batch
             batch.reward = batch.reward.clone()
             batch.reward[0] = float("nan")
-        return batch
+        return draws
 
-    runner.strategy.sample_batch = poisoned  # type: ignore[method-assign]
+    runner.strategy.draw_rows = poisoned  # type: ignore[method-assign]
     params_before = [p.detach().clone() for p in runner.strategy.agent.actor.parameters()]
     with pytest.raises(DivergenceError, match="target_q became non-finite at step 123"):
         runner.run()
@@ -274,23 +275,21 @@ def test_an_exception_in_training_is_recorded_as_failed(tmp_path: Path) -> None:
     cfg.checkpoint_every = 40
     out = tmp_path / "run"
     runner = Runner(cfg, out, progress=False)
-    original = runner.strategy.sample_batch
+    original = runner.strategy.draw_rows
 
     def broken(batch_size: int):  # type: ignore[no-untyped-def]
         if runner.step == 90:
             raise MemoryError("replay exploded")
         return original(batch_size)
 
-    runner.strategy.sample_batch = broken  # type: ignore[method-assign]
+    runner.strategy.draw_rows = broken  # type: ignore[method-assign]
     with pytest.raises(MemoryError):
         runner.run()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["steps_done"] == 90
     assert summary["error"]["type"] == "MemoryError"
     assert summary["error"]["message"] == "replay exploded"
-    assert (
-        "sample_batch" in summary["error"]["traceback"] or "broken" in summary["error"]["traceback"]
-    )
+    assert "draw_rows" in summary["error"]["traceback"] or "broken" in summary["error"]["traceback"]
     assert load_checkpoint(out / CHECKPOINT_NAME)["step"] == 80  # kept for a retry
     assert pd.read_csv(out / "metrics.csv")["step"].tolist() == [50]
 

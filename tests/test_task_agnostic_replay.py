@@ -48,19 +48,19 @@ def test_no_component_receives_the_task_or_a_switch(method: str, model: str | No
     seen_tasks: list[object] = []
     hook_calls: list[str] = []
     batches_with_task: list[bool] = []
-    store, sample = strategy.store, strategy.sample_batch
+    store, draw = strategy.store, strategy.draw_rows
 
     def spy_store(transition: Transition) -> None:
         seen_tasks.append(transition.task)
         store(transition)
 
-    def spy_sample(batch_size: int):  # type: ignore[no-untyped-def]
-        batch = sample(batch_size)
-        batches_with_task.append(batch.task is not None)
-        return batch
+    def spy_draw(batch_size: int):  # type: ignore[no-untyped-def]
+        draws = draw(batch_size)
+        batches_with_task.append(draws.with_task or draws.batch().task is not None)
+        return draws
 
     strategy.store = spy_store  # type: ignore[method-assign]
-    strategy.sample_batch = spy_sample  # type: ignore[method-assign]
+    strategy.draw_rows = spy_draw  # type: ignore[method-assign]
     strategy.on_task_start = lambda *a: hook_calls.append("on_task_start")  # type: ignore[method-assign]
     strategy.agent_for_task = lambda *a: hook_calls.append("agent_for_task")  # type: ignore[method-assign]
     summary = runner.run().summary

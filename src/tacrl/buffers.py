@@ -56,7 +56,7 @@ from __future__ import annotations
 import functools
 import heapq
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -148,11 +148,103 @@ def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
 
 
 @functools.cache
-def _gather_kernel() -> Callable[..., list[Tensor]] | None:
-    """The compiled replay gather (built with the fused GRU kernel, on first use), or None
-    where it cannot be built (then the torch ops gather the same numbers)."""
+def _gather_kernel() -> Any:
+    """The compiled replay gathers (the module built with the fused GRU kernel, on first use:
+    ``replay_gather``, ``replay_gather_members``), or None where it cannot be built (then the
+    torch ops gather the same numbers)."""
     ok, _ = fused_gru.available()
-    return fused_gru._kernel().replay_gather if ok else None
+    return fused_gru._kernel() if ok else None
+
+
+@dataclass(eq=False)
+class ReplayDraws:
+    """The rows one training batch is made of: ``parts`` of ``(store, physical rows)`` in batch
+    order, as a strategy drew them, and what the batch holds (windows of ``history_length``
+    steps, or None; the task ids when ``with_task``). :meth:`batch` gathers it (once); a
+    population gathers all its members' draws in one call (:func:`gather_members`). Drawing
+    and gathering apart: the draws are each run's own (its generator's), the copies are not."""
+
+    parts: list[tuple[ReplayStore, Tensor]]
+    history_length: int | None
+    with_task: bool
+    _batch: Batch | None = None
+
+    def __len__(self) -> int:
+        return sum(rows.shape[0] for _, rows in self.parts)
+
+    def batch(self) -> Batch:
+        """The batch of these rows (the parts' gathers concatenated), gathered once."""
+        if self._batch is None:
+            self._batch = Batch.cat(
+                [
+                    store.gather(rows, self.history_length, self.with_task)
+                    for store, rows in self.parts
+                ]
+            )
+        return self._batch
+
+
+def gather_members(
+    draws: Mapping[int, ReplayDraws], members: int, batch_size: int, window_length: int
+) -> dict[str, Tensor] | None:
+    """The batches of a population's members as ``[members, batch_size, ...]`` loss fields
+    (``obs``, ``action``, ``reward``, ``next_obs``, ``terminated``, and ``task``, ``history``,
+    ``next_history`` where the draws have them): member ``k``'s batch from ``draws[k]``, its
+    samples first and zeros after them (members without draws: zeros), its windows at the end
+    of ``window_length`` steps (zero steps in front of a shorter history). One call of the
+    compiled gather for every part of every member, with each sample the same bits as
+    :meth:`ReplayStore.gather` gives it; None where that kernel cannot be built or a store is
+    not on the CPU (the caller then gathers each member's :meth:`ReplayDraws.batch`).
+
+    Why: one gather call and one ``Batch`` per store part of each member, their concatenation
+    and the stacking of the members' fields cost about 150 us a member per update in
+    Python, a tenth of a 32-member MLP population's step."""
+    kernel = _gather_kernel()
+    first = next(iter(draws.values()))
+    stores = [store for d in draws.values() for store, _ in d.parts]
+    if kernel is None or not all(store.rows.is_cpu for store in stores):
+        return None
+    columns: dict[str, list[Tensor]] = {name: [] for name in _KERNEL_COLUMNS}
+    sampled, member, offset, history = [], [], [], []
+    for k, d in draws.items():
+        start = 0
+        for store, rows in d.parts:
+            for name in _KERNEL_COLUMNS:
+                columns[name].append(getattr(store, name))
+            sampled.append(rows.long().contiguous())
+            member.append(k)
+            offset.append(start)
+            history.append(d.history_length or 0)
+            start += rows.shape[0]
+    store = stores[0]
+    packed, next_obs, terminated, task, history_out, next_history = kernel.replay_gather_members(
+        *(columns[name] for name in _KERNEL_COLUMNS),
+        sampled,
+        member,
+        offset,
+        history,
+        members,
+        batch_size,
+        window_length if first.history_length is not None else 0,
+        store.obs_dim,
+        first.with_task,
+    )
+    fields = {
+        "obs": packed[..., store._obs],
+        "action": packed[..., store._act],
+        "reward": packed[..., store._rew],
+        "next_obs": next_obs,
+        "terminated": terminated,
+    }
+    if first.with_task:
+        fields["task"] = task
+    if first.history_length is not None:
+        fields["history"], fields["next_history"] = history_out, next_history
+    return fields
+
+
+# The store tensors the compiled gather reads, in its argument order.
+_KERNEL_COLUMNS = ("rows", "next_src", "prev_src", "episode", "step", "terminated", "task")
 
 
 def _take(values: Tensor, index: Tensor) -> Tensor:
@@ -461,19 +553,13 @@ class ReplayStore:
 
     def _kernel_gather(
         self,
-        kernel: Callable[..., list[Tensor]],
+        kernel: Any,
         rows: Tensor,
         history_length: int | None,
         with_task: bool,
     ) -> Batch:
-        packed, next_obs, terminated, task, history, next_history = kernel(
-            self.rows,
-            self.next_src,
-            self.prev_src,
-            self.episode,
-            self.step,
-            self.terminated,
-            self.task,
+        packed, next_obs, terminated, task, history, next_history = kernel.replay_gather(
+            *(getattr(self, name) for name in _KERNEL_COLUMNS),
             rows.long().contiguous(),
             history_length or 0,
             self.obs_dim,

@@ -24,7 +24,7 @@ run's ``train.csv`` row gets four columns:
 together with the tail mean of the gradient conflict and the mean entropies.
 
 :class:`TrainingDiagnostics` is the state a run keeps for them; the runner calls it from its
-step phases (``training_batch`` before the update, ``record_update`` after it), which a
+step phases (``training_draws`` before the update, ``record_update`` after it), which a
 population runs for each member too, so both record the same numbers.
 """
 
@@ -40,6 +40,7 @@ from torch.func import grad, vmap
 
 from tacrl.agents.sac import ADAM_BETAS, SAC, functional_loss, loss_data
 from tacrl.batch import Batch
+from tacrl.buffers import ReplayDraws
 from tacrl.models.networks import ModelSpec, build_actor_critic
 
 GRADIENT_COLUMNS = ("actor_grad_std", "critic_grad_std")
@@ -184,7 +185,7 @@ class TrainingDiagnostics:
     """What one run keeps to record its diagnostics, every ``every`` steps (0: never);
     ``counts``: see :func:`gradient_std`.
 
-    The runner calls :meth:`before_update` with each update's batch before the update and
+    The runner calls :meth:`before_update` with each update's rows before the update and
     :meth:`after_update` after it. Before: at a diagnostics step, the gradient conflict on the
     batch (:func:`gradient_std`); every step, a copy of the agent's Adam first moment. After: the
     update's gradient (:func:`applied_gradient`) is added, in absolute value, to the epoch's sum
@@ -206,8 +207,11 @@ class TrainingDiagnostics:
         self._tracking = False  # an update is under way whose movement is to be summed
         self._pending: dict[str, Tensor] | None = None
 
-    def before_update(self, agent: SAC, batch: Batch, step: int, keep_moment: bool = True) -> None:
-        """Called with the batch of the update of (1-based) step ``step``, before it.
+    def before_update(
+        self, agent: SAC, draws: ReplayDraws, step: int, keep_moment: bool = True
+    ) -> None:
+        """Called with the rows of the update of (1-based) step ``step``, before it (gathered
+        into the batch here only at a diagnostics step).
 
         ``keep_moment=False``: the caller computes the update's applied gradient itself and
         passes it to :meth:`after_update` (a population, for all its members in one pass)."""
@@ -224,7 +228,7 @@ class TrainingDiagnostics:
             self._moment.copy_(moment)
         self._tracking = True
         if step % self.every == 0:
-            self._pending = gradient_std(agent, batch, counts=self.counts)
+            self._pending = gradient_std(agent, draws.batch(), counts=self.counts)
 
     def after_update(self, agent: SAC, moved: Tensor | None = None) -> dict[str, Tensor]:
         """Called after the update: the diagnostics columns of this step's ``train.csv`` row

@@ -6,7 +6,7 @@ network work is done as one batched computation:
 
 - every member keeps its own bookkeeping (task switches, episodes, replay, evaluation,
   checkpoints) through the runner's step phases (``begin_step``, ``finish_step``,
-  ``training_batch``, ``record_update``, ``end_step``), the same code a single run executes;
+  ``training_draws``, ``record_update``, ``end_step``), the same code a single run executes;
 - the training agents' state lives in one :class:`~tacrl.agents.sac.AgentTable` of ``K`` rows
   (each member agent's modules are views of its row), and :class:`PopulationLearner` computes
   the members' actions and SAC losses with ``torch.func.vmap`` over the rows of the same loss
@@ -84,6 +84,7 @@ from tacrl.agents.sac import (
     summarise,
 )
 from tacrl.batch import Batch
+from tacrl.buffers import ReplayDraws, gather_members
 from tacrl.config import RunConfig
 from tacrl.diagnostics import applied_gradient
 from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
@@ -358,11 +359,12 @@ class PopulationLearner:
 
     def update(
         self,
-        batches: dict[int, Batch],
+        batches: dict[int, Batch | ReplayDraws],
         movement: bool = False,
         logging: Collection[int] | None = None,
     ) -> tuple[dict[int, dict[str, Tensor] | DivergenceError], Tensor | None]:
-        """One SAC update of every member in ``batches`` (member -> its batch); the other
+        """One SAC update of every member in ``batches`` (member -> its batch, or the replay
+        rows of it: see :meth:`_stack`); the other
         members' rows do not move. Returns each updated member's diagnostics (empty for a
         member not in ``logging``, as a single run's update without ``diagnostics``;
         ``logging`` None: every member), or the :class:`DivergenceError` that refused its step
@@ -439,12 +441,44 @@ class PopulationLearner:
             for (name, p), g in zip(leaves.items(), grads, strict=True)
         }, aux
 
-    def _stack(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
+    def _stack(self, batches: dict[int, Batch | ReplayDraws], B: int) -> dict[str, Tensor]:
         """The members' batches as ``[K, B, ...]`` loss data: each padded to ``B`` samples
         with weight 0 (zeros for members without a batch), with its own noise draws.
 
-        One ``torch.stack`` per field over the members (not a write per member and field: at
-        K 32 that was about 300 small copies per update)."""
+        Members' replay rows (:class:`~tacrl.buffers.ReplayDraws`, as the population's step
+        passes them) are gathered for all members in one call of the compiled gather
+        (:func:`~tacrl.buffers.gather_members`), straight into that layout; batches (and
+        rows where that gather is not available) are stacked field by field."""
+        K = len(self.agents)
+        if all(isinstance(b, ReplayDraws) for b in batches.values()):
+            draws = {k: b for k, b in batches.items() if isinstance(b, ReplayDraws)}
+            fields = gather_members(draws, K, B, self.history_length)
+            if fields is not None:
+                return self._with_noise(fields, {k: len(d) for k, d in draws.items()}, B)
+        return self._stack_batches(
+            {k: b.batch() if isinstance(b, ReplayDraws) else b for k, b in batches.items()}, B
+        )
+
+    def _with_noise(
+        self, fields: dict[str, Tensor], counts: dict[int, int], B: int
+    ) -> dict[str, Tensor]:
+        """``fields`` with every member's noise draws (zeros after its ``counts[k]`` samples,
+        and for members without a batch) and the samples' weights: the loss data."""
+        K, act_dim = len(self.agents), self.agents[0].act_dim
+        noise_next = torch.zeros(K, B, act_dim, device=self.device)
+        noise = torch.zeros(K, B, act_dim, device=self.device)
+        for k, n in counts.items():
+            agent = self.agents[k]
+            noise_next[k, :n] = agent.draw_noise(n)  # the order of a single run's update
+            noise[k, :n] = agent.draw_noise(n)
+        fields.update(noise_next=noise_next, noise=noise)
+        sizes = torch.tensor([counts.get(k, 0) for k in range(K)], device=self.device)
+        fields["weight"] = (torch.arange(B, device=self.device) < sizes.unsqueeze(1)).float()
+        return fields
+
+    def _stack_batches(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
+        """:meth:`_stack` of gathered batches: one ``torch.stack`` per field over the members
+        (not a write per member and field: at K 32 that was about 300 small copies)."""
         K = len(self.agents)
         columns: dict[str, list[Tensor | None]] = {}
         counts = []
@@ -645,7 +679,7 @@ class Population:
                     batch = (
                         None
                         if m.result is not None
-                        else self._guard(m, m.runner.training_batch, False)
+                        else self._guard(m, m.runner.training_draws, False)
                     )
                     if batch is not None:
                         batches[k] = batch

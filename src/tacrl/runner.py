@@ -37,7 +37,7 @@ from tacrl import __version__
 from tacrl.agents.sac import SAC, Padding
 from tacrl.allocator import keep_freed_memory
 from tacrl.batch import Batch
-from tacrl.buffers import Transition
+from tacrl.buffers import ReplayDraws, Transition
 from tacrl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tacrl.config import RunConfig
 from tacrl.diagnostics import TrainingDiagnostics, parameter_counts, summarise_training
@@ -340,11 +340,17 @@ class Runner:
         """The batch of this step's update, or None before the burn-in has passed.
         ``keep_moment=False``: :meth:`record_update` will be given the update's movement (see
         :meth:`~tacrl.diagnostics.TrainingDiagnostics.before_update`)."""
+        draws = self.training_draws(keep_moment)
+        return None if draws is None else draws.batch()
+
+    def training_draws(self, keep_moment: bool = True) -> ReplayDraws | None:
+        """The rows of this step's update, not yet gathered (a population gathers all its
+        members' at once), or None before the burn-in has passed; as :meth:`training_batch`."""
         if self.agent_step < self.config.sac.burnin_steps:
             return None
-        batch = self.strategy.sample_batch(self.config.sac.batch_size)
-        self.diagnostics.before_update(self.strategy.agent, batch, self.step + 1, keep_moment)
-        return batch
+        draws = self.strategy.draw_rows(self.config.sac.batch_size)
+        self.diagnostics.before_update(self.strategy.agent, draws, self.step + 1, keep_moment)
+        return draws
 
     def logs_update(self) -> bool:
         """Whether :meth:`record_update` writes this step's row (every ``log_every`` steps and

@@ -24,7 +24,7 @@ import torch
 
 from tacrl.agents.sac import SAC
 from tacrl.batch import Batch
-from tacrl.buffers import ReplayStore, Transition
+from tacrl.buffers import ReplayDraws, ReplayStore, Transition
 from tacrl.config import StrategyConfig
 
 
@@ -77,8 +77,16 @@ class Strategy:
         return len(self.store_)
 
     def sample_batch(self, batch_size: int) -> Batch:
-        rows = self.store_.sample_rows(batch_size, self.generator)
-        return self.store_.gather(rows, self.history_length, self.include_task)
+        """The next training batch: the rows of :meth:`draw_rows`, gathered."""
+        return self.draw_rows(batch_size).batch()
+
+    def draw_rows(self, batch_size: int) -> ReplayDraws:
+        """Which stored rows make the next batch of ``batch_size`` (drawn with the strategy's
+        generator); uniform over the store here."""
+        return self._draws([(self.store_, self.store_.sample_rows(batch_size, self.generator))])
+
+    def _draws(self, parts: list[tuple[ReplayStore, torch.Tensor]]) -> ReplayDraws:
+        return ReplayDraws(parts, self.history_length, self.include_task)
 
     def checkpoint_bytes(self) -> int:
         """Upper bound of the bytes a checkpoint of this strategy's replay data takes."""
@@ -147,7 +155,7 @@ class ExperienceReplay(Strategy):
         n = self.tasks_seen
         return min((n - 1) / n, self.config.replay_cap)
 
-    def sample_batch(self, batch_size: int) -> Batch:
+    def draw_rows(self, batch_size: int) -> ReplayDraws:
         expected_old = batch_size * self.old_share()
         n_old = math.floor(expected_old)
         if torch.rand((), generator=self.generator).item() < expected_old - n_old:
@@ -156,12 +164,10 @@ class ExperienceReplay(Strategy):
             n_old = batch_size
         parts = []
         if n_old < batch_size:
-            rows = self.store_.sample_rows(batch_size - n_old, self.generator)
-            parts.append(self.store_.gather(rows, self.history_length, self.include_task))
+            parts.append((self.store_, self.store_.sample_rows(batch_size - n_old, self.generator)))
         if n_old > 0:
-            rows = self.old_store.sample_rows(n_old, self.generator)
-            parts.append(self.old_store.gather(rows, self.history_length, self.include_task))
-        return Batch.cat(parts)
+            parts.append((self.old_store, self.old_store.sample_rows(n_old, self.generator)))
+        return self._draws(parts)
 
     def checkpoint_bytes(self) -> int:
         return self.store_.nbytes() + self.old_store.nbytes()
@@ -236,7 +242,7 @@ class TaskAgnosticReplay(Strategy):
 
     name = "er-ta"
 
-    def sample_batch(self, batch_size: int) -> Batch:
+    def draw_rows(self, batch_size: int) -> ReplayDraws:
         expected_recent = batch_size * (1.0 - self.config.replay_cap)
         n_recent = math.floor(expected_recent)
         if torch.rand((), generator=self.generator).item() < expected_recent - n_recent:
@@ -244,12 +250,11 @@ class TaskAgnosticReplay(Strategy):
         parts = []
         store = self.store_
         if n_recent > 0:
-            rows = store.sample_recent_rows(n_recent, self.config.recent_steps, self.generator)
-            parts.append(store.gather(rows, self.history_length, self.include_task))
+            recent = store.sample_recent_rows(n_recent, self.config.recent_steps, self.generator)
+            parts.append((store, recent))
         if n_recent < batch_size:
-            rows = store.sample_rows(batch_size - n_recent, self.generator)
-            parts.append(store.gather(rows, self.history_length, self.include_task))
-        return Batch.cat(parts)
+            parts.append((store, store.sample_rows(batch_size - n_recent, self.generator)))
+        return self._draws(parts)
 
 
 STRATEGIES: dict[str, type[Strategy]] = {

@@ -445,4 +445,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &gru_backward, "fused GRU layer, backward");
   m.def("parallel_threads", &parallel_threads, "threads the kernel's parallel_for runs on");
   m.def("replay_gather", &replay_gather, "a replay batch with its history windows (windows.cpp)");
+  m.def("replay_gather_members", &replay_gather_members,
+        "a population's replay batches with their history windows, in one call (windows.cpp)");
 }

@@ -25,6 +25,109 @@ void check_column(const Tensor& t, at::ScalarType type, int64_t size, const char
 
 }  // namespace
 
+namespace {
+
+// One replay store's columns (see replay_gather), checked.
+struct Store {
+  const float* table;
+  const int32_t* next_src;
+  const int32_t* prev_src;
+  const int32_t* episode;
+  const int32_t* step;
+  const bool* terminated;
+  const int32_t* task;
+  int64_t rows, columns, capacity;
+};
+
+Store store_of(const Tensor& rows, const Tensor& next_src, const Tensor& prev_src,
+               const Tensor& episode, const Tensor& step, const Tensor& terminated,
+               const Tensor& task, int64_t obs_dim) {
+  TORCH_CHECK(rows.device().is_cpu() && rows.scalar_type() == at::kFloat && rows.dim() == 2 &&
+                  rows.is_contiguous(),
+              "replay gather: rows must be a contiguous [R, C] float32 CPU tensor");
+  const int64_t R = rows.size(0), C = rows.size(1), cap = episode.size(0);
+  TORCH_CHECK(0 < obs_dim && obs_dim < C && 0 < cap && cap < R, "replay gather: bad sizes");
+  check_column(next_src, at::kInt, cap, "next_src");
+  check_column(prev_src, at::kInt, cap, "prev_src");
+  check_column(episode, at::kInt, cap, "episode");
+  check_column(step, at::kInt, cap, "step");
+  check_column(terminated, at::kBool, cap, "terminated");
+  check_column(task, at::kInt, cap, "task");
+  return {rows.data_ptr<float>(), next_src.data_ptr<int32_t>(), prev_src.data_ptr<int32_t>(),
+          episode.data_ptr<int32_t>(), step.data_ptr<int32_t>(), terminated.data_ptr<bool>(),
+          task.data_ptr<int32_t>(), R, C, cap};
+}
+
+const int64_t* sampled_rows(const Tensor& sampled) {
+  TORCH_CHECK(sampled.device().is_cpu() && sampled.scalar_type() == at::kLong &&
+                  sampled.dim() == 1 && sampled.is_contiguous(),
+              "replay gather: sampled rows must be a contiguous int64 CPU vector");
+  return sampled.data_ptr<int64_t>();
+}
+
+// Where sample b of a batch goes: packed [C], next_obs [O], terminated, task (or null) and, with
+// windows, the window and the next window [H, C] each (H >= h: the first H - h steps are left
+// as they are, zeros from the caller).
+struct Sample {
+  float* packed;
+  float* next_obs;
+  float* done;
+  int64_t* task;
+  float* window;
+  float* next_window;
+};
+
+// Sample j of store s into out; false if a row index is outside the store (a corrupted store).
+bool gather_sample(const Store& s, int64_t j, int64_t O, int64_t h, int64_t H, const Sample& out) {
+  const int64_t C = s.columns, cap = s.capacity;
+  if (j < 0 || j >= cap) return false;
+  const int64_t next = s.next_src[j];
+  if (next < 0 || next >= s.rows) return false;
+  std::memcpy(out.packed, s.table + j * C, C * sizeof(float));
+  std::memcpy(out.next_obs, s.table + next * C, O * sizeof(float));
+  *out.done = s.terminated[j] ? 1.0f : 0.0f;
+  if (out.task) *out.task = s.task[j];
+  if (h == 0) return true;
+  const int32_t episode_j = s.episode[j];
+  const int64_t step_j = s.step[j];
+  float* win = out.window + (H - h) * C;
+  for (int64_t p = 0; p < h; ++p) {
+    const int64_t k = h - 1 - p;
+    const int64_t r = ((j - k) % cap + cap) % cap;
+    const int64_t prev = s.prev_src[r];
+    if (prev < 0 || prev >= s.rows) return false;
+    // The mask multiplies, as in torch (x * 0 keeps a NaN and gives -0 for negative x).
+    const float valid = (s.episode[r] == episode_j && s.step[r] == step_j - k) ? 1.0f : 0.0f;
+    const float* o = s.table + r * C;
+    const float* a = s.table + prev * C;
+    float* dst = win + p * C;
+    for (int64_t c = 0; c < O; ++c) dst[c] = o[c] * valid;
+    for (int64_t c = O; c < C; ++c) dst[c] = a[c] * valid;
+  }
+  float* nwin = out.next_window + (H - h) * C;
+  std::memcpy(nwin, win + C, (h - 1) * C * sizeof(float));
+  float* newest = nwin + (h - 1) * C;
+  std::memcpy(newest, s.table + next * C, O * sizeof(float));
+  std::memcpy(newest + O, s.table + j * C + O, (C - O) * sizeof(float));
+  return true;
+}
+
+// Samples [0, B) of a part, each by gather_sample(b) (plain copies: any split over threads
+// gives the same bits; small batches run inline); false if any failed.
+template <typename F>
+bool gather_all(int64_t B, int64_t per_sample, const F& one) {
+  std::atomic<bool> bad{false};
+  const int64_t grain = std::max<int64_t>(1, 32768 / std::max<int64_t>(1, per_sample));
+  at::parallel_for(0, B, grain, [&](int64_t begin, int64_t end) {
+    for (int64_t b = begin; b < end; ++b) {
+      if (!one(b)) bad.store(true, std::memory_order_relaxed);
+    }
+  });
+  return !bad.load();
+}
+
+}  // namespace
+
 // rows: the store's [R, C] float32 table ([obs | action | reward] per ring row, then the zero
 // row and the slots); next_src, prev_src, episode, step: its int32 ring columns [capacity];
 // terminated: bool [capacity]; task: int32 [capacity]; sampled: int64 ring rows [B].
@@ -39,23 +142,11 @@ std::vector<Tensor> replay_gather(const Tensor& rows, const Tensor& next_src,
                                   const Tensor& step, const Tensor& terminated, const Tensor& task,
                                   const Tensor& sampled, int64_t history_length, int64_t obs_dim,
                                   bool with_task) {
-  TORCH_CHECK(rows.device().is_cpu() && rows.scalar_type() == at::kFloat && rows.dim() == 2 &&
-                  rows.is_contiguous(),
-              "replay gather: rows must be a contiguous [R, C] float32 CPU tensor");
-  const int64_t R = rows.size(0), C = rows.size(1), cap = episode.size(0);
-  const int64_t O = obs_dim, h = history_length;
-  TORCH_CHECK(0 < O && O < C && 0 < cap && cap < R, "replay gather: bad sizes");
-  TORCH_CHECK(h >= 0, "replay gather: negative history length");
-  check_column(next_src, at::kInt, cap, "next_src");
-  check_column(prev_src, at::kInt, cap, "prev_src");
-  check_column(episode, at::kInt, cap, "episode");
-  check_column(step, at::kInt, cap, "step");
-  check_column(terminated, at::kBool, cap, "terminated");
-  check_column(task, at::kInt, cap, "task");
-  TORCH_CHECK(sampled.device().is_cpu() && sampled.scalar_type() == at::kLong &&
-                  sampled.dim() == 1 && sampled.is_contiguous(),
-              "replay gather: sampled rows must be a contiguous int64 CPU vector");
-  const int64_t B = sampled.size(0);
+  TORCH_CHECK(history_length >= 0, "replay gather: negative history length");
+  const Store s =
+      store_of(rows, next_src, prev_src, episode, step, terminated, task, obs_dim);
+  const int64_t* js = sampled_rows(sampled);
+  const int64_t B = sampled.size(0), C = s.columns, O = obs_dim, h = history_length;
   const auto floats = rows.options();
   Tensor packed = at::empty({B, C}, floats);
   Tensor next_obs = at::empty({B, O}, floats);
@@ -63,15 +154,6 @@ std::vector<Tensor> replay_gather(const Tensor& rows, const Tensor& next_src,
   Tensor task_out = at::empty({with_task ? B : 0}, sampled.options());
   Tensor window = at::empty({h > 0 ? B : 0, h, C}, floats);
   Tensor next_window = at::empty({h > 0 ? B : 0, h, C}, floats);
-
-  const float* table = rows.data_ptr<float>();
-  const int32_t* nsrc = next_src.data_ptr<int32_t>();
-  const int32_t* psrc = prev_src.data_ptr<int32_t>();
-  const int32_t* ep = episode.data_ptr<int32_t>();
-  const int32_t* st = step.data_ptr<int32_t>();
-  const bool* term = terminated.data_ptr<bool>();
-  const int32_t* tk = task.data_ptr<int32_t>();
-  const int64_t* js = sampled.data_ptr<int64_t>();
   float* pk = packed.data_ptr<float>();
   float* no = next_obs.data_ptr<float>();
   float* dn = done.data_ptr<float>();
@@ -80,57 +162,72 @@ std::vector<Tensor> replay_gather(const Tensor& rows, const Tensor& next_src,
   float* nwin = h > 0 ? next_window.data_ptr<float>() : nullptr;
   // An index out of range (a corrupted store) stops the call after the loop, as torch's
   // index_select would, instead of reading outside the table.
-  std::atomic<bool> bad{false};
-  auto in_table = [&](int64_t r) {
-    if (r < 0 || r >= R) {
-      bad.store(true, std::memory_order_relaxed);
-      return false;
-    }
-    return true;
-  };
-  const size_t obs_bytes = O * sizeof(float), rest_bytes = (C - O) * sizeof(float);
-
-  auto one = [&](int64_t b) {
-    const int64_t j = js[b];
-    if (j < 0 || j >= cap) {
-      bad.store(true, std::memory_order_relaxed);
-      return;
-    }
-    const int64_t next = nsrc[j];
-    if (!in_table(next)) return;
-    std::memcpy(pk + b * C, table + j * C, C * sizeof(float));
-    std::memcpy(no + b * O, table + next * C, obs_bytes);
-    dn[b] = term[j] ? 1.0f : 0.0f;
-    if (to) to[b] = tk[j];
-    if (h == 0) return;
-    const int32_t episode_j = ep[j];
-    const int64_t step_j = st[j];
-    float* out = win + b * h * C;
-    for (int64_t p = 0; p < h; ++p) {
-      const int64_t k = h - 1 - p;
-      const int64_t r = ((j - k) % cap + cap) % cap;
-      const int64_t prev = psrc[r];
-      if (!in_table(prev)) return;
-      // The mask multiplies, as in torch (x * 0 keeps a NaN and gives -0 for negative x).
-      const float valid = (ep[r] == episode_j && st[r] == step_j - k) ? 1.0f : 0.0f;
-      const float* o = table + r * C;
-      const float* a = table + prev * C;
-      float* dst = out + p * C;
-      for (int64_t c = 0; c < O; ++c) dst[c] = o[c] * valid;
-      for (int64_t c = O; c < C; ++c) dst[c] = a[c] * valid;
-    }
-    float* nout = nwin + b * h * C;
-    std::memcpy(nout, out + C, (h - 1) * C * sizeof(float));
-    float* newest = nout + (h - 1) * C;
-    std::memcpy(newest, table + next * C, obs_bytes);
-    std::memcpy(newest + O, table + j * C + O, rest_bytes);
-  };
-  // Plain copies: any split over threads gives the same bits. Small batches run inline.
-  const int64_t per_sample = (2 * h + 2) * C;
-  const int64_t grain = std::max<int64_t>(1, 32768 / std::max<int64_t>(1, per_sample));
-  at::parallel_for(0, B, grain, [&](int64_t begin, int64_t end) {
-    for (int64_t b = begin; b < end; ++b) one(b);
+  const bool ok = gather_all(B, (2 * h + 2) * C, [&](int64_t b) {
+    const Sample out{pk + b * C,         no + b * O,
+                     dn + b,             to ? to + b : nullptr,
+                     win ? win + b * h * C : nullptr, nwin ? nwin + b * h * C : nullptr};
+    return gather_sample(s, js[b], O, h, h, out);
   });
-  TORCH_CHECK(!bad.load(), "replay gather: a row index is outside the store (corrupted store?)");
+  TORCH_CHECK(ok, "replay gather: a row index is outside the store (corrupted store?)");
+  return {packed, next_obs, done, task_out, window, next_window};
+}
+
+// A population's replay batches in one call: part p (the columns of a store, as replay_gather
+// takes them, and its sampled rows) is written to member[p]'s batch from sample offset[p] on,
+// with windows of history[p] steps placed at the end of the population's window_length (the
+// steps in front left zero, as the transformer's shorter windows are padded). Returns packed
+// [K, B, C], next_obs [K, B, O], terminated [K, B], task [K, B] (empty unless with_task) and the
+// windows and next windows [K, B, H, C] (empty for H = 0); samples no part writes are zeros.
+std::vector<Tensor> replay_gather_members(
+    const std::vector<Tensor>& rows, const std::vector<Tensor>& next_src,
+    const std::vector<Tensor>& prev_src, const std::vector<Tensor>& episode,
+    const std::vector<Tensor>& step, const std::vector<Tensor>& terminated,
+    const std::vector<Tensor>& task, const std::vector<Tensor>& sampled,
+    const std::vector<int64_t>& member, const std::vector<int64_t>& offset,
+    const std::vector<int64_t>& history, int64_t members, int64_t batch, int64_t window_length,
+    int64_t obs_dim, bool with_task) {
+  const size_t parts = rows.size();
+  TORCH_CHECK(parts > 0 && next_src.size() == parts && prev_src.size() == parts &&
+                  episode.size() == parts && step.size() == parts &&
+                  terminated.size() == parts && task.size() == parts &&
+                  sampled.size() == parts && member.size() == parts &&
+                  offset.size() == parts && history.size() == parts,
+              "replay gather: every part needs its store's columns, rows, member, offset and "
+              "history length");
+  const int64_t K = members, B = batch, H = window_length, O = obs_dim;
+  const int64_t C = rows[0].size(1);
+  TORCH_CHECK(K > 0 && B > 0 && H >= 0, "replay gather: bad population sizes");
+  const auto floats = rows[0].options();
+  Tensor packed = at::zeros({K, B, C}, floats);
+  Tensor next_obs = at::zeros({K, B, O}, floats);
+  Tensor done = at::zeros({K, B}, floats);
+  Tensor task_out = at::zeros({with_task ? K : 0, B}, sampled[0].options());
+  Tensor window = at::zeros({H > 0 ? K : 0, B, H, C}, floats);
+  Tensor next_window = at::zeros({H > 0 ? K : 0, B, H, C}, floats);
+  float* pk = packed.data_ptr<float>();
+  float* no = next_obs.data_ptr<float>();
+  float* dn = done.data_ptr<float>();
+  int64_t* to = with_task ? task_out.data_ptr<int64_t>() : nullptr;
+  float* win = H > 0 ? window.data_ptr<float>() : nullptr;
+  float* nwin = H > 0 ? next_window.data_ptr<float>() : nullptr;
+  bool ok = true;
+  for (size_t p = 0; p < parts; ++p) {
+    const Store s = store_of(rows[p], next_src[p], prev_src[p], episode[p], step[p],
+                             terminated[p], task[p], O);
+    TORCH_CHECK(s.columns == C, "replay gather: stores of different widths");
+    const int64_t* js = sampled_rows(sampled[p]);
+    const int64_t n = sampled[p].size(0), k = member[p], first = offset[p], h = history[p];
+    TORCH_CHECK(0 <= k && k < K && 0 <= first && first + n <= B && 0 <= h && h <= H &&
+                    (h > 0) == (H > 0),
+                "replay gather: part ", p, " does not fit the population's batch");
+    ok = ok && gather_all(n, (2 * h + 2) * C, [&](int64_t i) {
+           const int64_t b = k * B + first + i;
+           const Sample out{pk + b * C,         no + b * O,
+                            dn + b,             to ? to + b : nullptr,
+                            win ? win + b * H * C : nullptr, nwin ? nwin + b * H * C : nullptr};
+           return gather_sample(s, js[i], O, h, H, out);
+         });
+  }
+  TORCH_CHECK(ok, "replay gather: a row index is outside the store (corrupted store?)");
   return {packed, next_obs, done, task_out, window, next_window};
 }
