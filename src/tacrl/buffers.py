@@ -147,6 +147,10 @@ def _links(rows: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
     return next_ok, prev_ok
 
 
+# The store tensors the compiled gather reads, in its argument order.
+_KERNEL_COLUMNS = ("rows", "next_src", "prev_src", "episode", "step", "terminated", "task")
+
+
 @functools.cache
 def _gather_kernel() -> Any:
     """The compiled replay gathers (the module built with the fused GRU kernel, on first use:
@@ -197,8 +201,8 @@ def gather_members(
     not on the CPU (the caller then gathers each member's :meth:`ReplayDraws.batch`).
 
     Why: one gather call and one ``Batch`` per store part of each member, their concatenation
-    and the stacking of the members' fields cost about 150 us a member per update in
-    Python, a tenth of a 32-member MLP population's step."""
+    and the stacking of the members' fields cost about 130 us a member per update, a tenth
+    of a 32-member MLP population's step; this call and the members' noise draws about 45."""
     kernel = _gather_kernel()
     first = next(iter(draws.values()))
     stores = [store for d in draws.values() for store, _ in d.parts]
@@ -241,10 +245,6 @@ def gather_members(
     if first.history_length is not None:
         fields["history"], fields["next_history"] = history_out, next_history
     return fields
-
-
-# The store tensors the compiled gather reads, in its argument order.
-_KERNEL_COLUMNS = ("rows", "next_src", "prev_src", "episode", "step", "terminated", "task")
 
 
 def _take(values: Tensor, index: Tensor) -> Tensor:
