@@ -72,6 +72,23 @@ def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
         )
 
 
+def _run_recording_acting(configs: list[RunConfig]) -> tuple[list[Any], list[bool | None]]:
+    """The members' results, and after every lockstep act whether the learner acts batched
+    (None: not yet decided, before every member acts)."""
+    decisions: list[bool | None] = []
+    original = PopulationLearner.act
+
+    def act(learner: PopulationLearner, requests: dict[int, Any]) -> dict[int, torch.Tensor]:
+        actions = original(learner, requests)
+        decisions.append(learner._batched_acting)
+        return actions
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(PopulationLearner, "act", act)
+        results = run_population(configs, progress=False)
+    return results, decisions
+
+
 METHODS = [
     "er",
     "3rl",
@@ -100,17 +117,7 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     ]
     if method == "er":
         configs.append(_config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100))
-    decisions: list[bool | None] = []
-    original = PopulationLearner.act
-
-    def act(learner: PopulationLearner, requests: dict[int, Any]) -> dict[int, torch.Tensor]:
-        actions = original(learner, requests)
-        decisions.append(learner._batched_acting)
-        return actions
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(PopulationLearner, "act", act)
-        results = run_population(configs, progress=False)
+    results, decisions = _run_recording_acting(configs)
     assert True in decisions and False not in decisions
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)
@@ -287,17 +294,7 @@ def test_members_at_the_benchmark_sizes_act_batched_and_match_their_single_runs(
     configs = [_config("er", seed, **changes) for seed in range(2)]
     for cfg in configs:
         cfg.total_steps = 120
-    decisions: list[bool | None] = []
-    original = PopulationLearner.act
-
-    def act(learner: PopulationLearner, requests: dict[int, Any]) -> dict[int, torch.Tensor]:
-        actions = original(learner, requests)
-        decisions.append(learner._batched_acting)
-        return actions
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(PopulationLearner, "act", act)
-        results = run_population(configs, progress=False)
+    results, decisions = _run_recording_acting(configs)
     assert decisions and decisions[-1] is not None  # decided once every member acted
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)

@@ -77,6 +77,50 @@ struct Sample {
   float* next_window;
 };
 
+// A gather's output tensors, N samples ([N, ...]; a population's K x B as N = K * B, returned
+// as [K, B, ...]), zeros or uninitialised, and where sample n of them goes.
+struct Outputs {
+  Tensor packed, next_obs, done, task, window, next_window;
+  float *pk, *no, *dn, *win, *nwin;
+  int64_t* tk;
+  int64_t C, O, H;
+
+  Outputs(at::IntArrayRef lead, int64_t columns, int64_t obs_dim, int64_t window_length,
+          bool with_task, const at::TensorOptions& floats, const at::TensorOptions& longs,
+          bool zeroed)
+      : C(columns), O(obs_dim), H(window_length) {
+    auto make = [&](std::vector<int64_t> trailing, const at::TensorOptions& options, bool used) {
+      std::vector<int64_t> shape(lead.begin(), lead.end());
+      if (!used) shape[0] = 0;
+      shape.insert(shape.end(), trailing.begin(), trailing.end());
+      return zeroed ? at::zeros(shape, options) : at::empty(shape, options);
+    };
+    packed = make({C}, floats, true);
+    next_obs = make({O}, floats, true);
+    done = make({}, floats, true);
+    task = make({}, longs, with_task);
+    window = make({H, C}, floats, H > 0);
+    next_window = make({H, C}, floats, H > 0);
+    pk = packed.data_ptr<float>();
+    no = next_obs.data_ptr<float>();
+    dn = done.data_ptr<float>();
+    tk = with_task ? task.data_ptr<int64_t>() : nullptr;
+    win = H > 0 ? window.data_ptr<float>() : nullptr;
+    nwin = H > 0 ? next_window.data_ptr<float>() : nullptr;
+  }
+
+  Sample at(int64_t n) const {
+    return {pk + n * C,
+            no + n * O,
+            dn + n,
+            tk ? tk + n : nullptr,
+            win ? win + n * H * C : nullptr,
+            nwin ? nwin + n * H * C : nullptr};
+  }
+
+  std::vector<Tensor> list() const { return {packed, next_obs, done, task, window, next_window}; }
+};
+
 // Sample j of store s into out; false if a row index is outside the store (a corrupted store).
 bool gather_sample(const Store& s, int64_t j, int64_t O, int64_t h, int64_t H, const Sample& out) {
   const int64_t C = s.columns, cap = s.capacity;
@@ -147,29 +191,13 @@ std::vector<Tensor> replay_gather(const Tensor& rows, const Tensor& next_src,
       store_of(rows, next_src, prev_src, episode, step, terminated, task, obs_dim);
   const int64_t* js = sampled_rows(sampled);
   const int64_t B = sampled.size(0), C = s.columns, O = obs_dim, h = history_length;
-  const auto floats = rows.options();
-  Tensor packed = at::empty({B, C}, floats);
-  Tensor next_obs = at::empty({B, O}, floats);
-  Tensor done = at::empty({B}, floats);
-  Tensor task_out = at::empty({with_task ? B : 0}, sampled.options());
-  Tensor window = at::empty({h > 0 ? B : 0, h, C}, floats);
-  Tensor next_window = at::empty({h > 0 ? B : 0, h, C}, floats);
-  float* pk = packed.data_ptr<float>();
-  float* no = next_obs.data_ptr<float>();
-  float* dn = done.data_ptr<float>();
-  int64_t* to = with_task ? task_out.data_ptr<int64_t>() : nullptr;
-  float* win = h > 0 ? window.data_ptr<float>() : nullptr;
-  float* nwin = h > 0 ? next_window.data_ptr<float>() : nullptr;
+  const Outputs out({B}, C, O, h, with_task, rows.options(), sampled.options(), false);
   // An index out of range (a corrupted store) stops the call after the loop, as torch's
   // index_select would, instead of reading outside the table.
-  const bool ok = gather_all(B, (2 * h + 2) * C, [&](int64_t b) {
-    const Sample out{pk + b * C,         no + b * O,
-                     dn + b,             to ? to + b : nullptr,
-                     win ? win + b * h * C : nullptr, nwin ? nwin + b * h * C : nullptr};
-    return gather_sample(s, js[b], O, h, h, out);
-  });
+  const bool ok = gather_all(B, (2 * h + 2) * C,
+                             [&](int64_t b) { return gather_sample(s, js[b], O, h, h, out.at(b)); });
   TORCH_CHECK(ok, "replay gather: a row index is outside the store (corrupted store?)");
-  return {packed, next_obs, done, task_out, window, next_window};
+  return out.list();
 }
 
 // A population's replay batches in one call: part p (the columns of a store, as replay_gather
@@ -197,19 +225,7 @@ std::vector<Tensor> replay_gather_members(
   const int64_t K = members, B = batch, H = window_length, O = obs_dim;
   const int64_t C = rows[0].size(1);
   TORCH_CHECK(K > 0 && B > 0 && H >= 0, "replay gather: bad population sizes");
-  const auto floats = rows[0].options();
-  Tensor packed = at::zeros({K, B, C}, floats);
-  Tensor next_obs = at::zeros({K, B, O}, floats);
-  Tensor done = at::zeros({K, B}, floats);
-  Tensor task_out = at::zeros({with_task ? K : 0, B}, sampled[0].options());
-  Tensor window = at::zeros({H > 0 ? K : 0, B, H, C}, floats);
-  Tensor next_window = at::zeros({H > 0 ? K : 0, B, H, C}, floats);
-  float* pk = packed.data_ptr<float>();
-  float* no = next_obs.data_ptr<float>();
-  float* dn = done.data_ptr<float>();
-  int64_t* to = with_task ? task_out.data_ptr<int64_t>() : nullptr;
-  float* win = H > 0 ? window.data_ptr<float>() : nullptr;
-  float* nwin = H > 0 ? next_window.data_ptr<float>() : nullptr;
+  const Outputs out({K, B}, C, O, H, with_task, rows[0].options(), sampled[0].options(), true);
   bool ok = true;
   for (size_t p = 0; p < parts; ++p) {
     const Store s = store_of(rows[p], next_src[p], prev_src[p], episode[p], step[p],
@@ -221,13 +237,9 @@ std::vector<Tensor> replay_gather_members(
                     (h > 0) == (H > 0),
                 "replay gather: part ", p, " does not fit the population's batch");
     ok = ok && gather_all(n, (2 * h + 2) * C, [&](int64_t i) {
-           const int64_t b = k * B + first + i;
-           const Sample out{pk + b * C,         no + b * O,
-                            dn + b,             to ? to + b : nullptr,
-                            win ? win + b * H * C : nullptr, nwin ? nwin + b * H * C : nullptr};
-           return gather_sample(s, js[i], O, h, H, out);
+           return gather_sample(s, js[i], O, h, H, out.at(k * B + first + i));
          });
   }
   TORCH_CHECK(ok, "replay gather: a row index is outside the store (corrupted store?)");
-  return {packed, next_obs, done, task_out, window, next_window};
+  return out.list();
 }
