@@ -76,10 +76,10 @@ from tacrl.agents.sac import (
     SAC,
     AgentTable,
     Padding,
+    batch_fields,
     compiled,
     first_nonfinite,
     functional_loss,
-    loss_data,
     own_norms,
     summarise,
 )
@@ -450,26 +450,23 @@ class PopulationLearner:
         (:func:`~tacrl.buffers.gather_members`), straight into that layout; batches (and
         rows where that gather is not available) are stacked field by field."""
         K = len(self.agents)
+        counts = {k: len(b) for k, b in batches.items()}
+        fields = None
         if all(isinstance(b, ReplayDraws) for b in batches.values()):
             draws = {k: b for k, b in batches.items() if isinstance(b, ReplayDraws)}
             fields = gather_members(draws, K, B, self.history_length)
-            if fields is not None:
-                return self._with_noise(fields, {k: len(d) for k, d in draws.items()}, B)
-        return self._stack_batches(
-            {k: b.batch() if isinstance(b, ReplayDraws) else b for k, b in batches.items()}, B
-        )
-
-    def _with_noise(
-        self, fields: dict[str, Tensor], counts: dict[int, int], B: int
-    ) -> dict[str, Tensor]:
-        """``fields`` with every member's noise draws (zeros after its ``counts[k]`` samples,
-        and for members without a batch) and the samples' weights: the loss data."""
-        K, act_dim = len(self.agents), self.agents[0].act_dim
+        if fields is None:
+            fields = self._stack_batches(
+                {k: b.batch() if isinstance(b, ReplayDraws) else b for k, b in batches.items()}, B
+            )
+        # Each member's noise draws in member order, as its single run's update draws them
+        # (zeros after its samples and for members without a batch), and the samples' weights.
+        act_dim = self.agents[0].act_dim
         noise_next = torch.zeros(K, B, act_dim, device=self.device)
         noise = torch.zeros(K, B, act_dim, device=self.device)
-        for k, n in counts.items():
-            agent = self.agents[k]
-            noise_next[k, :n] = agent.draw_noise(n)  # the order of a single run's update
+        for k in sorted(counts):
+            n, agent = counts[k], self.agents[k]
+            noise_next[k, :n] = agent.draw_noise(n)
             noise[k, :n] = agent.draw_noise(n)
         fields.update(noise_next=noise_next, noise=noise)
         sizes = torch.tensor([counts.get(k, 0) for k in range(K)], device=self.device)
@@ -477,22 +474,16 @@ class PopulationLearner:
         return fields
 
     def _stack_batches(self, batches: dict[int, Batch], B: int) -> dict[str, Tensor]:
-        """:meth:`_stack` of gathered batches: one ``torch.stack`` per field over the members
-        (not a write per member and field: at K 32 that was about 300 small copies)."""
+        """The members' gathered batches as ``[K, B, ...]`` fields, each padded to ``B``
+        samples with zeros (zeros for members without a batch): one ``torch.stack`` per field
+        over the members (not a write per member and field: at K 32 that was about 300 small
+        copies)."""
         K = len(self.agents)
         columns: dict[str, list[Tensor | None]] = {}
-        counts = []
         blank: dict[str, Tensor] | None = None  # a member's zero fields, [B, ...] each
-        for k in range(K):
-            batch = batches.get(k)
-            if batch is None:
-                counts.append(0)
-                continue
+        for k, batch in sorted(batches.items()):
             n = len(batch)
-            agent = self.agents[k]
-            noise_next = agent.draw_noise(n)  # the order of a single run's update
-            noise = agent.draw_noise(n)
-            fields = loss_data(batch, None, noise_next, noise)
+            fields = batch_fields(batch)
             for name in ("history", "next_history"):
                 if name in fields:
                     fields[name] = self._padded(fields[name], True)
@@ -504,15 +495,11 @@ class PopulationLearner:
                 if n < B:
                     value = torch.cat([value, blank[name][n:]])
                 columns.setdefault(name, [None] * K)[k] = value
-            counts.append(n)
         assert blank is not None, "no member has a batch"
-        data = {
+        return {
             name: torch.stack([blank[name] if v is None else v for v in values])
             for name, values in columns.items()
         }
-        sizes = torch.tensor(counts, device=self.device)
-        data["weight"] = (torch.arange(B, device=self.device) < sizes.unsqueeze(1)).float()
-        return data
 
     def _padded(self, value: Tensor, window: bool) -> Tensor:
         """A member's ``window [..., L, D]`` with the population's history length, zero steps

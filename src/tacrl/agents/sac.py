@@ -456,25 +456,18 @@ def hyperparameters(config: SACConfig, act_dim: int) -> dict[str, float]:
     }
 
 
+def batch_fields(batch: Batch) -> dict[str, Tensor]:
+    """The batch's fields that :meth:`SACNetworks.forward` reads, by name (None left out)."""
+    names = ("obs", "action", "reward", "next_obs", "terminated", "task", "history", "next_history")
+    return {name: value for name in names if (value := getattr(batch, name)) is not None}
+
+
 def loss_data(
     batch: Batch, weight: Tensor | None, noise_next: Tensor, noise: Tensor
 ) -> dict[str, Tensor]:
     """The ``data`` argument of :meth:`SACNetworks.forward` (fields that are None left out;
     ``weight`` None: every sample is real)."""
-    data = {
-        name: value
-        for name in (
-            "obs",
-            "action",
-            "reward",
-            "next_obs",
-            "terminated",
-            "task",
-            "history",
-            "next_history",
-        )
-        if (value := getattr(batch, name)) is not None
-    }
+    data = batch_fields(batch)
     data.update(noise_next=noise_next, noise=noise)
     if weight is not None:
         data["weight"] = weight
