@@ -118,7 +118,7 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     if method == "er":
         configs.append(_config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100))
     results, decisions = _run_recording_acting(configs)
-    assert True in decisions and False not in decisions
+    assert decisions.count(True) > 0 and False not in decisions  # decided, and batched
     for cfg, result in zip(configs, results, strict=True):
         metrics, train = _solo(cfg)
         _assert_same(result.metrics, metrics)
