@@ -220,7 +220,7 @@ def gather_members(
             offset.append(start)
             history.append(d.history_length or 0)
             start += rows.shape[0]
-    store = stores[0]
+    layout = stores[0]  # every store of a population has the same columns
     packed, next_obs, terminated, task, history_out, next_history = kernel.replay_gather_members(
         *(columns[name] for name in _KERNEL_COLUMNS),
         sampled,
@@ -230,13 +230,13 @@ def gather_members(
         members,
         batch_size,
         window_length if first.history_length is not None else 0,
-        store.obs_dim,
+        layout.obs_dim,
         first.with_task,
     )
     fields = {
-        "obs": packed[..., store._obs],
-        "action": packed[..., store._act],
-        "reward": packed[..., store._rew],
+        "obs": packed[..., layout._obs],
+        "action": packed[..., layout._act],
+        "reward": packed[..., layout._rew],
         "next_obs": next_obs,
         "terminated": terminated,
     }
