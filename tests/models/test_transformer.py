@@ -111,6 +111,26 @@ def test_the_newest_step_is_never_masked() -> None:
     assert bool(torch.isfinite(z).all())
 
 
+def test_a_step_with_one_nonzero_or_nan_element_is_not_padding() -> None:
+    # Padding is the all-zero prefix: a tuple with a single nonzero (even a tiny or negative
+    # one) counts as a step, -0.0 counts as zero, and a NaN is a step whose NaN reaches the
+    # context (not masked away, so a diverged run shows).
+    torch.manual_seed(0)
+    encoder = _encoder().eval()
+    window = _windows(1, [2], torch.Generator().manual_seed(4))
+    z = encoder(None, window)
+    negative_zero = window.clone()
+    negative_zero[0, 0, 3] = -0.0
+    torch.testing.assert_close(encoder(None, negative_zero), z, rtol=0, atol=0)
+    for value in (1e-30, -2.0):
+        marked = window.clone()
+        marked[0, 0, 3] = value
+        assert not torch.equal(encoder(None, marked), z)
+    marked = window.clone()
+    marked[0, 0, 3] = float("nan")
+    assert bool(torch.isnan(encoder(None, marked)).all())
+
+
 @pytest.mark.parametrize("positional", ["learned", "sinusoidal"])
 def test_positions_are_used(positional: str) -> None:
     torch.manual_seed(0)

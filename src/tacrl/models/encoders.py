@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from tacrl.models import fused_gru
+from tacrl.models.dropout import dropout
 from tacrl.models.layers import linear
 
 
@@ -213,7 +214,9 @@ class TransformerEncoder(ContextEncoder):
       in the loss computations of an update. Acting (``SAC.act`` runs under ``no_grad``),
       evaluation and the SAC target computation are deterministic without any caller having
       to switch modes; ``eval()`` also turns it off. The reference code forgot to turn it off
-      at evaluation.
+      at evaluation. The masks come from :func:`tacrl.models.dropout.dropout` (a hashed
+      counter seeded from the global generator, where ``F.dropout`` draws every element from
+      it: six times faster on CPU, the same distribution).
     - Layers: ``nn.TransformerEncoderLayer`` (post-norm, GELU, ``batch_first``), as the
       reference, holding the parameters (names and initialisation unchanged). The forward
       pass is written out here (:meth:`_layer`): attention as products, sums and a softmax, so
@@ -300,7 +303,10 @@ class TransformerEncoder(ContextEncoder):
         stochastic = self.training and torch.is_grad_enabled()
 
         # Padding = the all-zero prefix of the window; the newest step always counts as valid.
-        nonzero = history.ne(0).any(dim=-1)  # [B, L]
+        # Whether a tuple has a nonzero (or NaN) element: the sum of its magnitudes is not 0
+        # (history.ne(0).any(-1) reduces the narrow rows of bools 2-7x slower on CPU, and a
+        # population's loss runs it on every window of every member, five times an update).
+        nonzero = history.abs().sum(dim=-1) != 0  # [B, L]
         valid = nonzero.cumsum(dim=1) > 0
         valid[:, -1] = True
 
@@ -310,7 +316,7 @@ class TransformerEncoder(ContextEncoder):
             tokens = F.pad(history, (0, self.d_model - self.tuple_dim))
         # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
         tokens = tokens + self.position[:length].flip(0)
-        tokens = F.dropout(tokens, self.dropout, training=stochastic)
+        tokens = dropout(tokens, self.dropout, stochastic)
         padding = ~valid
         layers = self.layers.layers
         for i, layer in enumerate(layers):
@@ -359,16 +365,16 @@ class TransformerEncoder(ContextEncoder):
         scores = split_heads(query, queries).unsqueeze(-2) * split_heads(key, length).unsqueeze(-3)
         scores = scores.sum(-1)
         scores = (scores / math.sqrt(head_width)).masked_fill(padding[:, None, None, :], -math.inf)
-        weights = F.dropout(scores.softmax(dim=-1), self.dropout, training=stochastic)
+        weights = dropout(scores.softmax(dim=-1), self.dropout, stochastic)
         # [B, H, n, L, 1] * [B, H, 1, L, d_head], summed over L: [B, H, n, d_head].
         mixed = (weights.unsqueeze(-1) * split_heads(value, length).unsqueeze(-3)).sum(-2)
         mixed = mixed.transpose(1, 2).reshape(batch, queries, width)
         mixed = self._linear(mixed, attention.out_proj)
-        x = _layer_norm(x + F.dropout(mixed, self.dropout, training=stochastic), layer.norm1)
+        x = _layer_norm(x + dropout(mixed, self.dropout, stochastic), layer.norm1)
         hidden = self._linear(x, layer.linear1)
-        hidden = F.dropout(F.gelu(hidden), self.dropout, training=stochastic)
+        hidden = dropout(F.gelu(hidden), self.dropout, stochastic)
         out = self._linear(hidden, layer.linear2)
-        return _layer_norm(x + F.dropout(out, self.dropout, training=stochastic), layer.norm2)
+        return _layer_norm(x + dropout(out, self.dropout, stochastic), layer.norm2)
 
 
 def _layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:

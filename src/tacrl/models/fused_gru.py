@@ -28,7 +28,8 @@ pass is itself a Function with a ``vmap`` rule. Either way a population member r
 the arithmetic it runs alone.
 
 Building: ``torch.utils.cpp_extension.load`` compiles the sources in ``kernels/`` (the GRU
-layer, and the replay window gather of :mod:`tacrl.buffers`) with the
+layer, the replay window gather of :mod:`tacrl.buffers` and the dropout masks of
+:mod:`tacrl.models.dropout`) with the
 system's C++ compiler and ``ninja`` (a dependency), about 25 s once per machine, into
 ``~/.cache/tacrl/kernels`` (``TACRL_KERNEL_CACHE`` to move it), keyed by the sources, the flags
 (which follow the CPU's vector extension, so a cache shared between different machines does
@@ -58,7 +59,7 @@ from tacrl.config import GRU_KERNELS
 from tacrl.models.layers import in_members_vmap, over_members
 
 _SOURCES = Path(__file__).with_name("kernels")
-_SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp")
+_SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp", "dropout.cpp")
 
 # Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).
 _ARCH_FLAGS = {

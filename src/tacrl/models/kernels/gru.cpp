@@ -11,6 +11,7 @@
 #include <algorithm>
 #include <vector>
 
+#include "dropout.h"
 #include "gru_cells.h"
 #include "windows.h"
 
@@ -447,4 +448,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("replay_gather", &replay_gather, "a replay batch with its history windows (windows.cpp)");
   m.def("replay_gather_members", &replay_gather_members,
         "a population's replay batches with their history windows, in one call (windows.cpp)");
+  m.def("dropout_masks", &dropout_masks, "dropout masks of a counter-based hash (dropout.cpp)");
 }

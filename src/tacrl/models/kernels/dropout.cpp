@@ -1,0 +1,55 @@
+// Dropout masks: element i of a mask is 0 with probability p, else 1 / (1 - p) (the scale
+// F.dropout applies), decided by 32 bits of SplitMix64 (Steele, Lea and Flood, 2014) of a
+// counter: word j = mix(key + (j + 1) * golden) gives elements 2j (low half) and 2j + 1 (high
+// half), key = mix(seed). A counter-based hash has no state to carry and vectorises; torch's
+// CPU bernoulli_ draws each element from its Mersenne Twister, about 7 ns an element, most of
+// a transformer loss's dropout time. tacrl.models.dropout computes the same numbers with torch
+// ops where this module cannot be built.
+#include "dropout.h"
+
+#include <cmath>
+#include <cstdint>
+
+namespace {
+
+constexpr uint64_t kGolden = 0x9E3779B97F4A7C15ull;
+
+inline uint64_t mix(uint64_t z) {
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+
+void fill_mask(float* out, int64_t numel, uint64_t seed, uint32_t threshold, float scale) {
+  const uint64_t key = mix(seed);
+  const int64_t words = numel / 2;
+  for (int64_t j = 0; j < words; ++j) {
+    const uint64_t z = mix(key + static_cast<uint64_t>(j + 1) * kGolden);
+    out[2 * j] = static_cast<uint32_t>(z) >= threshold ? scale : 0.0f;
+    out[2 * j + 1] = static_cast<uint32_t>(z >> 32) >= threshold ? scale : 0.0f;
+  }
+  if (numel % 2) {
+    const uint64_t z = mix(key + static_cast<uint64_t>(words + 1) * kGolden);
+    out[numel - 1] = static_cast<uint32_t>(z) >= threshold ? scale : 0.0f;
+  }
+}
+
+}  // namespace
+
+// seeds: [M] int64 (one mask per seed) -> [M, numel] float32 masks.
+at::Tensor dropout_masks(const at::Tensor& seeds, int64_t numel, double p) {
+  TORCH_CHECK(seeds.dim() == 1 && seeds.scalar_type() == at::kLong, "seeds must be [M] int64");
+  TORCH_CHECK(p >= 0.0 && p < 1.0, "dropout probability must be in [0, 1)");
+  const auto contiguous = seeds.contiguous();
+  const int64_t members = contiguous.size(0);
+  auto out = at::empty({members, numel}, seeds.options().dtype(at::kFloat));
+  // P(drop) = threshold / 2^32; the scale is float32's 1 / (1 - p), as F.dropout's.
+  const auto threshold = static_cast<uint32_t>(std::llround(p * 4294967296.0));
+  const float scale = 1.0f / static_cast<float>(1.0 - p);
+  const int64_t* seed = contiguous.data_ptr<int64_t>();
+  float* data = out.data_ptr<float>();
+  for (int64_t m = 0; m < members; ++m) {
+    fill_mask(data + m * numel, numel, static_cast<uint64_t>(seed[m]), threshold, scale);
+  }
+  return out;
+}
