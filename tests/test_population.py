@@ -103,13 +103,15 @@ METHODS = [
 ]
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", [*METHODS, "er-tx+dropout"])
 def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
     clipping and replay cap give exactly the numbers of the same configs run alone, acting
     through one vmap of their actors once every member acts (the products of one action are
-    each member's own matmul: ``layers._members_matmul``)."""
-    tx = {"model__tx_dropout": 0.0} if method.endswith("tx") else {}
+    each member's own matmul: ``layers._members_matmul``). Transformers without dropout and
+    with it (the default 0.1: each member's masks seeded from its own generator)."""
+    method, _, dropout = method.partition("+")
+    tx = {"model__tx_dropout": 0.0} if method.endswith("tx") and not dropout else {}
     configs = [
         _config(method, 0, **tx),
         _config(method, 1, sac__lr=3e-4, sac__tau=0.01, sac__max_grad_norm=1.0, **tx),

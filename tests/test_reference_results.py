@@ -29,8 +29,9 @@ most 2.6e-6 relative on the logged quantities, 1.6e-8 on returns. And once more 
 kind) when attention became products and sums instead of batched matmuls (faster for windows
 of a few steps): float rounding only, at most 2.4e-6 relative on the logged quantities, 1.4e-8
 on returns. The ``er-tx`` case was re-recorded (same machine kind) when dropout's masks began
-to come from a hashed counter (:mod:`tacrl.models.dropout`) instead of ``bernoulli_``: a new
-random stream, so new numbers; ``er-tx-no-dropout`` did not move.
+to come from a hashed counter (:mod:`tacrl.models.dropout`) seeded from the agent's own
+generator instead of ``bernoulli_`` on the global one: a new random stream, so new numbers;
+``er-tx-no-dropout`` did not move.
 
 Every case was re-recorded on an AVX2 EPYC (so all carry its fingerprint now) when the twin
 critic's Q-value layer became products and a sum instead of a matmul of one output column

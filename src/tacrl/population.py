@@ -41,9 +41,10 @@ rounds differently at some sizes), and acting is batched only
 where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``). Members
 with a smaller batch, narrower layers or a shorter window differ by float rounding (sums over
 padded zeros are associated differently), which is tested to stay within a stated tolerance
-over a short run. The transformer's dropout is the exception: under ``vmap`` it is drawn from
-the global RNG for all members at once, so TX members with
-``tx_dropout > 0`` are statistically, not numerically, equivalent to single runs. With
+over a short run. The transformer's dropout masks come from each member's own generator too
+(one base seed per update, :meth:`~tacrl.agents.sac.SAC.draw_dropout_seed`, and a hashed
+counter: :mod:`tacrl.models.dropout`), so TX members with ``tx_dropout > 0`` are bit-identical
+to their single runs as well. With
 ``sac.compile`` (every member or none) the population compiles ``vmap(grad(loss))``:
 deterministic, but rounded differently from the eager loss and from a compiled single run, so
 members then agree with single runs to float rounding, not bit for bit.
@@ -226,8 +227,8 @@ class PopulationLearner:
             fold_where_vmap_rounds_differently(self.template, batch_size)
             batch_members_exactly(self.template)
         self.sequential = first.config.update_order == "sequential"
-        # Transformer dropout draws inside the loss: vmap must allow (and batch) random ops.
-        randomness = "different" if first.model.encoder == "tx" else "error"
+        # Every random draw of the loss is a member's own and comes in with its data (the
+        # noise; the transformer's dropout seeds): vmap refuses any other.
         parts = ("critic", "actor") if self.sequential else ("joint",)
 
         def vmapped(
@@ -236,7 +237,7 @@ class PopulationLearner:
             # (params, target, data, hyper, frozen critic): the actor part's frozen critic is
             # each member's own in sequential order, else absent.
             frozen_dim = 0 if part == "actor" and self.sequential else None
-            return over(fn, in_dims=(0, 0, 0, 0, frozen_dim), randomness=randomness)
+            return over(fn, in_dims=(0, 0, 0, 0, frozen_dim), randomness="error")
 
         # The members' losses as one vmapped forward pass; their gradients by plain autograd
         # through it (the gradient of the sum of the members' losses gives each member's row
@@ -464,11 +465,18 @@ class PopulationLearner:
         act_dim = self.agents[0].act_dim
         noise_next = torch.zeros(K, B, act_dim, device=self.device)
         noise = torch.zeros(K, B, act_dim, device=self.device)
+        seeds: list[Tensor | None] = [None] * K
         for k in sorted(counts):
             n, agent = counts[k], self.agents[k]
             noise_next[k, :n] = agent.draw_noise(n)
             noise[k, :n] = agent.draw_noise(n)
+            seeds[k] = agent.draw_dropout_seed()
         fields.update(noise_next=noise_next, noise=noise)
+        if any(seed is not None for seed in seeds):
+            # each member's dropout seed (0 for one without a batch: its row does not move)
+            fields["dropout_seed"] = torch.stack(
+                [torch.zeros((), dtype=torch.int64) if s is None else s for s in seeds]
+            ).to(self.device)
         sizes = torch.tensor([counts.get(k, 0) for k in range(K)], device=self.device)
         fields["weight"] = (torch.arange(B, device=self.device) < sizes.unsqueeze(1)).float()
         return fields

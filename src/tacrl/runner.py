@@ -137,8 +137,9 @@ class Runner:
         torch_seed, action_seed, env_seed, eval_seed, sample_seed, policy_seed = (
             int(s) for s in np.random.SeedSequence(cfg.seed).generate_state(6)
         )
-        # The global RNG only initialises the networks (and draws transformer dropout); every
-        # draw during training comes from the run's own generators, so that the run computes
+        # The global RNG only initialises the networks (and seeds the dropout of the training
+        # diagnostics' per-sample gradients); every draw during training (transformer dropout
+        # too) comes from the run's own generators, so that the run computes
         # the same numbers alone and as a member of a population.
         torch.manual_seed(torch_seed)
         random.seed(torch_seed)

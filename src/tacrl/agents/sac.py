@@ -19,8 +19,9 @@ One implementation serves a single run and a population of runs trained in locks
 
 The agent knows nothing about tasks or buffers: it receives a :class:`~tacrl.batch.Batch` and
 reports diagnostics as (unsynchronised) tensors, which the runner reads only when it logs. Its
-random draws (the policy's Gaussian noise) come from the run's own generator, never from the
-global RNG, so an agent computes the same numbers alone and in a population.
+random draws (the policy's Gaussian noise, the base seed of an update's transformer dropout)
+come from the run's own generator, never from the global RNG, so an agent computes the same
+numbers alone and in a population.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from torch import Tensor, nn
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
 from tacrl.errors import DivergenceError
+from tacrl.models.dropout import DropoutSeeds
 from tacrl.models.functional import Rebinding
 from tacrl.models.networks import Actor, ModelSpec, TwinCritic, build_actor_critic
 
@@ -73,6 +75,8 @@ class SACNetworks(nn.Module):
         # the actor loss's frozen critic.
         self.rebinding = Rebinding(self)
         self.critic_rebinding = Rebinding(critic)
+        # The encoders whose dropout a loss seeds (the transformer's; see forward).
+        self.dropout_slots = [m for m in self.modules() if hasattr(m, "dropout_seeds")]
 
     def forward(
         self,
@@ -98,7 +102,33 @@ class SACNetworks(nn.Module):
 
         ``diagnostics=False``: only ``loss`` and ``alpha`` in the returned dict (a run builds
         the rest only on the steps it logs; the losses and gradients are the same).
+
+        ``data["dropout_seed"]`` (an int64 scalar, the agent's :meth:`SAC.draw_dropout_seed`):
+        the base seed of the loss's dropout calls (:class:`~tacrl.models.dropout.DropoutSeeds`,
+        shared by the encoders, taken in the order the calls run); absent: each call draws its
+        seed from the global generator.
         """
+        base = data.get("dropout_seed")
+        if base is None or not self.dropout_slots:
+            return self._loss(data, hyper, part, frozen_critic, diagnostics)
+        seeds = DropoutSeeds(base)
+        for encoder in self.dropout_slots:
+            encoder.dropout_seeds = seeds
+        try:
+            return self._loss(data, hyper, part, frozen_critic, diagnostics)
+        finally:
+            for encoder in self.dropout_slots:
+                encoder.dropout_seeds = None
+
+    def _loss(
+        self,
+        data: dict[str, Tensor],
+        hyper: dict[str, Tensor],
+        part: str,
+        frozen_critic: dict[str, Tensor] | None,
+        diagnostics: bool,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """:meth:`forward`'s loss, with the dropout seeds in place."""
         weight = data.get("weight")
         if weight is None:  # every sample is real: sums need no weights (x * 1 is x exactly)
             count: Tensor | float = float(data["reward"].shape[-1])
@@ -463,14 +493,21 @@ def batch_fields(batch: Batch) -> dict[str, Tensor]:
 
 
 def loss_data(
-    batch: Batch, weight: Tensor | None, noise_next: Tensor, noise: Tensor
+    batch: Batch,
+    weight: Tensor | None,
+    noise_next: Tensor,
+    noise: Tensor,
+    dropout_seed: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """The ``data`` argument of :meth:`SACNetworks.forward` (fields that are None left out;
-    ``weight`` None: every sample is real)."""
+    ``weight`` None: every sample is real; ``dropout_seed`` None: dropout seeded from the
+    global generator)."""
     data = batch_fields(batch)
     data.update(noise_next=noise_next, noise=noise)
     if weight is not None:
         data["weight"] = weight
+    if dropout_seed is not None:
+        data["dropout_seed"] = dropout_seed
     return data
 
 
@@ -692,6 +729,16 @@ class SAC:
         """``[n, A]`` standard normal draws from the agent's generator."""
         return torch.randn(n, self.act_dim, generator=self.generator, device=self.device)
 
+    def draw_dropout_seed(self) -> Tensor | None:
+        """The base seed of an update's dropout masks (an int64 scalar) from the agent's
+        generator, drawn after the update's noise; None for networks without dropout (then
+        nothing is drawn, and their random stream is the noise's alone)."""
+        if not any(encoder.stochastic for encoder in self.nets.dropout_slots):
+            return None
+        return torch.randint(
+            0, 2**62, (), dtype=torch.int64, generator=self.generator, device=self.device
+        )
+
     def update(self, batch: Batch, diagnostics: bool = True) -> dict[str, Tensor]:
         """One gradient step on critic, actor and entropy coefficient. Returns diagnostics
         (``diagnostics=False``: an empty dict, and none are computed: a run asks for them only
@@ -710,7 +757,7 @@ class SAC:
             )
         n = len(batch)
         noise_next, noise = self.draw_noise(n), self.draw_noise(n)
-        data = loss_data(batch, None, noise_next, noise)
+        data = loss_data(batch, None, noise_next, noise, self.draw_dropout_seed())
         table, layout = self.table, self.layout
         parts = ("joint",) if self.config.update_order == "joint" else ("critic", "actor")
         out: dict[str, Tensor] = {}

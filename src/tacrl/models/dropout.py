@@ -10,10 +10,14 @@ ops where it cannot be built and under transforms other than a population's vmap
 ``i`` is dropped with probability ``round(p * 2**32) / 2**32`` (``p`` to within ``1.2e-10``)
 and otherwise scaled by ``1 / (1 - p)``, as ``F.dropout`` scales it.
 
-A population's vmapped loss draws one seed per member (``vmap`` with ``randomness=
-"different"``) and makes every member's mask in one kernel call (below the vmap level,
-:func:`~tacrl.models.layers.over_members`). The same seed gives the same mask on every machine
-and path: the hash is integer arithmetic.
+Seeds: without :class:`DropoutSeeds`, each call draws one seed from the global generator, as
+``F.dropout`` draws from it. An SAC update instead draws one base seed from the agent's own
+generator (:meth:`~tacrl.agents.sac.SAC.draw_dropout_seed`) and its loss's dropout calls take
+``base + 0``, ``base + 1``, ... in the order they run (:meth:`~tacrl.agents.sac.SACNetworks.
+forward` hands the encoders one :class:`DropoutSeeds`): a population's member
+then draws exactly its single run's masks, and its vmapped loss makes every member's mask in
+one kernel call (below the vmap level, :func:`~tacrl.models.layers.over_members`). The same
+seed gives the same mask on every machine and path: the hash is integer arithmetic.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from torch._C._functorch import get_interpreter_stack
 from tacrl.models import fused_gru
 from tacrl.models.layers import in_members_vmap, over_members
 
-__all__ = ["dropout", "hash_masks"]
+__all__ = ["DropoutSeeds", "dropout", "hash_masks"]
 
 _GOLDEN = 0x9E3779B97F4A7C15
 _MIX = (0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
@@ -72,13 +76,31 @@ def _kernel_masks(seeds: Tensor, numel: int, p: float) -> Tensor:
     return fused_gru._kernel().dropout_masks(seeds, numel, p)
 
 
-def dropout(x: Tensor, p: float, training: bool) -> Tensor:
+class DropoutSeeds:
+    """The seeds of one loss's dropout calls: ``base + i`` for the ``i``-th call (``base``: an
+    int64 scalar, one member's inside a population's vmap; the hash decorrelates neighbouring
+    seeds)."""
+
+    def __init__(self, base: Tensor) -> None:
+        self.base = base
+        self.calls = 0
+
+    def next(self) -> Tensor:
+        seed = self.base + self.calls
+        self.calls += 1
+        return seed
+
+
+def dropout(x: Tensor, p: float, training: bool, seeds: DropoutSeeds | None = None) -> Tensor:
     """``x`` with each element zeroed with probability ``p`` and the others scaled by
-    ``1 / (1 - p)`` when ``training`` (else ``x`` itself), its mask decided by one seed drawn
-    from the global generator."""
+    ``1 / (1 - p)`` when ``training`` (else ``x`` itself), its mask decided by the next seed of
+    ``seeds`` (None: one seed drawn from the global generator)."""
     if not training or p == 0.0:
         return x
-    seed = torch.randint(0, 2**62, (), dtype=torch.int64, device=x.device)
+    if seeds is None:
+        seed = torch.randint(0, 2**62, (), dtype=torch.int64, device=x.device)
+    else:
+        seed = seeds.next()
     numel = x.numel()
     plain = not get_interpreter_stack()
     if (

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from tacrl.models import fused_gru
-from tacrl.models.dropout import dropout
+from tacrl.models.dropout import DropoutSeeds, dropout
 from tacrl.models.layers import linear
 
 
@@ -215,8 +215,9 @@ class TransformerEncoder(ContextEncoder):
       evaluation and the SAC target computation are deterministic without any caller having
       to switch modes; ``eval()`` also turns it off. The reference code forgot to turn it off
       at evaluation. The masks come from :func:`tacrl.models.dropout.dropout` (a hashed
-      counter seeded from the global generator, where ``F.dropout`` draws every element from
-      it: six times faster on CPU, the same distribution).
+      counter, six times faster on CPU than ``F.dropout``'s Bernoulli draws, the same
+      distribution), seeded in an SAC update from the agent's own generator
+      (``dropout_seeds``), so a population's member draws its single run's masks.
     - Layers: ``nn.TransformerEncoderLayer`` (post-norm, GELU, ``batch_first``), as the
       reference, holding the parameters (names and initialisation unchanged). The forward
       pass is written out here (:meth:`_layer`): attention as products, sums and a softmax, so
@@ -285,6 +286,9 @@ class TransformerEncoder(ContextEncoder):
         self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.output = nn.Linear(self.d_model, context_size)
         self.member_batched = False  # see layers.batch_members_exactly
+        # Set by an SAC loss (dropout.seeded): its dropout calls' seeds, from the agent's own
+        # generator; None: each call draws its seed from the global generator.
+        self.dropout_seeds: DropoutSeeds | None = None
 
     @property
     def stochastic(self) -> bool:
@@ -316,7 +320,7 @@ class TransformerEncoder(ContextEncoder):
             tokens = F.pad(history, (0, self.d_model - self.tuple_dim))
         # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
         tokens = tokens + self.position[:length].flip(0)
-        tokens = dropout(tokens, self.dropout, stochastic)
+        tokens = dropout(tokens, self.dropout, stochastic, self.dropout_seeds)
         padding = ~valid
         layers = self.layers.layers
         for i, layer in enumerate(layers):
@@ -365,16 +369,20 @@ class TransformerEncoder(ContextEncoder):
         scores = split_heads(query, queries).unsqueeze(-2) * split_heads(key, length).unsqueeze(-3)
         scores = scores.sum(-1)
         scores = (scores / math.sqrt(head_width)).masked_fill(padding[:, None, None, :], -math.inf)
-        weights = dropout(scores.softmax(dim=-1), self.dropout, stochastic)
+        weights = dropout(scores.softmax(dim=-1), self.dropout, stochastic, self.dropout_seeds)
         # [B, H, n, L, 1] * [B, H, 1, L, d_head], summed over L: [B, H, n, d_head].
         mixed = (weights.unsqueeze(-1) * split_heads(value, length).unsqueeze(-3)).sum(-2)
         mixed = mixed.transpose(1, 2).reshape(batch, queries, width)
         mixed = self._linear(mixed, attention.out_proj)
-        x = _layer_norm(x + dropout(mixed, self.dropout, stochastic), layer.norm1)
+        x = _layer_norm(
+            x + dropout(mixed, self.dropout, stochastic, self.dropout_seeds), layer.norm1
+        )
         hidden = self._linear(x, layer.linear1)
-        hidden = dropout(F.gelu(hidden), self.dropout, stochastic)
+        hidden = dropout(F.gelu(hidden), self.dropout, stochastic, self.dropout_seeds)
         out = self._linear(hidden, layer.linear2)
-        return _layer_norm(x + dropout(out, self.dropout, stochastic), layer.norm2)
+        return _layer_norm(
+            x + dropout(out, self.dropout, stochastic, self.dropout_seeds), layer.norm2
+        )
 
 
 def _layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
