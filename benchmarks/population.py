@@ -23,6 +23,9 @@ produces (``--study``).
 
     .venv/bin/python benchmarks/population.py            # the tables (about 45 minutes)
     .venv/bin/python benchmarks/population.py --quick    # a smoke run
+    # one method's rows again (after a change to it), the others kept; then its projection
+    .venv/bin/python benchmarks/population.py --retime er-tx --rows-from OLD.json --out NEW.json
+    .venv/bin/python benchmarks/population.py --study-from NEW.json
 """
 
 from __future__ import annotations
@@ -426,6 +429,47 @@ def population_row(
     }
 
 
+def retime(method: str, source: Path, out: Path) -> None:
+    """Re-time ``method``'s eager populations at dims 8 (each against the single run timed just
+    before it, as :func:`main`) and its single-run row, keeping every other measurement of
+    ``source`` (other methods, SB3, the single runs across widths, memory); the saved
+    projection is dropped (``--study-from out`` makes it)."""
+    saved = json.loads(source.read_text())
+    steps = BURNIN + 300
+    flops = update_flops(method, 8)
+    sb3 = next(
+        r["member_steps_per_s"] for r in saved["rows"] if r["method"] == "sb3" and r["dims"] == 8
+    )
+    old = [r for r in saved["rows"] if r["method"] == method and r["dims"] == 8]
+    sizes = sorted(r["K"] for r in old if isinstance(r["K"], int) and not r.get("compiled"))
+    if not sizes:
+        raise SystemExit(f"--retime: {source} has no dims-8 populations of {method!r}")
+    rows, singles = [], []
+    for size in sizes:
+        single = time_single(method, 8, steps)
+        singles.append(single)
+        n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+        rate = time_population(method, 8, size, n)
+        rows.append(population_row(method, 8, size, rate, single, sb3, flops, saved["peak_flops"]))
+        print(f"{method} K {size}: {rate:.1f} member-steps/s, x{rate / single:.2f} its single run")
+    rows.append(
+        {
+            "model": MODEL_NAMES[method],
+            "method": method,
+            "dims": 8,
+            "K": "single run",
+            "member_steps_per_s": round(float(np.median(singles)), 1),
+        }
+    )
+    kept = [
+        r
+        for r in saved["rows"]
+        if not (r["method"] == method and r["dims"] == 8 and not r.get("compiled"))
+    ]
+    saved.update(rows=kept + rows, study=None)
+    out.write_text(json.dumps(saved, indent=2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
@@ -442,7 +486,18 @@ def main() -> None:
         "--study-runs", type=int, default=82_160, help="runs to project (--study-from)"
     )
     parser.add_argument("--study-max-steps", type=int, help="step cap, as tacrl sweep's")
+    parser.add_argument(
+        "--retime",
+        metavar="METHOD",
+        help="only re-time METHOD's dims-8 rows of the --rows-from JSON (the rest kept), to --out",
+    )
+    parser.add_argument("--rows-from", type=Path, help="the earlier --out JSON (--retime)")
     args = parser.parse_args()
+    if args.retime:
+        if args.rows_from is None or args.out is None:
+            parser.error("--retime needs --rows-from and --out")
+        retime(args.retime, args.rows_from, args.out)
+        return
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
         singles = {

@@ -123,7 +123,7 @@ def _tiny_config(method: str = "3rl") -> RunConfig:
     return cfg
 
 
-@pytest.mark.parametrize("method", ["er", "3rl", "mtl"])
+@pytest.mark.parametrize("method", ["er", "3rl", "mtl", "er-tx"])
 def test_same_seed_same_numbers(method: str) -> None:
     first = Runner(_tiny_config(method), progress=False).run()
     second = Runner(_tiny_config(method), progress=False).run()
@@ -135,10 +135,12 @@ def test_same_seed_same_numbers(method: str) -> None:
     assert not first.metrics["global_return"].equals(third.metrics["global_return"])
 
 
-def test_in_process_checkpoint_resume_matches(tmp_path: Path) -> None:
-    """Resume from every checkpoint of a run: each continuation matches the reference."""
-    reference = Runner(_tiny_config(), tmp_path / "ref", progress=False).run()
-    cfg = _tiny_config()
+@pytest.mark.parametrize("method", ["3rl", "er-tx"])
+def test_in_process_checkpoint_resume_matches(tmp_path: Path, method: str) -> None:
+    """Resume from every checkpoint of a run: each continuation matches the reference (the
+    transformer's with dropout, whose seeds come from the checkpointed generator)."""
+    reference = Runner(_tiny_config(method), tmp_path / "ref", progress=False).run()
+    cfg = _tiny_config(method)
     cfg.checkpoint_every = 70
     out = tmp_path / "stepwise"
     runner = Runner(cfg, out, progress=False)
