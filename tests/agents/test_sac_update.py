@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import pytest
 import torch
 
@@ -210,6 +211,38 @@ def test_the_compiled_loss_steps_like_the_eager_one(order: str) -> None:
         eager.update(_batch(seed))
         compiled.update(_batch(seed))
     torch.testing.assert_close(_flat(compiled.nets), _flat(eager.nets), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow  # inductor compiles the transformer's loss for about two minutes
+def test_the_compiled_transformer_loss_draws_the_eager_dropout_masks() -> None:
+    """sac.compile of a transformer with dropout: the masks come from the agent's generator in
+    the traced graph too (the torch ops of the hash, no graph break), so the compiled update
+    agrees with the eager one to float rounding."""
+    from torch._dynamo.utils import counters
+
+    def agent(compile: bool) -> SAC:
+        torch.manual_seed(0)
+        cfg = SACConfig(max_grad_norm=0.0, compile=compile)
+        spec = ModelSpec("tx", "single", (16, 16), history_length=3, tx_dropout=0.1)
+        return SAC(3, 2, spec, cfg, 1)
+
+    eager, compiled = agent(False), agent(True)
+    counters.clear()
+    losses: dict[str, list[float]] = {"eager": [], "compiled": []}
+    for seed in range(2):
+        for name, trained in (("eager", eager), ("compiled", compiled)):
+            batch = _batch(seed)
+            gen = torch.Generator().manual_seed(seed)
+            batch.history = torch.randn(32, 3, 6, generator=gen)
+            batch.next_history = torch.randn(32, 3, 6, generator=gen)
+            out = trained.update(batch)
+            losses[name] += [float(out["critic_loss"]), float(out["actor_loss"])]
+    assert not counters["graph_break"]
+    # Other masks would move the losses by percents; rounding moves them by about 1e-7.
+    np.testing.assert_allclose(losses["compiled"], losses["eager"], rtol=1e-5)
+    # Adam turns the rounding of near-zero gradients into steps of up to lr: a few elements.
+    difference = (_flat(compiled.nets) - _flat(eager.nets)).abs()
+    assert float(difference.max()) < 1e-4 and float((difference > 1e-6).float().mean()) < 0.01
 
 
 @pytest.mark.parametrize("order", ["joint", "sequential"])

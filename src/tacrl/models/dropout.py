@@ -52,11 +52,13 @@ def _mix(z: Tensor) -> Tensor:
     return z ^ _shift_right(z, 31)
 
 
-def _threshold_and_scale(p: float) -> tuple[int, float]:
+def _threshold_and_scale(p: float) -> tuple[int, Tensor]:
+    """The drop threshold of 32 hash bits and the float32 scale ``1 / (1 - p)`` (a tensor:
+    reading it as a Python float would break a compiled graph)."""
     if not 0.0 <= p < 1.0:
         raise ValueError(f"dropout probability {p} is not in [0, 1)")
     scale = torch.tensor(1.0, dtype=torch.float32) / torch.tensor(1.0 - p, dtype=torch.float32)
-    return round(p * 2.0**32), float(scale)
+    return round(p * 2.0**32), scale
 
 
 def hash_masks(seeds: Tensor, numel: int, p: float) -> Tensor:
@@ -69,7 +71,7 @@ def hash_masks(seeds: Tensor, numel: int, p: float) -> Tensor:
     z = _mix(key.unsqueeze(-1) + counter)  # [M, words]
     halves = torch.stack((z & 0xFFFFFFFF, _shift_right(z, 32)), dim=-1).flatten(-2)[..., :numel]
     keep = halves >= threshold
-    return torch.where(keep, scale, 0.0).to(torch.float32)
+    return torch.where(keep, scale.to(seeds.device), 0.0)
 
 
 def _kernel_masks(seeds: Tensor, numel: int, p: float) -> Tensor:
@@ -102,14 +104,16 @@ def dropout(x: Tensor, p: float, training: bool, seeds: DropoutSeeds | None = No
     else:
         seed = seeds.next()
     numel = x.numel()
-    plain = not get_interpreter_stack()
-    if (
-        x.device.type == "cpu"
-        and not torch.compiler.is_compiling()
-        and (plain or in_members_vmap())
-        and fused_gru.available()[0]
-    ):
-        mask = over_members(lambda seeds: _kernel_masks(seeds, numel, p), seed)
-    else:
+    # Compiling: the torch ops, traced into the graph (tested first, so that Dynamo reads no
+    # interpreter stack and no cached build, which would break the graph at every call).
+    if torch.compiler.is_compiling() or x.device.type != "cpu" or not _kernel_applies():
         mask = hash_masks(seed.unsqueeze(0), numel, p).squeeze(0)
+    else:
+        mask = over_members(lambda seeds: _kernel_masks(seeds, numel, p), seed)
     return x * mask.view(x.shape)
+
+
+def _kernel_applies() -> bool:
+    """Whether the kernel makes the mask: it builds here, and the caller runs under no
+    transform or in a population's vmap (whose members' masks it makes in one call)."""
+    return (not get_interpreter_stack() or in_members_vmap()) and fused_gru.available()[0]
