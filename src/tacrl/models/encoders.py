@@ -286,8 +286,8 @@ class TransformerEncoder(ContextEncoder):
         self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.output = nn.Linear(self.d_model, context_size)
         self.member_batched = False  # see layers.batch_members_exactly
-        # Set by an SAC loss (dropout.seeded): its dropout calls' seeds, from the agent's own
-        # generator; None: each call draws its seed from the global generator.
+        # Set by SACNetworks.forward for one loss: its dropout calls' seeds, from the agent's
+        # own generator; None: each call draws its seed from the global generator.
         self.dropout_seeds: DropoutSeeds | None = None
 
     @property
@@ -320,7 +320,7 @@ class TransformerEncoder(ContextEncoder):
             tokens = F.pad(history, (0, self.d_model - self.tuple_dim))
         # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
         tokens = tokens + self.position[:length].flip(0)
-        tokens = dropout(tokens, self.dropout, stochastic, self.dropout_seeds)
+        tokens = self._dropout(tokens, stochastic)
         padding = ~valid
         layers = self.layers.layers
         for i, layer in enumerate(layers):
@@ -331,6 +331,9 @@ class TransformerEncoder(ContextEncoder):
 
     def _linear(self, x: Tensor, layer: nn.Linear) -> Tensor:
         return linear(x, layer.weight, layer.bias, self.member_batched)
+
+    def _dropout(self, x: Tensor, stochastic: bool) -> Tensor:
+        return dropout(x, self.dropout, stochastic, self.dropout_seeds)
 
     def _layer(
         self,
@@ -369,20 +372,16 @@ class TransformerEncoder(ContextEncoder):
         scores = split_heads(query, queries).unsqueeze(-2) * split_heads(key, length).unsqueeze(-3)
         scores = scores.sum(-1)
         scores = (scores / math.sqrt(head_width)).masked_fill(padding[:, None, None, :], -math.inf)
-        weights = dropout(scores.softmax(dim=-1), self.dropout, stochastic, self.dropout_seeds)
+        weights = self._dropout(scores.softmax(dim=-1), stochastic)
         # [B, H, n, L, 1] * [B, H, 1, L, d_head], summed over L: [B, H, n, d_head].
         mixed = (weights.unsqueeze(-1) * split_heads(value, length).unsqueeze(-3)).sum(-2)
         mixed = mixed.transpose(1, 2).reshape(batch, queries, width)
         mixed = self._linear(mixed, attention.out_proj)
-        x = _layer_norm(
-            x + dropout(mixed, self.dropout, stochastic, self.dropout_seeds), layer.norm1
-        )
+        x = _layer_norm(x + self._dropout(mixed, stochastic), layer.norm1)
         hidden = self._linear(x, layer.linear1)
-        hidden = dropout(F.gelu(hidden), self.dropout, stochastic, self.dropout_seeds)
+        hidden = self._dropout(F.gelu(hidden), stochastic)
         out = self._linear(hidden, layer.linear2)
-        return _layer_norm(
-            x + dropout(out, self.dropout, stochastic, self.dropout_seeds), layer.norm2
-        )
+        return _layer_norm(x + self._dropout(out, stochastic), layer.norm2)
 
 
 def _layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
