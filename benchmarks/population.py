@@ -99,6 +99,11 @@ def config(
 COMPILE_STEPS = 20
 
 
+def lockstep_steps(size: int, steps: int) -> int:
+    """Fewer lockstep steps for the largest populations (128 members): their rate is steady."""
+    return steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+
+
 def _rate(times: list[float], steps: int, members: int = 1, skip: int = 0) -> float:
     """Member-steps per second between the end of the burn-in (plus ``skip`` steps) and the
     last training step."""
@@ -448,7 +453,7 @@ def retime(method: str, source: Path, out: Path) -> None:
     for size in sizes:
         single = time_single(method, 8, steps)
         singles.append(single)
-        n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+        n = lockstep_steps(size, steps)
         rate = time_population(method, 8, size, n)
         rows.append(population_row(method, 8, size, rate, single, sb3, flops, saved["peak_flops"]))
         print(f"{method} K {size}: {rate:.1f} member-steps/s, x{rate / single:.2f} its single run")
@@ -549,8 +554,7 @@ def main() -> None:
                 # takes seconds, and the ratio is what the projection uses.
                 single = time_single(method, dims, steps)
                 singles.append(single)
-                # Fewer lockstep steps for the largest populations: the rate is steady.
-                n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+                n = lockstep_steps(size, steps)
                 rate = time_population(method, dims, size, n)
                 speedups[(method, dims)][size] = rate / single
                 rows.append(population_row(method, dims, size, rate, single, sb3, flops, peak))
@@ -569,7 +573,7 @@ def main() -> None:
             for size in {"er": (8, 32, 128), "3rl": (32,)}.get(method, ()):
                 if size not in sizes:
                     continue
-                n = steps if size < 128 else BURNIN + max(40, (steps - BURNIN) // 3)
+                n = lockstep_steps(size, steps)
                 rate = time_population(method, dims, size, n + COMPILE_STEPS, compiled=True)
                 rows.append(
                     population_row(method, dims, size, rate, single, sb3, flops, peak, True)

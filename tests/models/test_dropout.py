@@ -19,7 +19,8 @@ needs_kernel = pytest.mark.skipif(
 
 @needs_kernel
 @pytest.mark.parametrize("numel", [1, 2, 3, 64, 1001])
-@pytest.mark.parametrize("p", [0.1, 0.5, 0.9])
+# 1 - 1e-11 rounds its threshold to 2^32: every element dropped, on both paths.
+@pytest.mark.parametrize("p", [0.1, 0.5, 0.9, 1 - 1e-11])
 def test_the_kernel_masks_are_the_torch_ops_masks(numel: int, p: float) -> None:
     seeds = torch.tensor([0, 1, 7, 2**62 - 1, -5], dtype=torch.int64)
     kernel = fused_gru._kernel().dropout_masks(seeds, numel, p)

@@ -1,7 +1,8 @@
 // Dropout masks: element i of a mask is 0 with probability p, else 1 / (1 - p) (the scale
 // F.dropout applies), decided by 32 bits of SplitMix64 (Steele, Lea and Flood, 2014) of a
 // counter: word j = mix(key + (j + 1) * golden) gives elements 2j (low half) and 2j + 1 (high
-// half), key = mix(seed). A counter-based hash has no state to carry and vectorises; torch's
+// half), key = mix(seed). A counter-based hash has no state to carry (each word is a function of
+// its index), and its loop is a few integer operations an element; torch's
 // CPU bernoulli_ draws each element from its Mersenne Twister, about 7 ns an element, most of
 // a transformer loss's dropout time. tacrl.models.dropout computes the same numbers with torch
 // ops where this module cannot be built.
@@ -20,17 +21,17 @@ inline uint64_t mix(uint64_t z) {
   return z ^ (z >> 31);
 }
 
-void fill_mask(float* out, int64_t numel, uint64_t seed, uint32_t threshold, float scale) {
+void fill_mask(float* out, int64_t numel, uint64_t seed, uint64_t threshold, float scale) {
   const uint64_t key = mix(seed);
   const int64_t words = numel / 2;
   for (int64_t j = 0; j < words; ++j) {
     const uint64_t z = mix(key + static_cast<uint64_t>(j + 1) * kGolden);
-    out[2 * j] = static_cast<uint32_t>(z) >= threshold ? scale : 0.0f;
-    out[2 * j + 1] = static_cast<uint32_t>(z >> 32) >= threshold ? scale : 0.0f;
+    out[2 * j] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
+    out[2 * j + 1] = (z >> 32) >= threshold ? scale : 0.0f;
   }
   if (numel % 2) {
     const uint64_t z = mix(key + static_cast<uint64_t>(words + 1) * kGolden);
-    out[numel - 1] = static_cast<uint32_t>(z) >= threshold ? scale : 0.0f;
+    out[numel - 1] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
   }
 }
 
@@ -43,8 +44,9 @@ at::Tensor dropout_masks(const at::Tensor& seeds, int64_t numel, double p) {
   const auto contiguous = seeds.contiguous();
   const int64_t members = contiguous.size(0);
   auto out = at::empty({members, numel}, seeds.options().dtype(at::kFloat));
-  // P(drop) = threshold / 2^32; the scale is float32's 1 / (1 - p), as F.dropout's.
-  const auto threshold = static_cast<uint32_t>(std::llround(p * 4294967296.0));
+  // P(drop) = threshold / 2^32 (64 bits: p within 1.2e-10 of 1 rounds to 2^32, drop all, as
+  // the torch ops); the scale is float32's 1 / (1 - p), as F.dropout's.
+  const auto threshold = static_cast<uint64_t>(std::llround(p * 4294967296.0));
   const float scale = 1.0f / static_cast<float>(1.0 - p);
   const int64_t* seed = contiguous.data_ptr<int64_t>();
   float* data = out.data_ptr<float>();
