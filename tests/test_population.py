@@ -23,6 +23,7 @@ import pytest
 import torch
 
 from tacrl import buffers
+from tacrl.analysis.representations import collect_contexts
 from tacrl.batch import Batch
 from tacrl.cli import main
 from tacrl.config import RunConfig
@@ -149,6 +150,93 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
     first_layer = agent.actor.trunk[0].weight  # [32, in]: units 8.. are padding
     assert first_layer.shape[0] == 32 and torch.count_nonzero(first_layer[8:]) == 0
     assert torch.count_nonzero(agent.actor.trunk[2].weight[:, 8:]) == 0
+
+
+@pytest.mark.parametrize("method", ["er-mh", "er-taskid", "3rl-mh"])
+def test_members_of_fewer_tasks_run_inside_the_population(method: str) -> None:
+    """MH and TaskID members of fewer tasks than the population's (heads, one-hot columns that
+    no sample of theirs reaches) agree with their single runs to float rounding, the member
+    with the population's tasks bit for bit, and the padding stays exactly zero."""
+    configs = [
+        _config(method, 0, benchmark__num_tasks=2),  # member 0: the loss runs on its networks
+        _config(method, 1, benchmark__num_tasks=4, sac__lr=1e-3),
+        _config(method, 2, benchmark__num_tasks=3),
+    ]
+    population = Population(configs, progress=False)
+    results = population.run()
+    for index, cfg in enumerate(configs):
+        metrics, train = _solo(cfg)
+        tolerance = 0.0 if index == 1 else 1e-2
+        _assert_same(results[index].metrics, metrics, atol=tolerance)
+        _assert_same(results[index].train, train, atol=tolerance)
+    for index, cfg in enumerate(configs):
+        agent = population.runners[index].strategy.agent
+        own = cfg.benchmark.num_tasks
+        if method == "er-taskid":
+            # the one-hot is the trunks' last input: columns of tasks >= own are padding
+            actor_in = agent.actor.trunk[0].weight  # [H, obs + tasks]
+            critic_in = agent.critic.trunk[0].weight  # [E, obs + action + tasks, H]
+            assert actor_in.shape[1] == 2 + 4 and critic_in.shape[1] == 2 + 2 + 4
+            assert torch.count_nonzero(actor_in[:, 2 + own :]) == 0
+            assert torch.count_nonzero(critic_in[:, 4 + own :]) == 0
+            assert torch.count_nonzero(actor_in[:, : 2 + own]) == actor_in[:, : 2 + own].numel()
+        else:
+            actor_heads = agent.actor.head.linear  # weight [heads, H, 2A]
+            critic_heads = agent.critic.head.linear  # weight [E, heads, H]
+            assert actor_heads.weight.shape[0] == 4 and critic_heads.weight.shape[1] == 4
+            for padded in (actor_heads.weight[own:], actor_heads.bias[own:]):
+                assert torch.count_nonzero(padded) == 0
+            for padded in (critic_heads.weight[:, own:], critic_heads.bias[:, own:]):
+                assert torch.count_nonzero(padded) == 0
+            assert torch.count_nonzero(actor_heads.weight[:own]) == actor_heads.weight[:own].numel()
+
+
+def test_a_padded_member_resumes_alone_or_inside_another_padding(tmp_path: Path) -> None:
+    """Checkpoints and snapshots hold a member's networks in its own shapes (its single run's;
+    the padding is zero), so a sweep may resume a member in a population of other shapes or
+    alone: here a narrower 3RL-MH member of fewer tasks resumes as a single run, the member
+    that was the widest resumes padded inside a wider population, and both end at their
+    single runs' numbers (to float rounding); the snapshots load as a single run's actor."""
+    narrow = _config("3rl-mh", 0, model__hidden_sizes=[8, 16], benchmark__num_tasks=2)
+    wide = _config("3rl-mh", 1, model__hidden_sizes=[16, 16])
+    wider = _config("3rl-mh", 2, model__hidden_sizes=[16, 32], benchmark__num_tasks=4)
+    for cfg in (narrow, wide, wider):
+        cfg.checkpoint_every, cfg.diagnostics_every, cfg.snapshot_every = 50, 60, 100
+    dirs = [tmp_path / name for name in ("narrow", "wide", "wider")]
+    population = Population([narrow, wide], dirs[:2], progress=False)
+    done = [0]
+
+    def stop_after_130_steps(steps: int) -> None:
+        done[0] += steps
+        if done[0] == 2 * 130:  # the members stop (and checkpoint) at the end of step 131
+            population._request_stop(signal.SIGTERM)
+
+    first = population.run(stop_after_130_steps)
+    assert [r.summary["status"] for r in first] == ["interrupted", "interrupted"]
+    alone = Runner(narrow, dirs[0], resume=True, progress=False).run()
+    regrouped = Population([wide, wider], dirs[1:], progress=False, resume=[True, False]).run()
+    for result, cfg in ((alone, narrow), (regrouped[0], wide)):
+        metrics, train = _solo(cfg)
+        assert result.summary["status"] == "completed"
+        _assert_same(result.metrics, metrics, atol=1e-2)
+        _assert_same(result.train, train, atol=1e-2)
+    assert not collect_contexts(dirs[0]).empty  # builds the actor in the run's own shapes
+
+
+def test_tamh_members_must_share_their_number_of_heads() -> None:
+    """TAMH chooses among all its heads (one per task by default): padded heads would take
+    part in the choice, so members of different numbers of tasks are refused by name, and
+    members with the same ``model.num_heads`` share a population whatever their tasks."""
+    with pytest.raises(ConfigError, match=r"model\.num_heads"):
+        Population([_config("er-tamh", 0), _config("er-tamh", 1, benchmark__num_tasks=4)])
+    configs = [
+        _config("er-tamh", 0, model__num_heads=4),
+        _config("er-tamh", 1, benchmark__num_tasks=4, model__num_heads=4),
+    ]
+    results = Population(configs, progress=False).run()
+    for result, cfg in zip(results, configs, strict=True):
+        metrics, _ = _solo(cfg)
+        _assert_same(result.metrics, metrics)
 
 
 @pytest.mark.parametrize("positional", ["learned", "sinusoidal"])

@@ -83,8 +83,11 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
         _config("3rl", model__history_length=4),
         _config("er-tx", model__tx_heads=2),
         _config("er-tx", model__tx_heads=2, model__history_length=4),  # windows padded: shares
-        _config("er-taskid", benchmark__num_tasks=4),
-        _config("er-taskid", benchmark__num_tasks=8),
+        _config("er-taskid", benchmark__num_tasks=4),  # one-hots padded within a task range:
+        _config("er-taskid", benchmark__num_tasks=8),  # shares with the 4 tasks
+        _config("er-taskid", benchmark__num_tasks=16),  # a larger range: alone
+        _config("er-tamh", benchmark__num_tasks=4),  # TAMH heads are never padded: alone
+        _config("er-tamh", benchmark__num_tasks=8),
         _config("er", model__hidden_sizes=[32, 32]),
         _config("mtl"),
     ]
@@ -94,10 +97,11 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
         check_compatible(unit_configs)  # raises for an incompatible pair
     sizes = sorted(len(u.run_ids) for u in by_width)
     # er + finetuning + mtl share one (MLP, width 64), the two transformers of different
-    # history lengths one; everything else alone (the GRUs of different history lengths too).
-    assert sizes == [1, 1, 1, 1, 1, 2, 3]
+    # history lengths one, the TaskID runs of 4 and 8 tasks one; everything else alone (the
+    # GRUs of different history lengths too).
+    assert sizes == [1, 1, 1, 1, 1, 1, 2, 2, 3]
     merged = group_units(_runs(configs), configs, max_size=32, by_width=False)
-    assert sorted(len(u.run_ids) for u in merged) == [1, 1, 1, 1, 2, 4]
+    assert sorted(len(u.run_ids) for u in merged) == [1, 1, 1, 1, 1, 2, 2, 4]
     capped = group_units(_runs(configs), configs, max_size=2, by_width=False)
     assert max(len(u.run_ids) for u in capped) == 2
     assert sum(len(u.run_ids) for u in capped) == len(configs)
@@ -112,6 +116,25 @@ def test_units_hold_only_compatible_runs_and_respect_the_limits() -> None:
     compiled += [_config("3rl", sac__compile=True) for _ in range(2)]
     units = group_units(_runs(compiled), compiled, max_size=32)
     assert sorted(len(u.run_ids) for u in units) == [1, 1, 2, 3]
+
+
+def test_mh_runs_share_units_across_task_counts_only_where_their_own_leave_them_short() -> None:
+    """MH (and TaskID) runs are cut by their own number of tasks first; only the runs left
+    over share a unit with other numbers of tasks of the same range (padded to the largest),
+    and every unit is one that a population accepts."""
+    tasks = [2, 2, 2, 4, 16, 2, 256]
+    configs = [_config("er-mh", benchmark__num_tasks=t) for t in tasks]
+    units = group_units(_runs(configs), configs, max_size=2)
+    held = sorted(sorted(configs[int(r[1:])].benchmark.num_tasks for r in u.run_ids) for u in units)
+    # four runs of 2 tasks fill two units; 4 tasks is left over with no other run of its
+    # range left over; 16 and 256 are in other ranges
+    assert held == [[2, 2], [2, 2], [4], [16], [256]]
+    configs[5].benchmark.num_tasks = 8  # now one run of 2 tasks is left over, with the 4 and 8
+    units = group_units(_runs(configs), configs, max_size=2)
+    held = sorted(sorted(configs[int(r[1:])].benchmark.num_tasks for r in u.run_ids) for u in units)
+    assert held == [[2, 2], [2, 4], [8], [16], [256]]
+    for unit in units:
+        check_compatible([configs[int(r[1:])] for r in unit.run_ids])
 
 
 def test_runs_of_different_total_steps_share_units_longest_first() -> None:

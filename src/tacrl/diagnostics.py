@@ -257,15 +257,16 @@ class TrainingDiagnostics:
         self._pending, self.abs_grad_sum = None, None
         return row
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, agent: SAC) -> dict[str, Any]:
         """The running epoch's sums (checkpointed, so a resumed run records the same
-        entropies)."""
+        entropies), in the own layout of ``agent`` (the run's training agent: a population
+        member's sums are its single run's, see :meth:`SAC.state_dict`)."""
         sums = self.abs_grad_sum
-        return {"abs_grad_sum": None if sums is None else sums.cpu()}
+        return {"abs_grad_sum": None if sums is None else agent.own_row(sums).cpu()}
 
-    def load_state_dict(self, state: Mapping[str, Any], device: torch.device) -> None:
+    def load_state_dict(self, state: Mapping[str, Any], device: torch.device, agent: SAC) -> None:
         sums = state["abs_grad_sum"]
-        self.abs_grad_sum = None if sums is None else sums.to(device)
+        self.abs_grad_sum = None if sums is None else agent.padded_row(sums.to(device))
 
 
 def tail_mean(values: Iterable[float], fraction: float = TAIL_FRACTION) -> float:

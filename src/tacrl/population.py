@@ -21,9 +21,11 @@ padded with zero-weight samples, narrower layers are zero-padded units that star
 exactly zero (:class:`~tacrl.agents.sac.SAC` ``pad_to``). Transformer members may also differ
 in their history length: shorter windows get zero steps in front, which attention masks (as
 it masks the zeros in front of a window that starts before its episode), and the rows of the
-longer position table that only those steps see start and stay zero. What must be shared (the
-benchmark's observation and action sizes, the encoder and its sizes, the GRU's history length,
-the head and its number of heads, the number of hidden layers, the update order, the device,
+longer position table that only those steps see start and stay zero. Members of a TaskID or MH
+model may differ in their number of tasks (and heads): their one-hot columns and heads beyond
+their own tasks are padding that no sample reaches. What must be shared (the benchmark's
+observation and action sizes, the encoder and its sizes, the GRU's history length, the head
+and TAMH's number of heads, the number of hidden layers, the update order, the device,
 ``sac.compile``) is checked by :func:`check_compatible` with an error naming the field.
 Finished and diverged members leave the batch.
 
@@ -108,7 +110,9 @@ SHARED_FIELDS: dict[str, str] = {
     "benchmark.env_ids": "gym",
     "model.encoder": "always",
     "model.head": "always",
-    "model.num_heads": "multi-head",
+    # TAMH chooses among all its heads (padded ones would compete); MH heads are picked by the
+    # task ID, and members with fewer are padded, as are TaskID one-hots of fewer tasks.
+    "model.num_heads": "tamh",
     "model.context_size": "history",
     # The GRU runs over a window's zero padding, the transformer masks it: TX members of
     # different history lengths share a population, their windows padded to the longest.
@@ -131,7 +135,7 @@ def shared_field_applies(condition: str, config: RunConfig) -> bool:
         "always": True,
         "quadratic": config.benchmark.name == "quadratic",
         "gym": config.benchmark.name == "gym",
-        "multi-head": config.model.head in ("multi", "tamh"),
+        "tamh": config.model.head == "tamh",
         "history": config.model.encoder in ("rnn", "tx"),
         "tx": config.model.encoder == "tx",
         "rnn": config.model.encoder == "rnn",
@@ -183,13 +187,6 @@ def check_compatible(configs: Sequence[RunConfig]) -> None:
                 f"population: member {index} has model.hidden_sizes={cfg.model.hidden_sizes} "
                 f"and member 0 {first.model.hidden_sizes}; members must have the same number "
                 "of hidden layers (widths may differ)"
-            )
-        task_shaped = first.model.encoder == "taskid" or first.model.head in ("multi", "tamh")
-        if task_shaped and cfg.benchmark.num_tasks != first.benchmark.num_tasks:
-            raise ConfigError(
-                f"population: member {index} has benchmark.num_tasks={cfg.benchmark.num_tasks}"
-                f", member 0 {first.benchmark.num_tasks}; a {first.model.encoder}/"
-                f"{first.model.head} model has per-task parameters, so members must share it"
             )
 
 
@@ -582,6 +579,12 @@ class Population:
             tuple(max(sizes) for sizes in zip(*widths, strict=True)),
             max(c.model.history_length for c in resolved)
             if resolved[0].model.encoder == "tx"
+            else None,
+            max(c.benchmark.num_tasks for c in resolved)
+            if resolved[0].model.encoder == "taskid"
+            else None,
+            max(c.model.num_heads or 0 for c in resolved)
+            if resolved[0].model.head == "multi"
             else None,
         )
         self.progress = progress

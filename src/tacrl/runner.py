@@ -500,7 +500,7 @@ class Runner:
             "metrics_rows": self.metrics_rows,
             "train_rows": self.train_rows,
             "episode_rows": self.episode_rows,
-            "diagnostics": self.diagnostics.state_dict(),
+            "diagnostics": self.diagnostics.state_dict(self.strategy.agent),
         }
 
     def _save_snapshot(self) -> None:
@@ -523,7 +523,7 @@ class Runner:
             "tacrl_version": __version__,
             "step": self.step,
             "live_task": self.live_task,
-            "actors": [{k: v.clone() for k, v in a.actor.state_dict().items()} for a in unique],
+            "actors": [a.actor_state() for a in unique],  # in their own shapes
             "actor_of_task": [next(i for i, u in enumerate(unique) if u is a) for a in agents],
         }
         (self.out_dir / SNAPSHOT_DIR).mkdir(exist_ok=True)
@@ -557,7 +557,7 @@ class Runner:
         self.metrics_rows = list(state["metrics_rows"])
         self.train_rows = list(state["train_rows"])
         self.episode_rows = list(state["episode_rows"])
-        self.diagnostics.load_state_dict(state["diagnostics"], self.device)
+        self.diagnostics.load_state_dict(state["diagnostics"], self.device, self.strategy.agent)
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         self.generator.set_state(rng["sampling"])

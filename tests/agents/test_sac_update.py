@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tacrl.agents.sac import SAC, AgentTable, loss_data, sac_gradients
+from tacrl.agents.sac import SAC, AgentTable, Padding, loss_data, sac_gradients
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
 from tacrl.models import ModelSpec
@@ -264,3 +264,62 @@ def test_a_deep_copy_trains_exactly_as_its_original_and_apart_from_it(order: str
     assert torch.equal(agent.table.params, snapshot.table.params)
     assert torch.equal(agent.table.adam_v, snapshot.table.adam_v)
     assert torch.equal(agent.generator.get_state(), snapshot.generator.get_state())
+
+
+@pytest.mark.parametrize(
+    ("encoder", "head", "history"),
+    [("taskid", "multi", 1), ("rnn", "multi", 3), ("tx", "single", 3)],
+)
+def test_a_padded_agent_saves_and_loads_its_single_runs_state(
+    encoder: str, head: str, history: int
+) -> None:
+    """A padded agent's state (checkpoints) and actor state (snapshots) are those of the same
+    agent built alone, bit for bit, after updates too; that state loads into an agent of
+    other padding, whose own state is then the same again, its padding zero."""
+    spec = ModelSpec(encoder, head, (8, 16), history_length=history, tx_dropout=0.0)
+    padding = Padding((16, 16), 5 if encoder == "tx" else None, 4, 4 if head == "multi" else None)
+    other = Padding((32, 16), 4 if encoder == "tx" else None, 6, 6 if head == "multi" else None)
+    agents = []
+    for pad in (None, padding, other):
+        torch.manual_seed(0)
+        agents.append(SAC(3, 2, spec, SACConfig(), 3, pad_to=pad))
+    alone, padded, elsewhere = agents
+    batch = Batch(
+        obs=torch.randn(8, 3),
+        action=torch.rand(8, 2) * 2 - 1,
+        reward=torch.randn(8),
+        next_obs=torch.randn(8, 3),
+        terminated=torch.zeros(8),
+        task=torch.randint(0, 3, (8,)),
+        history=torch.randn(8, history, 3 + 2 + 1) if spec.needs_history else None,
+        next_history=torch.randn(8, history, 3 + 2 + 1) if spec.needs_history else None,
+    )
+
+    def same(a: dict, b: dict) -> None:
+        assert a.keys() == b.keys()
+        for key in a:
+            if isinstance(a[key], dict):
+                same(a[key], b[key])
+            elif isinstance(a[key], torch.Tensor):
+                assert torch.equal(a[key], b[key]), key
+            else:
+                assert a[key] == b[key], key
+
+    same(padded.state_dict(), alone.state_dict())
+    same(padded.actor_state(), alone.actor.state_dict())
+    alone.update(batch)
+    if encoder == "tx":  # the population's window: zero steps in front, which attention masks
+        front = torch.zeros(8, 2, 3 + 2 + 1)
+        assert batch.history is not None and batch.next_history is not None
+        batch.history = torch.cat([front, batch.history], dim=1)
+        batch.next_history = torch.cat([front, batch.next_history], dim=1)
+    padded.update(batch)
+    # to float rounding: sums over the padding associate differently (and Adam's first step
+    # moves a parameter by up to lr, 3e-4, whatever the size of its gradient)
+    rows = padded.state_dict()["row"], alone.state_dict()["row"]
+    for a, b in zip(*(row.values() for row in rows), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    elsewhere.load_state_dict(padded.state_dict())
+    same(elsewhere.state_dict(), padded.state_dict())
+    own = elsewhere.own_row(elsewhere.table.params[0])
+    assert torch.count_nonzero(elsewhere.table.params[0]) == torch.count_nonzero(own)

@@ -567,17 +567,23 @@ def functional_loss(
 @dataclass(frozen=True)
 class Padding:
     """The shapes an agent's networks are built in inside a population of mixed shapes: the
-    widest member's hidden sizes and, for a transformer, the longest history (None: the
-    model's own; a GRU's is never padded, since it runs over the padding)."""
+    widest member's hidden sizes; for a transformer, the longest history (None: the model's
+    own; a GRU's is never padded, since it runs over the padding); for a TaskID encoder, the
+    largest number of tasks (the one-hot's width); for MH heads, the largest number of heads
+    (None: the model's own; TAMH's are never padded, since it chooses among all of them)."""
 
     hidden_sizes: tuple[int, ...]
     history_length: int | None = None
+    num_tasks: int | None = None
+    num_heads: int | None = None
 
-    def fits(self, model: ModelSpec) -> bool:
-        """Whether ``model`` already has these shapes (nothing to pad)."""
-        return tuple(self.hidden_sizes) == tuple(model.hidden_sizes) and self.history_length in (
-            None,
-            model.history_length,
+    def fits(self, model: ModelSpec, num_tasks: int) -> bool:
+        """Whether ``model`` (of ``num_tasks`` tasks) already has these shapes (nothing to pad)."""
+        return (
+            tuple(self.hidden_sizes) == tuple(model.hidden_sizes)
+            and self.history_length in (None, model.history_length)
+            and self.num_tasks in (None, num_tasks)
+            and self.num_heads in (None, model.num_heads or num_tasks)
         )
 
 
@@ -607,10 +613,14 @@ class SAC:
         self.act_dim = act_dim
         self.device = torch.device(device)
         actor, critic = build_actor_critic(model, obs_dim, act_dim, num_tasks)
-        if pad_to is not None and not pad_to.fits(model):
-            actor, critic = _zero_padded(actor, critic, model, pad_to, obs_dim, act_dim, num_tasks)
         alpha = config.initial_alpha()
         log_alpha = math.log(alpha) if alpha > 0 else -math.inf
+        # A padded agent's own shapes (its single run's): what its checkpoints and snapshots
+        # hold, so that they read like a single run's and resume inside any padding.
+        self.own: OwnShapes | None = None
+        if pad_to is not None and not pad_to.fits(model, num_tasks):
+            self.own = OwnShapes.of(SACNetworks(actor, critic, log_alpha))
+            actor, critic = _zero_padded(actor, critic, model, pad_to, obs_dim, act_dim, num_tasks)
         self.nets = SACNetworks(actor, critic, log_alpha).to(self.device)
         # The loss a lone agent's update calls: the module itself, or (sac.compile) its
         # compiled forward, whose backward AOTAutograd compiles too. Compiled on first use.
@@ -811,15 +821,90 @@ class SAC:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue training exactly (its table row: networks, target,
-        Adam moments and step count)."""
-        buffers = {name: b.clone() for name, b in self.nets.named_buffers()}
-        return {"row": self.table.row_state(self.row), "buffers": buffers}
+        Adam moments and step count, and its buffers), in the agent's own shapes: a padded
+        agent's state is its single run's (the padding is zero), which an agent of the same
+        config loads inside any padding or none."""
+        row = self.table.row_state(self.row)
+        buffers = dict(self.nets.named_buffers())
+        if self.own is not None:
+            row = {name: self.own_row(value, name) for name, value in row.items()}
+            buffers = {name: _leading(b, self.own.buffers[name]) for name, b in buffers.items()}
+        buffers = {name: b.clone() for name, b in buffers.items()}  # compact copies
+        return {"row": row, "buffers": buffers, "shapes": "own"}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.table.load_row(self.row, state["row"])
+        """Load a :meth:`state_dict` (or one of a checkpoint written before states were saved
+        in their own shapes: in the shapes the agent is built in)."""
+        row, buffers = state["row"], state["buffers"]
+        own = self.own is not None and state.get("shapes") == "own"
+        if own:
+            row = {name: self.padded_row(value, name) for name, value in row.items()}
+        self.table.load_row(self.row, row)
         with torch.no_grad():
             for name, b in self.nets.named_buffers():
-                b.copy_(state["buffers"][name])
+                # the padding's part of a buffer (a longer position table) stays as built
+                saved = buffers[name]
+                (_leading(b, saved.shape) if own else b).copy_(saved)
+
+    def own_row(self, flat: Tensor, field: str = "params") -> Tensor:
+        """A row of this agent's table (``field``: ``"target"`` for a target row; a row of
+        ``adam_step`` passes as it is) in the agent's own layout (itself if not padded)."""
+        if self.own is None or field == "adam_step":
+            return flat
+        return relaid(flat, self.layout, self.own.layout, field == "target")
+
+    def padded_row(self, flat: Tensor, field: str = "params") -> Tensor:
+        """The inverse of :meth:`own_row`: an own-layout row in the table's, padding zero."""
+        if self.own is None or field == "adam_step":
+            return flat
+        return relaid(flat, self.own.layout, self.layout, field == "target")
+
+    def actor_state(self) -> dict[str, Tensor]:
+        """Copies of the actor's parameters and buffers in the agent's own shapes: the state
+        dict of its single run's actor (what snapshots keep)."""
+        state = self.actor.state_dict()
+        if self.own is None:
+            return {name: value.clone() for name, value in state.items()}
+        return {name: _leading(v, self.own.actor[name]).clone() for name, v in state.items()}
+
+
+@dataclass(frozen=True)
+class OwnShapes:
+    """A padded agent's own shapes (those of its config alone, see :class:`Padding`): the
+    table layout, the buffers of its :class:`SACNetworks` and its actor's state dict."""
+
+    layout: Layout
+    buffers: dict[str, torch.Size]
+    actor: dict[str, torch.Size]
+
+    @staticmethod
+    def of(nets: SACNetworks) -> OwnShapes:
+        return OwnShapes(
+            Layout.of(nets),
+            {name: b.shape for name, b in nets.named_buffers()},
+            {name: v.shape for name, v in nets.actor.state_dict().items()},
+        )
+
+
+def _leading(tensor: Tensor, shape: torch.Size) -> Tensor:
+    """The view of ``tensor``'s leading part of ``shape`` (where padding puts a member's own)."""
+    return tensor[tuple(slice(0, n) for n in shape)]
+
+
+def relaid(flat: Tensor, source: Layout, dest: Layout, target: bool = False) -> Tensor:
+    """A table row (``target``: a target row) of ``source``'s layout in ``dest``'s, for layouts
+    of the same parameters in other sizes (an agent padded and its own): each parameter's
+    leading part in both shapes copied, every other entry zero. Exact both ways between a
+    padded agent's layouts, whose padding is zero."""
+    views = source.target_views if target else source.views
+    out = flat.new_zeros(dest.critic_size if target else dest.size)
+    into = (dest.target_views if target else dest.views)(out)
+    for name, value in views(flat).items():
+        part = tuple(
+            slice(0, min(a, b)) for a, b in zip(value.shape, into[name].shape, strict=True)
+        )
+        into[name][part] = value[part]
+    return out
 
 
 def own_norms(step_outputs: dict[str, Tensor], part: str) -> dict[str, Tensor]:
@@ -870,7 +955,10 @@ def _zero_padded(
     them is 0 and Adam leaves them at 0. The network computes what the small one does. The
     extra rows of a learned position table (the transformer's, for ages beyond the model's
     history) are added only to the zero padding in front of the model's own window, which
-    attention masks out: they get no gradient and stay 0 too.
+    attention masks out: they get no gradient and stay 0 too. So do the extra task slots of a
+    model that reads the task ID: a TaskID one-hot's extra columns (the last of the trunks'
+    inputs) are 0 for every task the model has, and an MH head beyond its tasks is selected by
+    no sample.
     """
     if len(pad_to.hidden_sizes) != len(model.hidden_sizes) or any(
         big < small for big, small in zip(pad_to.hidden_sizes, model.hidden_sizes, strict=True)
@@ -887,13 +975,27 @@ def _zero_padded(
             f"model.history_length: {model.history_length} cannot be padded to {history} "
             "(only a transformer's, to a longer one)"
         )
+    tasks = num_tasks if pad_to.num_tasks is None else pad_to.num_tasks
+    if tasks < num_tasks:
+        raise ValueError(f"benchmark.num_tasks: {num_tasks} cannot be padded to {tasks} (fewer)")
+    heads = model.num_heads or num_tasks  # the heads a multi/tamh head has (build_actor_critic)
+    padded_heads = heads if pad_to.num_heads is None else pad_to.num_heads
+    if padded_heads != heads and (model.head != "multi" or padded_heads < heads):
+        raise ValueError(
+            f"model.num_heads: {heads} cannot be padded to {padded_heads} (only MH heads, to "
+            "more: TAMH chooses among all its heads)"
+        )
     padded_spec = dataclasses.replace(
-        model, hidden_sizes=tuple(pad_to.hidden_sizes), history_length=history
+        model,
+        hidden_sizes=tuple(pad_to.hidden_sizes),
+        history_length=history,
+        # explicit, so that padding the tasks (a TaskID one-hot) leaves the head count alone
+        num_heads=padded_heads if model.head != "single" else None,
     )
     # Built under a forked RNG: its random draws are discarded, so the global RNG is where a
     # solo run leaves it; its buffers (a sinusoidal position table) are computed in full.
     with torch.random.fork_rng(devices=[]):
-        big_actor, big_critic = build_actor_critic(padded_spec, obs_dim, act_dim, num_tasks)
+        big_actor, big_critic = build_actor_critic(padded_spec, obs_dim, act_dim, tasks)
     for small, big in ((actor, big_actor), (critic, big_critic)):
         with torch.no_grad():
             for p_big, p_small in zip(big.parameters(), small.parameters(), strict=True):

@@ -224,26 +224,40 @@ def model_family(config: RunConfig) -> str:
     return encoder if encoder in ("rnn", "tx") else "mlp"
 
 
+# TaskID and MH members of fewer tasks than their population's are padded to its number of
+# tasks (heads), which costs: a population of 16 ER-MH members ran 1.1x slower with 8 heads than
+# with 2, 1.9x with 32 and 1.6x with 64 (benchmarks/README.md, eighteenth session). Such runs
+# share a population only within one of these ranges of task counts (upper bounds).
+TASK_BINS = (8, 32, 256)
+
+
+def task_bin(num_tasks: int) -> int:
+    """The upper bound of the :data:`TASK_BINS` range of ``num_tasks`` (itself beyond them)."""
+    return next((bound for bound in TASK_BINS if num_tasks <= bound), num_tasks)
+
+
 def population_key(
     config: RunConfig, by_width: bool = True, by_steps: bool = False
 ) -> tuple[Any, ...]:
     """Runs with equal keys can share a population (:func:`tacrl.population.check_compatible`
-    accepts them): the shared fields, the number of hidden layers and the number of tasks for
-    models with per-task parameters. With ``by_width`` the hidden widths too: padding narrower
-    members to the widest costs compute, and the paper's study projects cheaper grouped by
-    width (``benchmarks/README.md``). With ``by_steps`` the total steps too, so that no member
-    finishes before the others; without, a finished member leaves the batch and the others go
-    on, and the populations are larger (the paper's study: 71% of its runs in populations of
-    32, against 17% by total steps) and cheaper (``benchmarks/README.md``, fifteenth
-    session)."""
+    accepts them): the shared fields, the number of hidden layers, TAMH's number of tasks
+    and, for TaskID and MH models, its range in :data:`TASK_BINS`. With ``by_width`` the
+    hidden widths too: padding narrower members to the widest costs compute, and the paper's
+    study projects cheaper grouped by width (``benchmarks/README.md``). With ``by_steps`` the
+    total steps too, so that no member finishes before the others; without, a finished member
+    leaves the batch and the others go on, and the populations are larger (the paper's study:
+    71% of its runs in populations of 32, against 17% by total steps) and cheaper
+    (``benchmarks/README.md``, fifteenth session)."""
     key: list[Any] = [
         (path, repr(get_field(config, path)))
         for path, condition in SHARED_FIELDS.items()
         if shared_field_applies(condition, config)
     ]
     key.append(("layers", len(config.model.hidden_sizes)))
-    if config.model.encoder == "taskid" or config.model.head in ("multi", "tamh"):
+    if config.model.head == "tamh":  # its heads, one per task by default, are never padded
         key.append(("num_tasks", config.benchmark.num_tasks))
+    elif config.model.encoder == "taskid" or config.model.head == "multi":
+        key.append(("tasks_up_to", task_bin(config.benchmark.num_tasks)))
     if by_steps:
         key.append(("total_steps", config.total_steps))
     if by_width:
@@ -282,36 +296,62 @@ def group_units(
     unit finish close together), then by width and batch, so that padding stays small; the
     largest units first, so the longest work starts first. Once a unit's shorter runs have
     finished, its longest go on alone if fewer than the family's minimum population are left
-    (``Population(solo_below=...)``, which the worker passes)."""
+    (``Population(solo_below=...)``, which the worker passes).
+
+    TaskID and MH runs are cut by their exact number of tasks first; only the runs left over
+    (fewer than ``max_size`` of a number of tasks) share units across the numbers of tasks of
+    a :data:`TASK_BINS` range, padded to the largest: padding then fills units that would
+    otherwise be small, and costs nothing where a number of tasks fills whole units."""
     if max_size < 1:
         raise ConfigError(f"population-size: must be >= 1, got {max_size}")
     groups: dict[tuple, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
     for run, config in zip(runs, configs, strict=True):
         groups[population_key(config, by_width, by_steps)].append((run, config))
-    units: list[Unit] = []
+    units: list[list[tuple[PlannedRun, RunConfig]]] = []
     for members in groups.values():
-        members.sort(
-            key=lambda m: (
-                -m[1].total_steps,
-                m[1].model.hidden_sizes,
-                m[1].sac.batch_size,
-                m[0].index,
-            )
-        )
         # A population cannot compile the fused GRU kernel's loss: such runs are units of one.
         size = 1 if compiles_fused_gru(members[0][1]) else max_size
-        current: list[tuple[PlannedRun, RunConfig]] = []
-        used = 0
+        model = members[0][1].model
+        if model.encoder != "taskid" and model.head != "multi":
+            units += _cut(members, size, memory_bytes)
+            continue
+        by_tasks: dict[int, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
         for member in members:
-            cost = replay_bytes(member[1])
-            if current and (len(current) >= size or used + cost > memory_bytes):
-                units.append(_unit(current))
-                current, used = [], 0
-            current.append(member)
-            used += cost
-        if current:
-            units.append(_unit(current))
-    units.sort(key=lambda u: (-u.total_steps, u.unit_id))
+            by_tasks[member[1].benchmark.num_tasks].append(member)
+        left_over: list[tuple[PlannedRun, RunConfig]] = []
+        for same_tasks in by_tasks.values():
+            cut = _cut(same_tasks, size, memory_bytes)
+            if len(cut[-1]) < size:
+                left_over += cut.pop()
+            units += cut
+        if left_over:
+            units += _cut(left_over, size, memory_bytes)
+    made = [_unit(members) for members in units]
+    made.sort(key=lambda u: (-u.total_steps, u.unit_id))
+    return made
+
+
+def _cut(
+    members: list[tuple[PlannedRun, RunConfig]], size: int, memory_bytes: float
+) -> list[list[tuple[PlannedRun, RunConfig]]]:
+    """``members`` sorted longest first (then by width and batch) and cut into units of at
+    most ``size`` runs and ``memory_bytes`` of replay."""
+    members = sorted(
+        members,
+        key=lambda m: (-m[1].total_steps, m[1].model.hidden_sizes, m[1].sac.batch_size, m[0].index),
+    )
+    units: list[list[tuple[PlannedRun, RunConfig]]] = []
+    current: list[tuple[PlannedRun, RunConfig]] = []
+    used = 0
+    for member in members:
+        cost = replay_bytes(member[1])
+        if current and (len(current) >= size or used + cost > memory_bytes):
+            units.append(current)
+            current, used = [], 0
+        current.append(member)
+        used += cost
+    if current:
+        units.append(current)
     return units
 
 
