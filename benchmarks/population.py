@@ -19,13 +19,17 @@ construction, warm-up and the final evaluation are excluded alike for every impl
 Also reported: the update's matmul FLOPs (``torch.utils.flop_counter``) per second against this
 machine's measured sgemm peak (same invocation), bytes of state per member, and the projected
 cost of the paper's synthetic study from populations that grouping sampled paper configs
-produces (``--study``).
+produces (``--study``), with the measured slowdown of models whose networks grow with the number
+of tasks (``--task-costs``).
 
     .venv/bin/python benchmarks/population.py            # the tables (about 45 minutes)
     .venv/bin/python benchmarks/population.py --quick    # a smoke run
     # one method's rows again (after a change to it), the others kept; then its projection
     .venv/bin/python benchmarks/population.py --retime er-tx --rows-from OLD.json --out NEW.json
     .venv/bin/python benchmarks/population.py --study-from NEW.json
+    # how populations slow with their number of tasks (TaskID, MH, TAMH; or one kind, as
+    # --task-costs tamh), the rest kept
+    .venv/bin/python benchmarks/population.py --task-costs --rows-from OLD.json --out NEW.json
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ import json
 import os
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -79,13 +83,21 @@ def _clocked(benchmark: Benchmark, times: list[float]) -> Benchmark:
 
 
 def config(
-    method: str, dims: int, seed: int, steps: int, hidden: int = 64, compiled: bool = False
+    method: str,
+    dims: int,
+    seed: int,
+    steps: int,
+    hidden: int = 64,
+    compiled: bool = False,
+    num_tasks: int = 2,
+    num_heads: int | None = None,
 ) -> RunConfig:
     cfg = RunConfig(method=method, total_steps=steps, seed=seed, torch_threads=1)
     cfg.sac.compile = compiled
     if compiled and method == "3rl":
         cfg.model.gru_kernel = "python"  # a population cannot compile the fused kernel
-    cfg.benchmark.num_tasks, cfg.benchmark.dims = 2, dims
+    cfg.benchmark.num_tasks, cfg.benchmark.dims = num_tasks, dims
+    cfg.model.num_heads = num_heads
     cfg.model.hidden_sizes = [hidden, hidden]
     cfg.model.history_length = 8
     cfg.sac.batch_size = 128
@@ -119,8 +131,11 @@ def time_single(method: str, dims: int, steps: int, hidden: int = 64) -> float:
     return _rate(times, steps)
 
 
-def time_population(method: str, dims: int, size: int, steps: int, compiled: bool = False) -> float:
-    configs = [config(method, dims, s, steps, compiled=compiled) for s in range(size)]
+def time_population(
+    method: str, dims: int, size: int, steps: int, compiled: bool = False, **tasks: int
+) -> float:
+    """Member-steps/s of a population of ``size`` (``tasks``: ``num_tasks``, ``num_heads``)."""
+    configs = [config(method, dims, s, steps, compiled=compiled, **tasks) for s in range(size)]
     population = Population(configs, progress=False)
     clocks: list[list[float]] = []
     for runner in population.runners.values():
@@ -216,7 +231,67 @@ def member_bytes(method: str, dims: int, buffer_size: int) -> dict[str, int]:
     return {"agent": table, "replay": stores, "total": table + stores}
 
 
+# --- networks that grow with the number of tasks -------------------------------------------
+
+# The models whose networks grow with the number of tasks, by how they grow: the method timed
+# and how its count is set. MH and TAMH heads by ``model.num_heads`` on 2 tasks, so that the
+# timing is of the networks, not of task switches; a TaskID one-hot by the number of tasks.
+TASK_KINDS = {
+    "mh": ("er-mh", "num_heads"),
+    "tamh": ("er-tamh", "num_heads"),
+    "rnn-mh": ("3rl-mh", "num_heads"),
+    "taskid": ("er-taskid", "num_tasks"),
+}
+TASK_COUNTS = (8, 32, 64, 256)
+TASK_POPULATION = 16  # about the study's mean population size
+TASK_ROUNDS = 3
+
+
+def task_kind(config: RunConfig) -> str | None:
+    """The :data:`TASK_KINDS` entry that prices ``config``'s networks (None: not by tasks)."""
+    model = config.model
+    if model.encoder == "taskid":
+        return "taskid"
+    if model.head == "tamh":
+        return "tamh"
+    if model.head == "multi":
+        return "rnn-mh" if model.encoder == "rnn" else "mh"
+    return None
+
+
+def time_task_slowdowns(
+    quick: bool = False, kinds: Sequence[str] = tuple(TASK_KINDS)
+) -> dict[str, dict[int, float]]:
+    """Per :data:`TASK_KINDS` entry, how much slower a population of :data:`TASK_POPULATION`
+    members (dims 8) runs with ``T`` tasks (heads) than with 2: its rate at 2 over its rate at
+    ``T``, each ``T`` timed right after its own baseline (the machine drifts), the median of
+    :data:`TASK_ROUNDS` interleaved rounds (one pair varied by up to 1.4x). A TaskID run gets
+    at least 8 steps a task, as the study's shortest runs of 256 tasks do."""
+    counts = TASK_COUNTS[:1] if quick else TASK_COUNTS
+    size = 4 if quick else TASK_POPULATION
+    ratios: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for _ in range(1 if quick else TASK_ROUNDS):
+        for kind in kinds:
+            method, field = TASK_KINDS[kind]
+            for count in counts:
+                steps = BURNIN + (40 if quick else 300)
+                if field == "num_tasks":
+                    steps = max(steps, BURNIN + 8 * count)
+                base = time_population(method, 8, size, steps)
+                rate = time_population(method, 8, size, steps, **{field: count})
+                ratios[kind][count].append(base / rate)
+                print(f"{kind} ({method}), {count} {field}: {base / rate:.2f}x", flush=True)
+    return {
+        kind: {2: 1.0, **{t: round(float(np.median(r)), 3) for t, r in by_count.items()}}
+        for kind, by_count in ratios.items()
+    }
+
+
 # --- the paper's synthetic study, grouped into populations ----------------------------------
+
+
+# Update FLOPs by model and shape, counted once per process (each count runs an update).
+_UPDATE_FLOPS: dict[tuple, float] = {}
 
 
 def project_study(
@@ -229,6 +304,7 @@ def project_study(
     spec: str = "paper-synthetic",
     max_steps: int | None = None,
     by_steps: bool = False,
+    task_slowdown: dict[str, dict[int, float]] | None = None,
 ) -> dict[str, Any]:
     """Days of one core of this machine for ``runs`` runs of a sweep spec (the paper's study by
     default): all of them sampled from the spec and grouped into populations as ``tacrl sweep``
@@ -248,8 +324,13 @@ def project_study(
     width, largest batch and longest window and ``speedup(K)`` the measured population
     speed-up of the family (interpolated in log K between the measured
     sizes that train as populations, :func:`population_sizes`); units under the family's
-    ``MIN_POPULATION`` runs train one after another (speed-up 1). An estimate: it takes the
-    speed-up to be the same at every width, and leaves out evaluation (see docs/sweeps.md).
+    ``MIN_POPULATION`` runs train one after another (speed-up 1). Models whose networks grow
+    with the number of tasks (TaskID, MH, TAMH) cost ``task_slowdown`` times more at their
+    unit's number of tasks (its largest: fewer are padded), interpolated in log tasks (None:
+    measurements from before it was measured; every unit is then priced at 2 tasks). An
+    estimate: it takes the speed-up to be the same at every width, the task slowdown of a
+    population of 16 to hold at every size and alone, and leaves out evaluation (see
+    docs/sweeps.md).
     """
     sampled = load_spec(spec).sample(runs, seed, max_steps=max_steps)  # the whole study
     planned = [PlannedRun(run_id(s.index), s.index, s.config, s.meta) for s in sampled]
@@ -268,7 +349,6 @@ def project_study(
         ratios = speedups[(method, 8)]
         sizes = population_sizes(ratios, MIN_POPULATION[family])
         speedup[family] = (np.log(sizes), np.array([ratios[k] for k in sizes]))
-    flops_cache: dict[tuple, float] = {}
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
     family_seconds: dict[str, float] = defaultdict(float)
     by_size: dict[str, list[float]] = {name: [0.0, 0] for name, _ in SIZE_BUCKETS}
@@ -283,10 +363,11 @@ def project_study(
         batch = max(c.sac.batch_size for c in members)
         history = max(c.model.history_length for c in members)  # TX windows are padded
         model = first.model
-        # An update's matmul FLOPs are linear in the batch: count them once at batch 128.
-        key = (first.method, first.benchmark.dims, hidden, history)
+        # An update's matmul FLOPs are linear in the batch: count them once at batch 128, for
+        # each model (methods of one model have the same update) and shape.
+        key = (model.encoder, model.head, first.benchmark.dims, hidden, history)
         key += (model.tx_hidden_size, model.tx_heads)
-        if key not in flops_cache:
+        if key not in _UPDATE_FLOPS:
             extra = (
                 {
                     "tx_hidden_size": model.tx_hidden_size,
@@ -296,7 +377,7 @@ def project_study(
                 if model.encoder == "tx"
                 else {}
             )
-            flops_cache[key] = update_flops(
+            _UPDATE_FLOPS[key] = update_flops(
                 first.method,
                 first.benchmark.dims,
                 (hidden, hidden),
@@ -305,7 +386,13 @@ def project_study(
                 **extra,
             )
         c0, c1 = step_cost[family]
-        member_step = c0 + c1 * flops_cache[key] * batch / 128
+        member_step = c0 + c1 * _UPDATE_FLOPS[key] * batch / 128
+        kind = task_kind(first)
+        if task_slowdown is not None and kind is not None:
+            tasks = max(c.benchmark.num_tasks for c in members)
+            counts = sorted(task_slowdown[kind])
+            factor = [task_slowdown[kind][t] for t in counts]
+            member_step *= float(np.interp(np.log(tasks), np.log(counts), factor))
         k = len(members)
         if k >= MIN_POPULATION[family]:
             seconds = population_seconds(
@@ -349,6 +436,7 @@ def project_study(
         "cost_model": "K * (c0 + c1 * padded FLOPs) / speedup(K) per lockstep step, K the "
         "members still training",
         "tx_costed_as": families["tx"],
+        "tasks_costed": task_slowdown is not None,
         "days_by_family": {f: round(d / 86400, 1) for f, d in family_seconds.items()},
         # Where the days go by population size: days and share of the runs.
         "by_population_size": {
@@ -475,6 +563,21 @@ def retime(method: str, source: Path, out: Path) -> None:
     out.write_text(json.dumps(saved, indent=2))
 
 
+def add_task_costs(source: Path, out: Path, kinds: Sequence[str]) -> None:
+    """Measure :func:`time_task_slowdowns` of ``kinds`` into a copy of ``source``'s
+    measurements (its other kinds' kept; the saved projection dropped: ``--study-from out``
+    makes it)."""
+    unknown = sorted(set(kinds) - set(TASK_KINDS))
+    if unknown:
+        raise SystemExit(
+            f"--task-costs: unknown kind {unknown[0]!r} (valid: {', '.join(TASK_KINDS)})"
+        )
+    saved = json.loads(source.read_text())
+    slowdowns = {**saved.get("task_slowdown", {}), **time_task_slowdowns(kinds=kinds)}
+    saved.update(task_slowdown=slowdowns, study=None)
+    out.write_text(json.dumps(saved, indent=2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
@@ -496,12 +599,26 @@ def main() -> None:
         metavar="METHOD",
         help="only re-time METHOD's dims-8 rows of the --rows-from JSON (the rest kept), to --out",
     )
-    parser.add_argument("--rows-from", type=Path, help="the earlier --out JSON (--retime)")
+    parser.add_argument(
+        "--task-costs",
+        nargs="?",
+        const=",".join(TASK_KINDS),
+        metavar="KINDS",
+        help="only time how populations slow with their number of tasks (TaskID, MH, TAMH; "
+        f"KINDS: some of {','.join(TASK_KINDS)}, default all), into a copy of the --rows-from "
+        "JSON, to --out",
+    )
+    parser.add_argument(
+        "--rows-from", type=Path, help="the earlier --out JSON (--retime, --task-costs)"
+    )
     args = parser.parse_args()
-    if args.retime:
+    if args.retime or args.task_costs:
         if args.rows_from is None or args.out is None:
-            parser.error("--retime needs --rows-from and --out")
-        retime(args.retime, args.rows_from, args.out)
+            parser.error("--retime and --task-costs need --rows-from and --out")
+        if args.retime:
+            retime(args.retime, args.rows_from, args.out)
+        else:
+            add_task_costs(args.rows_from, args.out, args.task_costs.split(","))
         return
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
@@ -519,6 +636,9 @@ def main() -> None:
                 single = row.get("adjacent_single_steps_per_s", singles[key])
                 speedups[key][row["K"]] = row["member_steps_per_s"] / single
         widths = {m: {int(h): r for h, r in v.items()} for m, v in saved["single_by_width"].items()}
+        slowdowns = saved.get("task_slowdown")
+        if slowdowns is not None:  # JSON keys are strings
+            slowdowns = {kind: {int(t): x for t, x in v.items()} for kind, v in slowdowns.items()}
         for by_width, by_steps in GROUPINGS:
             study = project_study(
                 speedups,
@@ -530,6 +650,7 @@ def main() -> None:
                 args.study_spec,
                 args.study_max_steps,
                 by_steps,
+                slowdowns,
             )
             print(json.dumps(study, indent=2))
         return
@@ -600,10 +721,14 @@ def main() -> None:
             for h in (8, 16, 64, 128):
                 rounds[method][h].append(time_single(method, 8, steps, h))
     widths = {m: {h: float(np.median(r)) for h, r in by_h.items()} for m, by_h in rounds.items()}
+    slowdowns = time_task_slowdowns(args.quick)
     study = (
         None
         if args.quick
-        else [project_study(speedups, widths, 82_160, 32, 0, w, by_steps=t) for w, t in GROUPINGS]
+        else [
+            project_study(speedups, widths, 82_160, 32, 0, w, by_steps=t, task_slowdown=slowdowns)
+            for w, t in GROUPINGS
+        ]
     )
 
     print(f"sgemm peak (1 thread, 1024^3): {peak / 1e9:.1f} GFLOP/s")
@@ -637,6 +762,7 @@ def main() -> None:
                     "rows": rows,
                     "memory": memory,
                     "single_by_width": widths,
+                    "task_slowdown": slowdowns,
                     "study": study,
                 },
                 indent=2,

@@ -104,19 +104,24 @@ METHODS = [
 ]
 
 
-@pytest.mark.parametrize("method", [*METHODS, "er-tx+dropout"])
+@pytest.mark.parametrize("method", [*METHODS, "er-tx+dropout", "er-tamh+many-heads"])
 def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
     clipping and replay cap give exactly the numbers of the same configs run alone, acting
     through one vmap of their actors once every member acts (the products of one action are
     each member's own matmul: ``layers._members_matmul``). Transformers without dropout and
-    with it (the default 0.1: each member's masks seeded from its own generator)."""
-    method, _, dropout = method.partition("+")
-    tx = {"model__tx_dropout": 0.0} if method.endswith("tx") and not dropout else {}
+    with it (the default 0.1: each member's masks seeded from its own generator); TAMH with
+    more heads than ``COMPUTE_ALL_MAX_HEADS`` too (its chosen heads gathered)."""
+    method, _, variant = method.partition("+")
+    model: dict[str, Any] = {}
+    if method.endswith("tx") and variant != "dropout":
+        model["model__tx_dropout"] = 0.0
+    if variant == "many-heads":
+        model["model__num_heads"] = 40
     configs = [
-        _config(method, 0, **tx),
-        _config(method, 1, sac__lr=3e-4, sac__tau=0.01, sac__max_grad_norm=1.0, **tx),
-        _config(method, 2, sac__gamma=0.9, sac__auto_entropy=True, sac__warmup_steps=50, **tx),
+        _config(method, 0, **model),
+        _config(method, 1, sac__lr=3e-4, sac__tau=0.01, sac__max_grad_norm=1.0, **model),
+        _config(method, 2, sac__gamma=0.9, sac__auto_entropy=True, sac__warmup_steps=50, **model),
     ]
     if method == "er":
         configs.append(_config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100))

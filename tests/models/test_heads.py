@@ -234,6 +234,27 @@ def test_tamh_actor_picks_the_lowest_entropy_head_per_sample(num_heads: int) -> 
     assert len(set(chosen)) > 1  # a per-sample choice, not one head for the batch
 
 
+def test_tamh_actor_of_many_heads_has_the_gradients_of_the_all_heads_product() -> None:
+    """Beyond ``COMPUTE_ALL_MAX_HEADS`` the actor gathers the chosen heads: the gradient is
+    that of every head's output picked per sample, and no unchosen head gets any."""
+    torch.manual_seed(0)
+    head = TAMHActorHead(H, A, 64)
+    x = torch.randn(B, H, requires_grad=True)
+    mean, log_std = head(x, None)
+    (mean.sin().sum() + log_std.cos().sum()).backward()
+    fast = head.linear.weight.grad.clone(), x.grad.clone()
+    head.linear.weight.grad, x.grad = None, None
+    every = head.linear.forward_all(x)  # [B, K, 2A]
+    chosen = TAMHActorHead.choose(every[..., A:])
+    picked = every[torch.arange(B), chosen]
+    (picked[:, :A].sin().sum() + picked[:, A:].cos().sum()).backward()
+    torch.testing.assert_close(fast[0], head.linear.weight.grad)
+    torch.testing.assert_close(fast[1], x.grad)
+    unchosen = torch.ones(64, dtype=torch.bool)
+    unchosen[chosen] = False
+    assert unchosen.any() and torch.count_nonzero(fast[0][unchosen]) == 0
+
+
 def test_tamh_actor_prefers_confident_heads_on_crafted_weights() -> None:
     # Features are one-hot over K = H heads; head k's log-std is -3 when feature k is on and 0
     # otherwise, and every mean is k. So sample j must be served by head j (the reference's

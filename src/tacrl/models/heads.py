@@ -38,7 +38,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from tacrl.models.layers import EnsembleMultiLinear, EnsembleScalarLinear, MultiLinear, linear
+from tacrl.models.layers import (
+    COMPUTE_ALL_MAX_HEADS,
+    EnsembleMultiLinear,
+    EnsembleScalarLinear,
+    MultiLinear,
+    linear,
+)
 
 # Range of the policy's log-std (clamped by the actor); TAMH ranks heads on the clamped values,
 # i.e. on the entropy of the policy that would actually be executed.
@@ -195,13 +201,15 @@ class TAMHActorHead(ActorHead):
     """TAMH actor: ``K`` heads; each sample uses its most confident head (lowest entropy).
 
     ``features: [B, H]`` to ``(mean, log_std)``, each ``[B, A]``. All heads are evaluated
-    (``[B, K, 2A]``); head ``k`` is chosen for sample ``b`` when its policy has the lowest
-    entropy. The criterion is taken on the pre-tanh diagonal Gaussian, whose entropy is
-    ``sum_a log_std + const``: the entropy of the tanh-squashed policy has no closed form and its
-    correction depends on the sampled action, while the paper's criterion is the confidence of
-    the policy, which the Gaussian's spread measures. Ranking uses the clamped log-std (the
-    policy actually executed); ties go to the lowest head index. The choice is not
-    differentiated (argmin); the gradient flows into the chosen head of each sample only.
+    (``[B, K, 2A]``; beyond ``COMPUTE_ALL_MAX_HEADS`` heads only their log-stds, without
+    gradient, and the chosen heads gathered); head ``k`` is chosen for sample ``b`` when its
+    policy has the lowest entropy. The criterion is taken on the pre-tanh diagonal Gaussian,
+    whose entropy is ``sum_a log_std + const``: the entropy of the tanh-squashed policy has no
+    closed form and its correction depends on the sampled action, while the paper's criterion
+    is the confidence of the policy, which the Gaussian's spread measures. Ranking uses the
+    clamped log-std (the policy actually executed); ties go to the lowest head index. The
+    choice is not differentiated (argmin); the gradient flows into the chosen head of each
+    sample only.
 
     The reference code takes ``argmax`` of the mean log-std, i.e. the *least* confident head,
     against its own comment ("most_confident_heads"); this follows the paper's definition.
@@ -213,10 +221,18 @@ class TAMHActorHead(ActorHead):
         self.linear = MultiLinear(num_heads, hidden_dim, 2 * act_dim)
 
     def forward(self, features: Tensor, task: Tensor | None) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.linear.forward_all(features).chunk(2, dim=-1)  # [B, K, A] each
-        chosen = self.choose(log_std)
-        index = chosen.view(-1, 1, 1).expand(-1, 1, self.act_dim)
-        return mean.gather(1, index).squeeze(1), log_std.gather(1, index).squeeze(1)
+        if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
+            mean, log_std = self.linear.forward_all(features).chunk(2, dim=-1)  # [B, K, A] each
+            chosen = self.choose(log_std)
+            index = chosen.view(-1, 1, 1).expand(-1, 1, self.act_dim)
+            return mean.gather(1, index).squeeze(1), log_std.gather(1, index).squeeze(1)
+        # Many heads: the choice needs every head's log-std but no gradient, and only the
+        # chosen head's outputs are used, so the all-heads matmul is half as wide and has no
+        # backward pass, and the chosen heads are gathered (a quarter of the work at 256 heads).
+        with torch.no_grad():
+            log_stds = self.linear.forward_all(features, columns=slice(self.act_dim, None))
+        mean, log_std = self.linear.forward_gathered(features, self.choose(log_stds)).chunk(2, -1)
+        return mean, log_std
 
     @staticmethod
     def choose(log_std: Tensor) -> Tensor:

@@ -405,15 +405,19 @@ class MultiLinear(nn.Module):
         self.weight[k].uniform_(-bound, bound, generator=generator)
         self.bias[k].uniform_(-bound, bound, generator=generator)
 
-    def forward_all(self, x: Tensor) -> Tensor:
-        """``x: [B, in]`` to every head's output ``[B, K, out]`` (one GEMM)."""
+    def forward_all(self, x: Tensor, columns: slice | None = None) -> Tensor:
+        """``x: [B, in]`` to every head's output ``[B, K, out]`` (one GEMM); ``columns``: only
+        those of each head's outputs (``[B, K, len]``)."""
+        weight, bias = self.weight, self.bias
+        if columns is not None:
+            weight, bias = weight[..., columns], bias[..., columns]
         if self.member_batched and not torch.is_grad_enabled():
             # A population's acting and SAC targets: vmap's rule for addmm adds the bias after
             # the product, which at one row (an action) rounds otherwise than this addmm.
-            return over_members(self._members_forward_all, x, self.weight, self.bias)
-        flat_weight = self.weight.permute(1, 0, 2).reshape(self.in_dim, -1)  # [in, K * out]
-        out = torch.addmm(self.bias.reshape(-1), x, flat_weight)
-        return out.view(x.shape[0], self.num_heads, self.out_dim)
+            return over_members(self._members_forward_all, x, weight, bias)
+        flat_weight = weight.permute(1, 0, 2).reshape(self.in_dim, -1)  # [in, K * out]
+        out = torch.addmm(bias.reshape(-1), x, flat_weight)
+        return out.view(x.shape[0], self.num_heads, weight.shape[-1])
 
     def _members_forward_all(self, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
         """:meth:`forward_all` of every member at once (``x: [M, B, in]``, ``weight: [M, K,
@@ -421,13 +425,18 @@ class MultiLinear(nn.Module):
         members = x.shape[0]
         flat_weight = weight.permute(0, 2, 1, 3).reshape(members, self.in_dim, -1)
         out = _members_matmul(_aligned_members(x), flat_weight, bias.reshape(members, -1))
-        return out.view(members, x.shape[1], self.num_heads, self.out_dim)
+        return out.view(members, x.shape[1], self.num_heads, weight.shape[-1])
 
     def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
         """``x: [B, in]``, ``index: [B]`` (long) to ``[B, out]``: head ``index[b]`` on ``x[b]``."""
         if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
             gather_index = index.view(-1, 1, 1).expand(-1, 1, self.out_dim)
             return self.forward_all(x).gather(1, gather_index).squeeze(1)
+        return self.forward_gathered(x, index)
+
+    def forward_gathered(self, x: Tensor, index: Tensor) -> Tensor:
+        """:meth:`forward_select` by gathering each sample's head (``[B, in, out]``): no work
+        for the heads no sample picks, forward or backward."""
         weight = self.weight.index_select(0, index)  # [B, in, out]
         return (x.unsqueeze(-1) * weight).sum(1) + self.bias.index_select(0, index)
 
