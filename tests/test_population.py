@@ -73,6 +73,20 @@ def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
         )
 
 
+def _run_padded(configs: list[RunConfig], exact: int) -> Population:
+    """Run ``configs`` as one population: member ``exact`` (the population's shapes) gives its
+    single run's numbers bit for bit, the padded others to float rounding (sums over the
+    padding associate differently)."""
+    population = Population(configs, progress=False)
+    results = population.run()
+    for index, cfg in enumerate(configs):
+        metrics, train = _solo(cfg)
+        tolerance = 0.0 if index == exact else 1e-2
+        _assert_same(results[index].metrics, metrics, atol=tolerance)
+        _assert_same(results[index].train, train, atol=tolerance)
+    return population
+
+
 def _run_recording_acting(configs: list[RunConfig]) -> tuple[list[Any], list[bool | None]]:
     """The members' results, and after every lockstep act whether the learner acts batched
     (None: not yet decided, before every member acts)."""
@@ -167,13 +181,7 @@ def test_members_of_fewer_tasks_run_inside_the_population(method: str) -> None:
         _config(method, 1, benchmark__num_tasks=4, sac__lr=1e-3),
         _config(method, 2, benchmark__num_tasks=3),
     ]
-    population = Population(configs, progress=False)
-    results = population.run()
-    for index, cfg in enumerate(configs):
-        metrics, train = _solo(cfg)
-        tolerance = 0.0 if index == 1 else 1e-2
-        _assert_same(results[index].metrics, metrics, atol=tolerance)
-        _assert_same(results[index].train, train, atol=tolerance)
+    population = _run_padded(configs, exact=1)
     for index, cfg in enumerate(configs):
         agent = population.runners[index].strategy.agent
         own = cfg.benchmark.num_tasks
@@ -262,13 +270,7 @@ def test_transformer_members_of_shorter_histories_run_inside_the_population(
     ]
     for cfg in configs:
         cfg.total_steps = 160  # two tasks, a task switch and two evaluations
-    population = Population(configs, progress=False)
-    results = population.run()
-    for index, cfg in enumerate(configs):
-        metrics, train = _solo(cfg)
-        tolerance = 0.0 if index == 1 else 1e-2
-        _assert_same(results[index].metrics, metrics, atol=tolerance)
-        _assert_same(results[index].train, train, atol=tolerance)
+    population = _run_padded(configs, exact=1)
     for index, cfg in enumerate(configs):
         agent = population.runners[index].strategy.agent
         for encoder in (agent.actor.encoder, agent.critic.encoder):
