@@ -225,9 +225,11 @@ def model_family(config: RunConfig) -> str:
 
 
 # TaskID and MH members of fewer tasks than their population's are padded to its number of
-# tasks (heads), which costs: a population of 16 ER-MH members ran 1.1x slower with 8 heads than
-# with 2, 1.9x with 32 and 1.6x with 64 (benchmarks/README.md, eighteenth session). Such runs
-# share a population only within one of these ranges of task counts (upper bounds).
+# tasks (heads), which costs: a population of 16 ER-MH members ran 1.12x slower with 8 heads
+# than with 2, 1.78x with 32, 1.73x with 64 and 2.55x with 256 (benchmarks/README.md,
+# eighteenth session). Such runs share a population only within one of these ranges of task
+# counts (upper bounds). For the paper's study the choice hardly matters (682 core-days
+# projected with these, 685 without padding, 687 with one range for every count).
 TASK_BINS = (8, 32, 256)
 
 
