@@ -262,11 +262,20 @@ class TrainingDiagnostics:
         entropies), in the own layout of ``agent`` (the run's training agent: a population
         member's sums are its single run's, see :meth:`SAC.state_dict`)."""
         sums = self.abs_grad_sum
-        return {"abs_grad_sum": None if sums is None else agent.own_row(sums).cpu()}
+        return {
+            "abs_grad_sum": None if sums is None else agent.own_row(sums).cpu(),
+            "shapes": "own",
+        }
 
     def load_state_dict(self, state: Mapping[str, Any], device: torch.device, agent: SAC) -> None:
+        """Load a :meth:`state_dict` (or one written before sums were saved in the agent's own
+        layout: in the layout the agent is built in)."""
         sums = state["abs_grad_sum"]
-        self.abs_grad_sum = None if sums is None else agent.padded_row(sums.to(device))
+        if sums is not None:
+            sums = sums.to(device)
+            if state.get("shapes") == "own":
+                sums = agent.padded_row(sums)
+        self.abs_grad_sum = sums
 
 
 def tail_mean(values: Iterable[float], fraction: float = TAIL_FRACTION) -> float:
