@@ -900,10 +900,8 @@ def relaid(flat: Tensor, source: Layout, dest: Layout, target: bool = False) -> 
     out = flat.new_zeros(dest.critic_size if target else dest.size)
     into = (dest.target_views if target else dest.views)(out)
     for name, value in views(flat).items():
-        part = tuple(
-            slice(0, min(a, b)) for a, b in zip(value.shape, into[name].shape, strict=True)
-        )
-        into[name][part] = value[part]
+        common = torch.Size(map(min, value.shape, into[name].shape))
+        _leading(into[name], common).copy_(_leading(value, common))
     return out
 
 
@@ -1000,11 +998,11 @@ def _zero_padded(
         with torch.no_grad():
             for p_big, p_small in zip(big.parameters(), small.parameters(), strict=True):
                 p_big.zero_()
-                p_big[tuple(slice(0, s) for s in p_small.shape)] = p_small
+                _leading(p_big, p_small.shape).copy_(p_small)
             # A buffer's leading part is the small model's own (a longer position table keeps
             # the rows of the ages beyond the small one's history as computed).
             for (_, b_big), (_, b_small) in zip(
                 big.named_buffers(), small.named_buffers(), strict=True
             ):
-                b_big[tuple(slice(0, s) for s in b_small.shape)] = b_small
+                _leading(b_big, b_small.shape).copy_(b_small)
     return big_actor, big_critic

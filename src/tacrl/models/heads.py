@@ -228,7 +228,8 @@ class TAMHActorHead(ActorHead):
             return mean.gather(1, index).squeeze(1), log_std.gather(1, index).squeeze(1)
         # Many heads: the choice needs every head's log-std but no gradient, and only the
         # chosen head's outputs are used, so the all-heads matmul is half as wide and has no
-        # backward pass, and the chosen heads are gathered (a quarter of the work at 256 heads).
+        # backward pass, and the chosen heads are gathered: at 256 heads about a quarter of the
+        # heads' arithmetic.
         with torch.no_grad():
             log_stds = self.linear.forward_all(features, columns=slice(self.act_dim, None))
         mean, log_std = self.linear.forward_gathered(features, self.choose(log_stds)).chunk(2, -1)
