@@ -265,7 +265,7 @@ def time_task_slowdowns(
     """Per :data:`TASK_KINDS` entry, how much slower a population of :data:`TASK_POPULATION`
     members (dims 8) runs with ``T`` tasks (heads) than with 2: its rate at 2 over its rate at
     ``T``, each ``T`` timed right after its own baseline (the machine drifts), the median of
-    :data:`TASK_ROUNDS` interleaved rounds (one pair varied by up to 1.4x). A TaskID run gets
+    :data:`TASK_ROUNDS` interleaved rounds (one pair varied by up to 1.5x). A TaskID run gets
     at least 8 steps a task, as the study's shortest runs of 256 tasks do."""
     counts = TASK_COUNTS[:1] if quick else TASK_COUNTS
     size = 4 if quick else TASK_POPULATION
