@@ -233,6 +233,12 @@ def model_family(config: RunConfig) -> str:
 TASK_BINS = (8, 32, 256)
 
 
+def pads_task_counts(config: RunConfig) -> bool:
+    """Whether members of ``config``'s model may have fewer tasks than their population (a
+    TaskID encoder, MH heads: :class:`~tacrl.agents.sac.Padding`)."""
+    return config.model.encoder == "taskid" or config.model.head == "multi"
+
+
 def task_bin(num_tasks: int) -> int:
     """The upper bound of the :data:`TASK_BINS` range of ``num_tasks`` (itself beyond them)."""
     return next((bound for bound in TASK_BINS if num_tasks <= bound), num_tasks)
@@ -258,7 +264,7 @@ def population_key(
     key.append(("layers", len(config.model.hidden_sizes)))
     if config.model.head == "tamh":  # its heads, one per task by default, are never padded
         key.append(("num_tasks", config.benchmark.num_tasks))
-    elif config.model.encoder == "taskid" or config.model.head == "multi":
+    elif pads_task_counts(config):
         key.append(("tasks_up_to", task_bin(config.benchmark.num_tasks)))
     if by_steps:
         key.append(("total_steps", config.total_steps))
@@ -313,8 +319,7 @@ def group_units(
     for members in groups.values():
         # A population cannot compile the fused GRU kernel's loss: such runs are units of one.
         size = 1 if compiles_fused_gru(members[0][1]) else max_size
-        model = members[0][1].model
-        if model.encoder != "taskid" and model.head != "multi":
+        if not pads_task_counts(members[0][1]):
             units += _cut(members, size, memory_bytes)
             continue
         by_tasks: dict[int, list[tuple[PlannedRun, RunConfig]]] = defaultdict(list)
