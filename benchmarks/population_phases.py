@@ -13,6 +13,7 @@ one starts.
     .venv/bin/python benchmarks/population_phases.py                    # ER (MLP), K 32, eager
     .venv/bin/python benchmarks/population_phases.py --compile          # compiled loss
     .venv/bin/python benchmarks/population_phases.py --method 3rl --size 8
+    .venv/bin/python benchmarks/population_phases.py --method er-mh --size 16 --num-heads 256
 """
 
 from __future__ import annotations
@@ -94,6 +95,9 @@ def main() -> None:
     parser.add_argument("--dims", type=int, default=8, help="quadratic dims (default 8)")
     parser.add_argument("--steps", type=int, default=400, help="steps per member (400)")
     parser.add_argument("--compile", action="store_true", help="sac.compile: compiled loss")
+    parser.add_argument(
+        "--num-heads", type=int, default=None, help="model.num_heads (MH, TAMH; default: tasks)"
+    )
     args = parser.parse_args()
     if args.steps <= BURNIN:
         parser.error(f"--steps: must exceed the burn-in of {BURNIN} steps")
@@ -101,7 +105,14 @@ def main() -> None:
 
     def members(first_seed: int) -> list:
         return [
-            config(args.method, args.dims, first_seed + s, args.steps, compiled=args.compile)
+            config(
+                args.method,
+                args.dims,
+                first_seed + s,
+                args.steps,
+                compiled=args.compile,
+                num_heads=args.num_heads,
+            )
             for s in range(args.size)
         ]
 

@@ -118,14 +118,17 @@ METHODS = [
 ]
 
 
-@pytest.mark.parametrize("method", [*METHODS, "er-tx+dropout", "er-tamh+many-heads"])
+@pytest.mark.parametrize(
+    "method", [*METHODS, "er-tx+dropout", "er-tamh+many-heads", "er-mh+many-heads"]
+)
 def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
     clipping and replay cap give exactly the numbers of the same configs run alone, acting
     through one vmap of their actors once every member acts (the products of one action are
     each member's own matmul: ``layers._members_matmul``). Transformers without dropout and
-    with it (the default 0.1: each member's masks seeded from its own generator); TAMH with
-    more heads than ``COMPUTE_ALL_MAX_HEADS`` too (its chosen heads gathered)."""
+    with it (the default 0.1: each member's masks seeded from its own generator); MH and TAMH
+    with more heads than ``COMPUTE_ALL_MAX_HEADS`` too (the chosen heads gathered by the
+    kernel, every member in one call)."""
     method, _, variant = method.partition("+")
     model: dict[str, Any] = {}
     if method.endswith("tx") and variant != "dropout":

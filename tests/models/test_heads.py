@@ -13,7 +13,7 @@ import torch
 from tacrl.agents.sac import SAC
 from tacrl.batch import Batch
 from tacrl.config import SACConfig
-from tacrl.models import ModelSpec, build_actor_critic
+from tacrl.models import ModelSpec, build_actor_critic, fused_gru, layers
 from tacrl.models.heads import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -22,7 +22,7 @@ from tacrl.models.heads import (
     TAMHActorHead,
     TAMHCriticHead,
 )
-from tacrl.models.layers import COMPUTE_ALL_MAX_HEADS
+from tacrl.models.layers import COMPUTE_ALL_MAX_HEADS, MultiLinear
 from tacrl.models.networks import activate_task_heads
 
 H, A, E, B = 8, 3, 2, 40
@@ -339,3 +339,63 @@ def test_head_count_defaults_to_the_task_count() -> None:
         build_actor_critic(ModelSpec("none", "multi", (8,), num_heads=2), 3, 2, 5)
     with pytest.raises(ValueError, match="unknown head"):
         build_actor_critic(ModelSpec("none", "hydra", (8,)), 3, 2, 5)
+
+
+# --- the gathered heads' kernel ----------------------------------------------------------------
+
+needs_kernel = pytest.mark.skipif(
+    not fused_gru.available()[0], reason="the compiled kernels do not build here"
+)
+
+
+@needs_kernel
+def test_the_gathered_heads_kernel_equals_the_torch_ops_and_leaves_unpicked_heads_at_zero(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The kernel against the torch ops it replaces where it does not build."""
+    gen = torch.Generator().manual_seed(0)
+    layer = MultiLinear(64, H, 2 * A)
+    x = torch.randn(B, H, generator=gen, requires_grad=True)
+    index = _tasks(64, gen, present=[0, 5, 63])
+    assert layers._kernel_applies(x)
+    y = layer.forward_gathered(x, index)
+    with monkeypatch.context() as patched:
+        patched.setattr(layers, "_kernel_applies", lambda x: False)
+        expected = layer.forward_gathered(x, index)
+    torch.testing.assert_close(y, expected)
+    g = torch.randn(y.shape, generator=gen)
+    got = torch.autograd.grad(y, [x, layer.weight, layer.bias], g)
+    want = torch.autograd.grad(expected, [x, layer.weight, layer.bias], g)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+    unpicked = [h for h in range(64) if h not in (0, 5, 63)]
+    assert torch.count_nonzero(got[1][unpicked]) == torch.count_nonzero(got[2][unpicked]) == 0
+
+
+@needs_kernel
+def test_the_gathered_heads_kernel_gives_each_weight_set_its_own_numbers() -> None:
+    """M weight sets in one call (a population's members, each a strided row of a table) give
+    bit for bit what each gives alone: a member's numbers do not depend on the others."""
+    gen = torch.Generator().manual_seed(1)
+    M, heads, out = 3, 40, 2 * A
+    table = torch.randn(M, heads * H * out + heads * out + 7, generator=gen)  # padded rows
+    weight = table[:, : heads * H * out].view(M, heads, H, out).requires_grad_()
+    bias = table[:, heads * H * out : heads * H * out + heads * out].view(M, heads, out)
+    x = torch.randn(M, B, H, generator=gen, requires_grad=True)
+    index = torch.randint(heads, (M, B), generator=gen)
+    kernel = fused_gru._kernel().gathered_linear
+    together = kernel(x, weight, bias, index)
+    grads = torch.autograd.grad(together.sum(), [x, weight])
+    for m in range(M):
+        alone = kernel(x[m : m + 1], weight[m : m + 1], bias[m : m + 1], index[m : m + 1])
+        assert torch.equal(alone[0], together[m])
+        alone_grads = torch.autograd.grad(alone.sum(), [x, weight])
+        assert torch.equal(alone_grads[0][m], grads[0][m])
+        assert torch.equal(alone_grads[1][m], grads[1][m])
+
+
+@needs_kernel
+def test_the_gathered_heads_kernel_refuses_an_index_out_of_range() -> None:
+    layer = MultiLinear(40, H, 2 * A)
+    with pytest.raises(RuntimeError, match="index 40 out of range"):
+        layer.forward_gathered(torch.randn(2, H), torch.tensor([0, 40]))

@@ -59,7 +59,7 @@ from tacrl.config import GRU_KERNELS
 from tacrl.models.layers import in_members_vmap, over_members
 
 _SOURCES = Path(__file__).with_name("kernels")
-_SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp", "dropout.cpp")
+_SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp", "dropout.cpp", "heads.cpp")
 
 # Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).
 _ARCH_FLAGS = {

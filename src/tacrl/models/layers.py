@@ -69,6 +69,17 @@ def batch_members_exactly(module: nn.Module) -> int:
     return changed
 
 
+def _kernel_applies(x: Tensor) -> bool:
+    """Whether a compiled kernel of ``kernels/`` computes a layer on ``x``: it builds here, and
+    the caller runs under no transform or in a population's vmap (whose members it computes
+    in one call), not traced by ``torch.compile``."""
+    if torch.compiler.is_compiling() or x.device.type != "cpu" or x.dtype != torch.float32:
+        return False
+    from tacrl.models import fused_gru  # imports this module
+
+    return (not get_interpreter_stack() or in_members_vmap()) and fused_gru.available()[0]
+
+
 def in_members_vmap() -> bool:
     """Whether the caller runs inside exactly one ``vmap`` and no other torch.func transform:
     a population's loss, whose gradients autograd takes from outside (:func:`over_members`)."""
@@ -435,8 +446,22 @@ class MultiLinear(nn.Module):
         return self.forward_gathered(x, index)
 
     def forward_gathered(self, x: Tensor, index: Tensor) -> Tensor:
-        """:meth:`forward_select` by gathering each sample's head (``[B, in, out]``): no work
-        for the heads no sample picks, forward or backward."""
+        """:meth:`forward_select` with each sample reading only its own head: no work for the
+        heads no sample picks, forward or backward.
+
+        One node of the compiled kernel (``kernels/heads.cpp``) where it applies (every member
+        of a population in one call): the torch ops below materialise each sample's weights
+        and their products, ``[B, in, out]`` tensors whose memory traffic made a population of
+        16 ER-MH members at 256 heads spend about 10 ms an update on them
+        (``benchmarks/README.md``, nineteenth session). Both give each sample's head exactly,
+        rounded each its own way: a single run and its population members take the same one.
+        """
+        if _kernel_applies(x):
+            from tacrl.models import fused_gru  # imports this module
+
+            return over_members(
+                fused_gru._kernel().gathered_linear, x, self.weight, self.bias, index
+            )
         weight = self.weight.index_select(0, index)  # [B, in, out]
         return (x.unsqueeze(-1) * weight).sum(1) + self.bias.index_select(0, index)
 

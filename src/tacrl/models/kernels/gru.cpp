@@ -13,6 +13,7 @@
 
 #include "dropout.h"
 #include "gru_cells.h"
+#include "heads.h"
 #include "windows.h"
 
 using at::Tensor;
@@ -449,4 +450,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("replay_gather_members", &replay_gather_members,
         "a population's replay batches with their history windows, in one call (windows.cpp)");
   m.def("dropout_masks", &dropout_masks, "dropout masks of a counter-based hash (dropout.cpp)");
+  m.def("gathered_linear", &gathered_linear,
+        "per-sample heads x @ weight[index] + bias[index], one autograd node (heads.cpp)");
 }
