@@ -127,7 +127,7 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     through one vmap of their actors once every member acts (the products of one action are
     each member's own matmul: ``layers._members_matmul``). Transformers without dropout and
     with it (the default 0.1: each member's masks seeded from its own generator); MH and TAMH
-    with more heads than ``COMPUTE_ALL_MAX_HEADS`` too (the chosen heads gathered by the
+    with more heads than ``layers.COMPUTE_ALL_MAX_HEADS`` too (the chosen heads gathered by the
     kernel, every member in one call)."""
     method, _, variant = method.partition("+")
     model: dict[str, Any] = {}

@@ -2,7 +2,7 @@
 
 Every head is checked against a brute-force loop that applies one head to one sample at a time.
 Head counts 4 and 64 exercise both evaluation paths of the stacked layers (all heads in one
-GEMM, then pick; or gather each sample's weights), see ``COMPUTE_ALL_MAX_HEADS``.
+GEMM, then pick; or gather each sample's weights), see ``layers.computes_all_heads``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from tacrl.models.heads import (
     TAMHActorHead,
     TAMHCriticHead,
 )
-from tacrl.models.layers import COMPUTE_ALL_MAX_HEADS, MultiLinear
+from tacrl.models.layers import MultiLinear, computes_all_heads
 from tacrl.models.networks import activate_task_heads
 
 H, A, E, B = 8, 3, 2, 40
@@ -30,7 +30,7 @@ HEAD_COUNTS = [4, 64]
 
 
 def test_head_counts_cover_both_paths() -> None:
-    assert min(HEAD_COUNTS) <= COMPUTE_ALL_MAX_HEADS < max(HEAD_COUNTS)
+    assert computes_all_heads(min(HEAD_COUNTS)) and not computes_all_heads(max(HEAD_COUNTS))
 
 
 def _tasks(num_heads: int, gen: torch.Generator, present: list[int] | None = None) -> torch.Tensor:
@@ -235,7 +235,7 @@ def test_tamh_actor_picks_the_lowest_entropy_head_per_sample(num_heads: int) -> 
 
 
 def test_tamh_actor_of_many_heads_has_the_gradients_of_the_all_heads_product() -> None:
-    """Beyond ``COMPUTE_ALL_MAX_HEADS`` the actor gathers the chosen heads: the gradient is
+    """Beyond :func:`computes_all_heads` the actor gathers the chosen heads: the gradient is
     that of every head's output picked per sample, and no unchosen head gets any."""
     torch.manual_seed(0)
     head = TAMHActorHead(H, A, 64)

@@ -39,10 +39,10 @@ import torch
 from torch import Tensor, nn
 
 from tacrl.models.layers import (
-    COMPUTE_ALL_MAX_HEADS,
     EnsembleMultiLinear,
     EnsembleScalarLinear,
     MultiLinear,
+    computes_all_heads,
     linear,
 )
 
@@ -201,15 +201,15 @@ class TAMHActorHead(ActorHead):
     """TAMH actor: ``K`` heads; each sample uses its most confident head (lowest entropy).
 
     ``features: [B, H]`` to ``(mean, log_std)``, each ``[B, A]``. All heads are evaluated
-    (``[B, K, 2A]``; beyond ``COMPUTE_ALL_MAX_HEADS`` heads only their log-stds, without
-    gradient, and the chosen heads gathered); head ``k`` is chosen for sample ``b`` when its
-    policy has the lowest entropy. The criterion is taken on the pre-tanh diagonal Gaussian,
-    whose entropy is ``sum_a log_std + const``: the entropy of the tanh-squashed policy has no
-    closed form and its correction depends on the sampled action, while the paper's criterion
-    is the confidence of the policy, which the Gaussian's spread measures. Ranking uses the
-    clamped log-std (the policy actually executed); ties go to the lowest head index. The
-    choice is not differentiated (argmin); the gradient flows into the chosen head of each
-    sample only.
+    (``[B, K, 2A]``; with more heads than :func:`~tacrl.models.layers.computes_all_heads`
+    allows, only their log-stds, without gradient, and the chosen heads gathered); head ``k``
+    is chosen for sample ``b`` when its policy has the lowest entropy. The criterion is taken
+    on the pre-tanh diagonal Gaussian, whose entropy is ``sum_a log_std + const``: the entropy
+    of the tanh-squashed policy has no closed form and its correction depends on the sampled
+    action, while the paper's criterion is the confidence of the policy, which the Gaussian's
+    spread measures. Ranking uses the clamped log-std (the policy actually executed); ties go
+    to the lowest head index. The choice is not differentiated (argmin); the gradient flows
+    into the chosen head of each sample only.
 
     The reference code takes ``argmax`` of the mean log-std, i.e. the *least* confident head,
     against its own comment ("most_confident_heads"); this follows the paper's definition.
@@ -221,7 +221,7 @@ class TAMHActorHead(ActorHead):
         self.linear = MultiLinear(num_heads, hidden_dim, 2 * act_dim)
 
     def forward(self, features: Tensor, task: Tensor | None) -> tuple[Tensor, Tensor]:
-        if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
+        if computes_all_heads(self.num_heads):
             mean, log_std = self.linear.forward_all(features).chunk(2, dim=-1)  # [B, K, A] each
             chosen = self.choose(log_std)
             index = chosen.view(-1, 1, 1).expand(-1, 1, self.act_dim)

@@ -384,10 +384,31 @@ class EnsembleMLP(nn.Module):
 
 
 # Up to this many heads, evaluating every head in one matmul and picking the wanted output is
-# faster than gathering per-sample weights (measured on CPU, B = 128, hidden 64-256: one GEMM
-# against K small ones plus an index_add in the backward); above it the gather wins, and the
-# all-heads GEMM grows as K (at K = 256 it is 2-5x slower than the gather).
+# faster than gathering per-sample weights with torch ops (measured on CPU, B = 128, hidden
+# 64-256: one GEMM against K small ones plus an index_add in the backward); above it the gather
+# wins, and the all-heads GEMM grows as K (at K = 256 it is 2-5x slower than the gather).
 COMPUTE_ALL_MAX_HEADS = 32
+# The same where the compiled kernels build, whose gathered heads (kernels/heads.cpp) make no
+# per-sample copies: populations of 16 ER-MH members at 16 and 32 heads ran 1.0-1.6x faster
+# gathered, ER-TAMH 1.1-1.25x, single runs alike or faster; at 8 heads the GEMM still won
+# (0.9-1.0x; benchmarks/README.md, nineteenth session).
+COMPUTE_ALL_MAX_HEADS_WITH_KERNEL = 8
+
+
+def computes_all_heads(num_heads: int) -> bool:
+    """Whether a stacked-heads layer of ``num_heads`` evaluates every head and picks (else it
+    gathers each sample's head): up to :data:`COMPUTE_ALL_MAX_HEADS_WITH_KERNEL` heads where the
+    compiled kernels build, else (and in a ``torch.compile`` trace) up to
+    :data:`COMPUTE_ALL_MAX_HEADS`. A property of the machine, not of the call, so that a single
+    run and its population members take the same path."""
+    if torch.compiler.is_compiling():
+        return num_heads <= COMPUTE_ALL_MAX_HEADS
+    from tacrl.models import fused_gru  # imports this module
+
+    with_kernel = fused_gru.available()[0]
+    return num_heads <= (
+        COMPUTE_ALL_MAX_HEADS_WITH_KERNEL if with_kernel else COMPUTE_ALL_MAX_HEADS
+    )
 
 
 class MultiLinear(nn.Module):
@@ -440,7 +461,7 @@ class MultiLinear(nn.Module):
 
     def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
         """``x: [B, in]``, ``index: [B]`` (long) to ``[B, out]``: head ``index[b]`` on ``x[b]``."""
-        if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
+        if computes_all_heads(self.num_heads):
             gather_index = index.view(-1, 1, 1).expand(-1, 1, self.out_dim)
             return self.forward_all(x).gather(1, gather_index).squeeze(1)
         return self.forward_gathered(x, index)
@@ -499,7 +520,7 @@ class EnsembleMultiLinear(nn.Module):
 
     def forward_select(self, x: Tensor, index: Tensor) -> Tensor:
         """``x: [E, B, in]``, ``index: [B]`` (long) to ``[E, B]``: head ``index[b]`` per sample."""
-        if self.num_heads <= COMPUTE_ALL_MAX_HEADS:
+        if computes_all_heads(self.num_heads):
             gather_index = index.view(1, -1, 1).expand(self.ensemble_size, -1, 1)
             return self.forward_all(x).gather(2, gather_index).squeeze(-1)
         weight = self.weight.index_select(1, index)  # [E, B, in]
