@@ -3,7 +3,7 @@
 Times the phases of :class:`tacrl.population.Population` (the runner's step phases of every
 member, the learner's acting and update, and inside the update the stacking of the members'
 batches, the gradients (the vmapped loss and autograd through it), the flattening of the
-gradients, the table's optimiser step and the parameter-movement pass) with
+gradients and the table's optimiser step, which also records the parameter movement) with
 ``time.perf_counter`` around each call, so the split is not inflated the way a cProfile's
 per-call overhead inflates many small calls. Same configs as ``population.py`` (quadratic
 benchmark, 2 tasks, hidden [64, 64], batch 128, history 8, one torch thread). A first
@@ -27,7 +27,6 @@ from typing import Any
 
 import torch
 
-import tacrl.population as population_module
 from population import BURNIN, config
 from tacrl.agents.sac import AgentTable, Layout
 from tacrl.population import Population, PopulationLearner
@@ -61,7 +60,6 @@ def timed_phases(totals: dict[str, float]) -> Iterator[None]:
     wrap(PopulationLearner, "_stack", "  stack the batches")
     wrap(Layout, "flatten", "  flatten the gradients")
     wrap(AgentTable, "step", "  table step (norms, Adam, Polyak)")
-    wrap(population_module, "applied_gradient", "  parameter movement")
     original_init = PopulationLearner.__init__
 
     def init(self: PopulationLearner, *args: Any, **kwargs: Any) -> None:

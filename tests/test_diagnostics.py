@@ -17,7 +17,6 @@ from tacrl.agents.sac import SAC, Padding, loss_data, sac_gradients
 from tacrl.batch import Batch
 from tacrl.config import RunConfig, SACConfig
 from tacrl.diagnostics import (
-    applied_gradient,
     gradient_std,
     movement_entropy,
     parameter_counts,
@@ -142,9 +141,9 @@ def test_entropy_of_hand_made_gradients() -> None:
 
 
 @pytest.mark.parametrize("order", ["joint", "sequential"])
-def test_applied_gradient_is_the_update_gradient(order: str) -> None:
-    """The gradient read back from Adam's first moment is the one autograd gives (clipping
-    off); its absolute values are what the parameter-movement entropy sums."""
+def test_the_recorded_movement_is_the_gradient_adam_takes_in(order: str) -> None:
+    """What the table's step records (:attr:`AgentTable.applied`, the parameter-movement
+    entropy's input) is the absolute gradient autograd gives (clipping off)."""
     agent, batch = _agent("mlp", update_order=order), _batch("mlp")
     agent.update(batch)  # a non-zero moment to start from
     noise_next, noise = peek_update_noise(agent, B)
@@ -156,13 +155,30 @@ def test_applied_gradient_is_the_update_gradient(order: str) -> None:
         # (in sequential order the actor loss sees the updated critic: not recomputed here)
         grads, _ = sac_gradients(agent.nets, trained, data, hyper, part)
         own = [grads[n].flatten() for n in agent.layout.names if n.startswith(f"{part}.")]
-        expected[part] = torch.cat(own)
-    before = agent.table.adam_m[0].clone()
+        expected[part] = torch.cat(own).abs()
+    agent.table.applied = torch.full((1, agent.layout.size), float("nan"))
     agent.update(batch)
-    got = applied_gradient(before, agent.table.adam_m[0])
-    columns = {"actor": agent.layout.actor_slice, "critic": agent.layout.critic_slice}
+    got = agent.table.applied[0]
+    layout = agent.layout
+    for part in ("actor", "critic"):  # every column of the parts written (actor: and alpha)
+        assert not got[layout.part_slice(part)].isnan().any()
+    columns = {"actor": layout.actor_slice, "critic": layout.critic_slice}
     for part, gradient in expected.items():
-        torch.testing.assert_close(got[columns[part]], gradient, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(got[columns[part]], gradient, rtol=1e-5, atol=1e-7)
+
+
+def test_the_recorded_movement_is_the_clipped_gradient() -> None:
+    """With clipping on, the movement is the gradient Adam takes in: the clipped one."""
+    agent, batch = _agent("mlp", max_grad_norm=1e-3), _batch("mlp")
+    agent.table.applied = torch.empty(1, agent.layout.size)
+    diagnostics = agent.update(batch)
+    got = agent.table.applied[0]
+    for part, columns in (
+        ("actor", agent.layout.actor_slice),
+        ("critic", agent.layout.critic_slice),
+    ):
+        assert float(diagnostics[f"{part}_grad_norm"]) > 1e-3  # clipped
+        assert float(got[columns].norm()) == pytest.approx(1e-3, rel=1e-4)
 
 
 def test_summary_of_rows() -> None:

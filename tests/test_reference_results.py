@@ -39,6 +39,12 @@ critic's Q-value layer became products and a sum instead of a matmul of one outp
 quantities and 9.3e-8 on returns against the numbers before (those of the cases an AVX-512 Xeon
 had recorded include that machine's own rounding).
 
+Every case was re-recorded on an AVX-512 AMD EPYC (family 26; so all carry its fingerprint
+now) when the parameter-movement entropy began to sum the gradient the optimiser step takes in
+(``AgentTable.applied``) instead of one read back from Adam's first moment: only the two
+entropy columns moved, by at most 2.6e-7 relative (both recorded on that machine, the code
+before and after); every other number is the same bit for bit.
+
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 
     TACRL_RECORD_REFERENCE=1 .venv/bin/python -m pytest tests/test_reference_results.py

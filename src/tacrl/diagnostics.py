@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 from torch.func import grad, vmap
 
-from tacrl.agents.sac import ADAM_BETAS, SAC, functional_loss, loss_data
+from tacrl.agents.sac import SAC, functional_loss, loss_data
 from tacrl.batch import Batch
 from tacrl.buffers import ReplayDraws
 from tacrl.models.networks import ModelSpec, build_actor_critic
@@ -166,32 +166,18 @@ def movement_entropy(abs_grad_sum: Tensor) -> Tensor:
     return -torch.special.xlogy(p, p).sum()
 
 
-def applied_gradient(
-    moment_before: Tensor, moment_after: Tensor, out: Tensor | None = None
-) -> Tensor:
-    """The gradient an Adam step took in, from the first moment before and after it:
-    ``m' = beta1 m + (1 - beta1) g`` (after gradient-norm clipping, when that is on). Exact to
-    float32 rounding (relative error about 1e-6 of ``|m|``). ``out``: write it there (same
-    operations, no allocation)."""
-    beta1 = ADAM_BETAS[0]
-    if out is None:
-        return (moment_after - beta1 * moment_before) / (1.0 - beta1)
-    torch.mul(moment_before, beta1, out=out)
-    torch.sub(moment_after, out, out=out)
-    return out.div_(1.0 - beta1)
-
-
 class TrainingDiagnostics:
     """What one run keeps to record its diagnostics, every ``every`` steps (0: never);
     ``counts``: see :func:`gradient_std`.
 
     The runner calls :meth:`before_update` with each update's rows before the update and
     :meth:`after_update` after it. Before: at a diagnostics step, the gradient conflict on the
-    batch (:func:`gradient_std`); every step, a copy of the agent's Adam first moment. After: the
-    update's gradient (:func:`applied_gradient`) is added, in absolute value, to the epoch's sum
-    per parameter: read from the optimiser's state rather than passed by the update, so a lone
-    agent and a population member (whose update is vmapped over many agents) are recorded alike.
-    The epoch sums start afresh when the training agent changes (Independent's next task).
+    batch (:func:`gradient_std`); every step, the agent's table is asked to record the
+    update's applied gradient (:attr:`~tacrl.agents.sac.AgentTable.applied`: the gradient Adam
+    takes in, after clipping). After: it is added, in absolute value, to the epoch's sum per
+    parameter. The optimiser step records it, not the loss, so a lone agent and a population
+    member (whose update is vmapped over many agents) are recorded alike. The epoch sums start
+    afresh when the training agent changes (Independent's next task).
     """
 
     def __init__(self, every: int, counts: tuple[int, int] | None = None) -> None:
@@ -199,33 +185,32 @@ class TrainingDiagnostics:
         self.counts = counts  # see gradient_std
         self.abs_grad_sum: Tensor | None = None
         self._agent: SAC | None = None
-        # The moment before the update and a scratch tensor, allocated once and reused: the
-        # bookkeeping runs every step, and at [400, 400] fresh parameter-sized tensors cost
-        # more in allocation (page faults) than in arithmetic.
-        self._moment: Tensor | None = None
-        self._scratch: Tensor | None = None
+        # The buffer the agent's table records the update's applied gradient into, allocated
+        # once and reused: the bookkeeping runs every step, and at [400, 400] fresh
+        # parameter-sized tensors cost more in allocation (page faults) than in arithmetic.
+        self._applied: Tensor | None = None
         self._tracking = False  # an update is under way whose movement is to be summed
         self._pending: dict[str, Tensor] | None = None
 
     def before_update(
-        self, agent: SAC, draws: ReplayDraws, step: int, keep_moment: bool = True
+        self, agent: SAC, draws: ReplayDraws, step: int, collect: bool = True
     ) -> None:
         """Called with the rows of the update of (1-based) step ``step``, before it (gathered
         into the batch here only at a diagnostics step).
 
-        ``keep_moment=False``: the caller computes the update's applied gradient itself and
-        passes it to :meth:`after_update` (a population, for all its members in one pass)."""
+        ``collect=False``: the caller collects the update's applied gradient itself and
+        passes it to :meth:`after_update` (a population, for all its members in one buffer)."""
         if not self.every:
             return
         if self._agent is not None and agent is not self._agent:
             self.abs_grad_sum = None
         self._agent = agent
-        if keep_moment:
-            moment = agent.table.adam_m[agent.row]
-            if self._moment is None or self._moment.shape != moment.shape:
-                self._moment = torch.empty_like(moment)
-                self._scratch = torch.empty_like(moment)
-            self._moment.copy_(moment)
+        if collect:
+            shape = (agent.table.rows, agent.layout.size)
+            if self._applied is None or self._applied.shape != shape:
+                # zeros: the row's alignment columns, in no part, are never written
+                self._applied = torch.zeros(shape, device=agent.device)
+            agent.table.applied = self._applied
         self._tracking = True
         if step % self.every == 0:
             self._pending = gradient_std(agent, draws.batch(), counts=self.counts)
@@ -233,15 +218,15 @@ class TrainingDiagnostics:
     def after_update(self, agent: SAC, moved: Tensor | None = None) -> dict[str, Tensor]:
         """Called after the update: the diagnostics columns of this step's ``train.csv`` row
         (0-d tensors; empty but at diagnostics steps). ``moved``: the absolute applied
-        gradient of the update (``[size]``), when the caller computed it (see
-        :meth:`before_update`); the same numbers as computed here from the saved moment."""
+        gradient of the update (``[size]``), when the caller collected it (see
+        :meth:`before_update`)."""
         if not self._tracking:
             return {}
         self._tracking = False
         if moved is None:
-            assert self._moment is not None and self._scratch is not None
-            moment = agent.table.adam_m[agent.row]
-            moved = applied_gradient(self._moment, moment, self._scratch).abs_()
+            assert self._applied is not None
+            agent.table.applied = None
+            moved = self._applied[agent.row]
         if self.abs_grad_sum is None:
             self.abs_grad_sum = moved.clone()
         else:

@@ -89,7 +89,6 @@ from tacrl.agents.sac import (
 from tacrl.batch import Batch
 from tacrl.buffers import ReplayDraws, gather_members
 from tacrl.config import RunConfig
-from tacrl.diagnostics import applied_gradient
 from tacrl.envs.quadratic import QuadraticTask, sample_quadratic_tasks
 from tacrl.envs.quadratic_batched import BatchedQuadratic
 from tacrl.errors import ConfigError, DivergenceError
@@ -273,6 +272,7 @@ class PopulationLearner:
         # None: not yet checked against the members' own passes (see act). Acting never draws
         # dropout (the transformer's applies only with gradients on), so no model is excluded.
         self._batched_acting: bool | None = None
+        self._applied: Tensor | None = None  # the buffer of update(movement=True)
 
     def replace(self, k: int, agent: SAC) -> None:
         """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""
@@ -367,12 +367,17 @@ class PopulationLearner:
         member not in ``logging``, as a single run's update without ``diagnostics``;
         ``logging`` None: every member), or the :class:`DivergenceError` that refused its step
         (its row is left as it was), and with
-        ``movement`` the absolute applied gradient of the update, ``[K, size]``
-        (:func:`~tacrl.diagnostics.applied_gradient`; meaningful in the updated rows): the
-        parameter-movement bookkeeping of every member in one pass over the table."""
+        ``movement`` the absolute applied gradient of the update, ``[K, size]`` (what the
+        table's optimiser step took in, :attr:`~tacrl.agents.sac.AgentTable.applied`;
+        meaningful in the updated rows, and valid until the next update): the
+        parameter-movement bookkeeping of every member in one buffer."""
         if not batches:
             return {}, None
-        before = self.table.adam_m.clone() if movement else None
+        if movement:
+            if self._applied is None:
+                # zeros: the rows' alignment columns, in no part, are never written
+                self._applied = torch.zeros_like(self.table.params)
+            self.table.applied = self._applied
         K, B = len(self.agents), self.batch_size
         data = self._stack(batches, B)
         hyper = self.table.hyper
@@ -414,9 +419,10 @@ class PopulationLearner:
                     results[k] = summarise(member, self.agents[k].config.auto_entropy)
                 else:
                     results[k] = {}
-        if before is None:
+        if not movement:
             return results, None
-        return results, applied_gradient(before, self.table.adam_m, out=before).abs_()
+        self.table.applied = None
+        return results, self._applied
 
     def _gradients(
         self,
@@ -672,8 +678,8 @@ class Population:
                             self._guard(m, m.runner.finish_step, action, outcome)
                 batches = {}
                 for k, m in enumerate(running):
-                    # keep_moment=False: the learner computes every member's parameter
-                    # movement in one pass (passed to record_update)
+                    # collect=False: the learner collects every member's parameter
+                    # movement in one buffer (passed to record_update)
                     batch = (
                         None
                         if m.result is not None

@@ -337,20 +337,20 @@ class Runner:
             self.episode_rows.append(_episode_row(episode, step + 1, cut_by_task_switch=False))
             self.episode = None
 
-    def training_batch(self, keep_moment: bool = True) -> Batch | None:
+    def training_batch(self, collect: bool = True) -> Batch | None:
         """The batch of this step's update, or None before the burn-in has passed.
-        ``keep_moment=False``: :meth:`record_update` will be given the update's movement (see
+        ``collect=False``: :meth:`record_update` will be given the update's movement (see
         :meth:`~tacrl.diagnostics.TrainingDiagnostics.before_update`)."""
-        draws = self.training_draws(keep_moment)
+        draws = self.training_draws(collect)
         return None if draws is None else draws.batch()
 
-    def training_draws(self, keep_moment: bool = True) -> ReplayDraws | None:
+    def training_draws(self, collect: bool = True) -> ReplayDraws | None:
         """The rows of this step's update, not yet gathered (a population gathers all its
         members' at once), or None before the burn-in has passed; as :meth:`training_batch`."""
         if self.agent_step < self.config.sac.burnin_steps:
             return None
         draws = self.strategy.draw_rows(self.config.sac.batch_size)
-        self.diagnostics.before_update(self.strategy.agent, draws, self.step + 1, keep_moment)
+        self.diagnostics.before_update(self.strategy.agent, draws, self.step + 1, collect)
         return draws
 
     def logs_update(self) -> bool:

@@ -341,6 +341,9 @@ class AgentTable:
         # The same values as Python floats: the optimiser groups rows by learning rate and
         # skips clipping when no row clips, without reading tensors back.
         self.hyper_values = {name: [0.0] * rows for name in HYPER_FIELDS}
+        # While set, a ``[N, size]`` buffer into which :meth:`step` writes the absolute gradient
+        # each step applies to its part's columns (the parameter-movement diagnostic's input).
+        self.applied: Tensor | None = None
 
     def param_views(self) -> dict[str, Tensor]:
         return self.layout.views(self.params)
@@ -392,6 +395,9 @@ class AgentTable:
                 coef = (max_norm / (norms[key] + CLIP_EPS)).clamp(max=1.0)
                 grads[:, cols] *= torch.where(clipping, coef, 1.0).unsqueeze(1)
 
+        if self.applied is not None:
+            # What Adam takes in (after clipping): the update's applied gradient, exactly.
+            torch.abs(grads[:, columns], out=self.applied[:, columns])
         rows = range(self.rows) if active is None else active.nonzero().flatten().tolist()
         if first_part:
             if active is None:
