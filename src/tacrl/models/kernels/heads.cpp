@@ -53,7 +53,7 @@ Tensor members_contiguous(const Tensor& t) {
 }
 
 Tensor heads_forward(const Tensor& x_in, const Tensor& weight_in, const Tensor& bias_in,
-               const Tensor& index_in) {
+                     const Tensor& index_in) {
   const Sizes s = check(x_in, weight_in, bias_in, index_in);
   const Tensor x = x_in.contiguous(), index = index_in.contiguous();
   const Tensor weight = members_contiguous(weight_in), bias = members_contiguous(bias_in);
@@ -67,7 +67,8 @@ Tensor heads_forward(const Tensor& x_in, const Tensor& weight_in, const Tensor& 
     const float* bm = bias.data_ptr<float>() + m * bias.stride(0);
     for (int64_t b = 0; b < s.B; ++b) {
       const int64_t h = ip[m * s.B + b];
-      TORCH_CHECK(h >= 0 && h < s.H, "gathered heads: index ", h, " out of range [0, ", s.H, ")");
+      TORCH_CHECK(h >= 0 && h < s.H, "gathered heads: index ", h, " out of range [0, ", s.H,
+                  ")");
       const float* w = wm + h * s.in * s.out;
       const float* xb = xp + (m * s.B + b) * s.in;
       std::fill(acc.begin(), acc.end(), 0.0f);
@@ -85,8 +86,9 @@ Tensor heads_forward(const Tensor& x_in, const Tensor& weight_in, const Tensor& 
 }
 
 // Gradients of x (if need_dx), weight and bias; the heads no sample picks get exact zeros.
-std::vector<Tensor> heads_backward(const Tensor& grad_in, const Tensor& x_in, const Tensor& weight_in,
-                             const Tensor& index_in, int64_t H, bool need_dx) {
+std::vector<Tensor> heads_backward(const Tensor& grad_in, const Tensor& x_in,
+                                   const Tensor& weight_in, const Tensor& index_in, int64_t H,
+                                   bool need_dx) {
   const Tensor g = grad_in.contiguous(), x = x_in.contiguous(), index = index_in.contiguous();
   const Tensor weight = members_contiguous(weight_in);
   const int64_t M = x.size(0), B = x.size(1), in = x.size(2), out = g.size(2);
@@ -137,8 +139,9 @@ struct GatheredLinear : public torch::autograd::Function<GatheredLinear> {
 
   static variable_list backward(AutogradContext* ctx, variable_list grads) {
     const variable_list saved = ctx->get_saved_variables();
-    std::vector<Tensor> g = heads_backward(grads[0], saved[0], saved[1], saved[2],
-                                       ctx->saved_data["heads"].toInt(), ctx->needs_input_grad(0));
+    std::vector<Tensor> g =
+        heads_backward(grads[0], saved[0], saved[1], saved[2], ctx->saved_data["heads"].toInt(),
+                       ctx->needs_input_grad(0));
     return {g[0], g[1], g[2], Tensor()};
   }
 };
