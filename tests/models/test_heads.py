@@ -357,10 +357,10 @@ def test_the_gathered_heads_kernel_equals_the_torch_ops_and_leaves_unpicked_head
     layer = MultiLinear(64, H, 2 * A)
     x = torch.randn(B, H, generator=gen, requires_grad=True)
     index = _tasks(64, gen, present=[0, 5, 63])
-    assert layers._kernel_applies(x)
+    assert layers.kernel_applies(x)
     y = layer.forward_gathered(x, index)
     with monkeypatch.context() as patched:
-        patched.setattr(layers, "_kernel_applies", lambda x: False)
+        patched.setattr(layers, "kernel_applies", lambda x: False)
         expected = layer.forward_gathered(x, index)
     torch.testing.assert_close(y, expected)
     g = torch.randn(y.shape, generator=gen)

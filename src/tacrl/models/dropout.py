@@ -24,10 +24,9 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torch._C._functorch import get_interpreter_stack
 
 from tacrl.models import fused_gru
-from tacrl.models.layers import in_members_vmap, over_members
+from tacrl.models.layers import kernel_applies, over_members
 
 __all__ = ["DropoutSeeds", "dropout", "hash_masks"]
 
@@ -104,16 +103,9 @@ def dropout(x: Tensor, p: float, training: bool, seeds: DropoutSeeds | None = No
     else:
         seed = seeds.next()
     numel = x.numel()
-    # Compiling: the torch ops, traced into the graph (tested first, so that Dynamo reads no
-    # interpreter stack and no cached build, which would break the graph at every call).
-    if torch.compiler.is_compiling() or x.device.type != "cpu" or not _kernel_applies():
+    # Compiling: the torch ops, traced into the graph.
+    if not kernel_applies(x):
         mask = hash_masks(seed.unsqueeze(0), numel, p).squeeze(0)
     else:
         mask = over_members(lambda seeds: _kernel_masks(seeds, numel, p), seed)
     return x * mask.view(x.shape)
-
-
-def _kernel_applies() -> bool:
-    """Whether the kernel makes the mask: it builds here, and the caller runs under no
-    transform or in a population's vmap (whose members' masks it makes in one call)."""
-    return (not get_interpreter_stack() or in_members_vmap()) and fused_gru.available()[0]

@@ -69,10 +69,11 @@ def batch_members_exactly(module: nn.Module) -> int:
     return changed
 
 
-def _kernel_applies(x: Tensor) -> bool:
-    """Whether a compiled kernel of ``kernels/`` computes a layer on ``x``: it builds here, and
-    the caller runs under no transform or in a population's vmap (whose members it computes
-    in one call), not traced by ``torch.compile``."""
+def kernel_applies(x: Tensor) -> bool:
+    """Whether a compiled kernel of ``kernels/`` computes a layer on ``x`` (float32, CPU): it
+    builds here, and the caller runs under no transform or in a population's vmap (whose
+    members it computes in one call), not traced by ``torch.compile`` (tested first, so that
+    Dynamo reads no interpreter stack and no cached build, which would break the graph)."""
     if torch.compiler.is_compiling() or x.device.type != "cpu" or x.dtype != torch.float32:
         return False
     from tacrl.models import fused_gru  # imports this module
@@ -477,7 +478,7 @@ class MultiLinear(nn.Module):
         (``benchmarks/README.md``, nineteenth session). Both give each sample's head exactly,
         rounded each its own way: a single run and its population members take the same one.
         """
-        if _kernel_applies(x):
+        if kernel_applies(x):
             from tacrl.models import fused_gru  # imports this module
 
             return over_members(
