@@ -14,6 +14,7 @@ one starts.
     .venv/bin/python benchmarks/population_phases.py --compile          # compiled loss
     .venv/bin/python benchmarks/population_phases.py --method 3rl --size 8
     .venv/bin/python benchmarks/population_phases.py --method er-mh --size 16 --num-heads 256
+    .venv/bin/python benchmarks/population_phases.py --method er-taskid --size 16 --num-tasks 256
 """
 
 from __future__ import annotations
@@ -94,6 +95,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="steps per member (400)")
     parser.add_argument("--compile", action="store_true", help="sac.compile: compiled loss")
     parser.add_argument(
+        "--num-tasks", type=int, default=2, help="benchmark.num_tasks (default 2)"
+    )
+    parser.add_argument(
         "--num-heads", type=int, default=None, help="model.num_heads (MH, TAMH; default: tasks)"
     )
     args = parser.parse_args()
@@ -109,6 +113,7 @@ def main() -> None:
                 first_seed + s,
                 args.steps,
                 compiled=args.compile,
+                num_tasks=args.num_tasks,
                 num_heads=args.num_heads,
             )
             for s in range(args.size)

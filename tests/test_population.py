@@ -28,6 +28,7 @@ from tacrl.batch import Batch
 from tacrl.cli import main
 from tacrl.config import RunConfig
 from tacrl.errors import ConfigError, DivergenceError
+from tacrl.models.encoders import ONE_HOT_MAX_TASKS
 from tacrl.population import (
     Population,
     PopulationLearner,
@@ -119,7 +120,8 @@ METHODS = [
 
 
 @pytest.mark.parametrize(
-    "method", [*METHODS, "er-tx+dropout", "er-tamh+many-heads", "er-mh+many-heads"]
+    "method",
+    [*METHODS, "er-tx+dropout", "er-tamh+many-heads", "er-mh+many-heads", "er-taskid+many-tasks"],
 )
 def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
@@ -128,13 +130,16 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     each member's own matmul: ``layers._members_matmul``). Transformers without dropout and
     with it (the default 0.1: each member's masks seeded from its own generator); MH and TAMH
     with more heads than ``layers.COMPUTE_ALL_MAX_HEADS`` too (the chosen heads gathered by the
-    kernel, every member in one call)."""
+    kernel, every member in one call); TaskID with more tasks than
+    ``encoders.ONE_HOT_MAX_TASKS`` (the task's weights gathered)."""
     method, _, variant = method.partition("+")
     model: dict[str, Any] = {}
     if method.endswith("tx") and variant != "dropout":
         model["model__tx_dropout"] = 0.0
     if variant == "many-heads":
         model["model__num_heads"] = 40
+    if variant == "many-tasks":  # the trunks add the task's weights instead of a one-hot's product
+        model["benchmark__num_tasks"] = ONE_HOT_MAX_TASKS + 4
     configs = [
         _config(method, 0, **model),
         _config(method, 1, sac__lr=3e-4, sac__tau=0.01, sac__max_grad_norm=1.0, **model),
@@ -174,25 +179,29 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
     assert torch.count_nonzero(agent.actor.trunk[2].weight[:, 8:]) == 0
 
 
-@pytest.mark.parametrize("method", ["er-mh", "er-taskid", "3rl-mh"])
+@pytest.mark.parametrize("method", ["er-mh", "er-taskid", "er-taskid+many-tasks", "3rl-mh"])
 def test_members_of_fewer_tasks_run_inside_the_population(method: str) -> None:
     """MH and TaskID members of fewer tasks than the population's (heads, one-hot columns that
     no sample of theirs reaches) agree with their single runs to float rounding, the member
-    with the population's tasks bit for bit, and the padding stays exactly zero."""
+    with the population's tasks bit for bit, and the padding stays exactly zero. TaskID
+    beyond ``ONE_HOT_MAX_TASKS`` tasks too (the trunks add the task's weights: 17-19 tasks)."""
+    method, _, variant = method.partition("+")
+    base = ONE_HOT_MAX_TASKS + 1 - 2 if variant == "many-tasks" else 0
     configs = [
-        _config(method, 0, benchmark__num_tasks=2),  # member 0: the loss runs on its networks
-        _config(method, 1, benchmark__num_tasks=4, sac__lr=1e-3),
-        _config(method, 2, benchmark__num_tasks=3),
+        _config(method, 0, benchmark__num_tasks=base + 2),  # member 0: the loss runs on its own
+        _config(method, 1, benchmark__num_tasks=base + 4, sac__lr=1e-3),
+        _config(method, 2, benchmark__num_tasks=base + 3),
     ]
     population = _run_padded(configs, exact=1)
     for index, cfg in enumerate(configs):
         agent = population.runners[index].strategy.agent
-        own = cfg.benchmark.num_tasks
+        own, tasks = cfg.benchmark.num_tasks, base + 4
         if method == "er-taskid":
             # the one-hot is the trunks' last input: columns of tasks >= own are padding
+            assert agent.actor.encoder.as_rows == (variant == "many-tasks")
             actor_in = agent.actor.trunk[0].weight  # [H, obs + tasks]
             critic_in = agent.critic.trunk[0].weight  # [E, obs + action + tasks, H]
-            assert actor_in.shape[1] == 2 + 4 and critic_in.shape[1] == 2 + 2 + 4
+            assert actor_in.shape[1] == 2 + tasks and critic_in.shape[1] == 2 + 2 + tasks
             assert torch.count_nonzero(actor_in[:, 2 + own :]) == 0
             assert torch.count_nonzero(critic_in[:, 4 + own :]) == 0
             assert torch.count_nonzero(actor_in[:, : 2 + own]) == actor_in[:, : 2 + own].numel()

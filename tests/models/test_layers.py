@@ -21,6 +21,7 @@ from tacrl.models.layers import (
     ensemble_affine,
     fold_where_vmap_rounds_differently,
     linear,
+    task_rows,
 )
 
 
@@ -325,3 +326,61 @@ def test_a_member_linear_layer_outside_vmap_is_the_plain_layer() -> None:
     batched.load_state_dict(plain.state_dict())
     assert batch_members_exactly(batched) == 1
     _assert_same_outputs_and_gradients(plain, batched, torch.randn(32, 6))
+
+
+@pytest.mark.parametrize("ensemble", [False, True])
+def test_a_task_id_trunk_adds_the_tasks_weights_instead_of_multiplying_a_one_hot(
+    ensemble: bool,
+) -> None:
+    """A trunk whose last inputs are a one-hot task ID (``task_inputs``: the TaskID model's
+    actor and critic) computes, from the other inputs and the task, what the same layers
+    compute on the concatenated one-hot, outputs and gradients to float rounding; the weights
+    of tasks no sample has get exactly zero gradients."""
+    torch.manual_seed(0)
+    obs_dim, tasks, batch = 6, 5, 32
+    task = torch.randint(0, 3, (batch,))  # tasks 3 and 4: no sample
+    if ensemble:
+        trunk: nn.Module = EnsembleMLP(2, obs_dim + tasks, [16, 8], task_inputs=tasks)
+        plain: nn.Module = EnsembleMLP(2, obs_dim + tasks, [16, 8])
+    else:
+        trunk, plain = (
+            MLP(obs_dim + tasks, [16, 8], task_inputs=tasks),
+            MLP(obs_dim + tasks, [16, 8]),
+        )
+    plain.load_state_dict(trunk.state_dict())
+    x = torch.randn(2, batch, obs_dim) if ensemble else torch.randn(batch, obs_dim)
+    one_hot = torch.nn.functional.one_hot(task, tasks).float().expand(*x.shape[:-1], tasks)
+    leaves = [x.clone().requires_grad_(), x.clone().requires_grad_()]
+    out, want = trunk(leaves[0], task), plain(torch.cat([leaves[1], one_hot], dim=-1))
+    torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-6)
+    upstream = torch.randn(out.shape)
+    (out * upstream).sum().backward()
+    (want * upstream).sum().backward()
+    torch.testing.assert_close(leaves[0].grad, leaves[1].grad, rtol=1e-5, atol=1e-6)
+    for (name, p), q in zip(trunk.named_parameters(), plain.parameters(), strict=True):
+        assert p.grad is not None and q.grad is not None
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-6, msg=name)
+    first = trunk[0].weight.grad  # MLP: [out, in]; EnsembleMLP: [E, in, out]
+    unused = first[..., obs_dim + 3 :, :] if ensemble else first[:, obs_dim + 3 :]
+    assert unused.numel() > 0 and torch.count_nonzero(unused) == 0
+
+
+def test_task_rows_give_every_member_its_own_rows_and_gradients() -> None:
+    """:func:`task_rows` under ``vmap``, its gradients by autograd through the vmapped pass
+    (a population's update), gives each member bit for bit the rows and gradients of its own
+    call; each member's tables are views of its row of a larger table, as in a population."""
+    generator = torch.Generator().manual_seed(0)
+    members, ensemble, tasks, width, batch = 4, 2, 7, 16, 64
+    table = _table_rows(members, ensemble * (3 + tasks) * width, generator)
+    weights = table[:, : ensemble * (3 + tasks) * width].view(members, ensemble, 3 + tasks, width)
+    task = torch.randint(0, tasks, (members, batch), generator=generator)
+    upstream = torch.randn(members, ensemble, batch, width, generator=generator)
+    leaf = weights.detach().requires_grad_()
+    rows = vmap(task_rows)(leaf[:, :, 3:], task)
+    (through,) = torch.autograd.grad((rows * upstream).sum(), leaf)
+    for k in range(members):
+        own = weights[k].detach().clone().requires_grad_()
+        alone = task_rows(own[:, 3:], task[k])
+        assert torch.equal(rows[k], alone), k
+        (own_grad,) = torch.autograd.grad((alone * upstream[k]).sum(), own)
+        assert torch.equal(through[k], own_grad), k

@@ -5,7 +5,7 @@ the actor input ``(s, z)`` and the critic input ``(s, a, z)``. Actor and critic 
 encoders (the critic's is shared by its twin Q networks).
 
 - :class:`NoContext`: the plain MLP; nothing besides ``s``.
-- :class:`TaskIdEncoder`: the one-hot task ID (task-aware).
+- :class:`TaskIdEncoder`: the one-hot task ID (task-aware), which the trunks read as a lookup.
 - :class:`GRUEncoder`: a GRU over the history window (task-agnostic; 3RL's encoder).
 - :class:`TransformerEncoder`: a transformer encoder over the same window (the TX baseline).
 """
@@ -48,8 +48,24 @@ class NoContext(ContextEncoder):
         return None
 
 
+# Up to this many tasks the trunks multiply the one-hot task ID as inputs; beyond it they add
+# the task's weight column instead (layers.task_rows), whose gather, scatter and slices cost a
+# single run more ops than a few more input columns cost its matmuls (benchmarks/README.md,
+# twentieth session).
+ONE_HOT_MAX_TASKS = 16
+
+
 class TaskIdEncoder(ContextEncoder):
-    """One-hot encoding of the task ID over ``num_tasks`` slots (the TaskID baseline)."""
+    """The task ID as a one-hot over ``num_tasks`` slots (the TaskID baseline).
+
+    The one-hot is the last ``num_tasks`` inputs of the actor's and the critic's trunks
+    (``output_dim``). Up to :data:`ONE_HOT_MAX_TASKS` tasks ``forward`` returns it; beyond,
+    ``as_rows`` is set, no vector is built (``forward`` returns None) and the trunks' first
+    layer adds the task's weight column, the one-hot's product (``task_inputs`` of
+    :class:`tacrl.models.layers.MLP` and :class:`~tacrl.models.layers.EnsembleMLP`). A
+    property of the number of tasks, so a single run and its population members (of the same
+    number of tasks) compute alike.
+    """
 
     needs_task_id = True
 
@@ -57,10 +73,13 @@ class TaskIdEncoder(ContextEncoder):
         super().__init__()
         self.num_tasks = num_tasks
         self.output_dim = num_tasks
+        self.as_rows = num_tasks > ONE_HOT_MAX_TASKS
 
-    def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor:
+    def forward(self, task: Tensor | None, history: Tensor | None) -> Tensor | None:
         if task is None:
             raise ValueError("TaskIdEncoder needs the task ID")
+        if self.as_rows:
+            return None
         # A comparison, not F.one_hot: that checks its input's range with .item(), which vmap
         # (populations) cannot batch; the values are the same.
         slots = torch.arange(self.num_tasks, device=task.device)

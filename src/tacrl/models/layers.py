@@ -29,16 +29,29 @@ class MLP(nn.Module):
     initialisation order, so parameters, layouts and checkpoints are unchanged.
     """
 
-    def __init__(self, in_dim: int, hidden_sizes: Sequence[int]) -> None:
+    def __init__(self, in_dim: int, hidden_sizes: Sequence[int], task_inputs: int = 0) -> None:
         super().__init__()
         for i, size in enumerate(hidden_sizes):
             self.add_module(str(2 * i), nn.Linear(in_dim, size))
             in_dim = size
         self.layers = tuple(self._modules.values())
+        self.task_inputs = task_inputs  # see forward
         self.member_batched = False  # see batch_members_exactly
 
-    def forward(self, x: Tensor) -> Tensor:
-        for layer in self.layers:
+    def forward(self, x: Tensor, task: Tensor | None = None) -> Tensor:
+        """``x: [B, in_dim]``; with ``task_inputs`` (``T``), the last ``T`` inputs are a
+        one-hot task ID: ``x`` then holds the other ``in_dim - T`` columns, ``task: [B]``
+        (long) the task, and the first layer adds the task's weight column (:func:`task_rows`)
+        instead of multiplying the one-hot."""
+        first, *rest = self.layers
+        if self.task_inputs:
+            weight = first.weight
+            dense, columns = weight[:, : -self.task_inputs], weight[:, -self.task_inputs :]
+            x = linear(x, dense, first.bias, self.member_batched) + task_rows(columns.t(), task)
+        else:
+            x = linear(x, first.weight, first.bias, self.member_batched)
+        x = torch.relu(x)
+        for layer in rest:
             x = torch.relu(linear(x, layer.weight, layer.bias, self.member_batched))
         return x
 
@@ -54,6 +67,26 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None, member_batched: bool)
     if member_batched:
         return over_members(_BatchedLinear.apply, x, weight, bias)
     return F.linear(x, weight, bias)
+
+
+def task_rows(table: Tensor, task: Tensor | None) -> Tensor:
+    """Row ``task[b]`` of ``table: [..., T, out]`` for each sample: ``[..., B, out]``, the
+    product of a one-hot task ID ``[B, T]`` with the weights of its inputs, without the one-hot.
+
+    Why: the TaskID model's trunks read the one-hot as the last ``T`` inputs of their first
+    layer. Multiplied as inputs, they made that layer ``T`` columns wider, forward and in both
+    products of its backward pass; at 256 tasks most of a population's gradient time (16
+    members: 30 ms an update against 11 ms at 2 tasks, ``benchmarks/README.md``, twentieth
+    session). A gather reads the ``B`` rows the samples pick, and its backward pass adds each
+    sample's gradient into its task's row alone (``scatter_add``), in the samples' order: the
+    rows of tasks no sample has get exact zeros, and a population's ``vmap`` of it computes
+    each member's numbers exactly as alone (a gather along a dimension other than the first,
+    in both). The sum differs from the one-hot product only in rounding (the task's weight
+    is added after the other inputs' products, not inside them)."""
+    if task is None:
+        raise ValueError("a TaskID trunk needs the task ID")
+    index = task.view(*(1,) * (table.dim() - 2), -1, 1)
+    return table.gather(-2, index.expand(*table.shape[:-2], -1, table.shape[-1]))
 
 
 def batch_members_exactly(module: nn.Module) -> int:
@@ -256,10 +289,15 @@ def fold_where_vmap_rounds_differently(module: nn.Module, batch_size: int) -> in
     for layer in module.modules():
         if isinstance(layer, EnsembleScalarLinear):
             continue  # elementwise: exact under vmap
-        if isinstance(layer, EnsembleLinear | EnsembleMultiLinear):
-            weight = layer.weight if isinstance(layer, EnsembleLinear) else layer.weight.mT
-            layer.fold_vmapped = not vmaps_exactly(weight, batch_size)
-            folded += layer.fold_vmapped
+        if isinstance(layer, EnsembleLinear):
+            # the weights it multiplies: a one-hot task ID's rows are gathered, not multiplied
+            weight = layer.weight[:, : layer.weight.shape[1] - layer.task_inputs]
+        elif isinstance(layer, EnsembleMultiLinear):
+            weight = layer.weight.mT
+        else:
+            continue
+        layer.fold_vmapped = not vmaps_exactly(weight, batch_size)
+        folded += layer.fold_vmapped
     return folded
 
 
@@ -338,6 +376,8 @@ class EnsembleLinear(nn.Module):
         )
         self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_dim).uniform_(-bound, bound))
         self.fold_vmapped = False  # see fold_where_vmap_rounds_differently
+        # The last inputs that are a one-hot task ID, added as rows (EnsembleMLP.forward)
+        self.task_inputs = 0
 
     def forward(self, x: Tensor) -> Tensor:
         return ensemble_affine(self.bias, x, self.weight, self.fold_vmapped)
@@ -367,15 +407,31 @@ class EnsembleMLP(nn.Module):
     """Ensemble version of :class:`MLP`: ``[E, B, in_dim] -> [E, B, hidden_sizes[-1]]``, one
     ``baddbmm`` and one ReLU per layer, with ``nn.Sequential``'s parameter names."""
 
-    def __init__(self, ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int]) -> None:
+    def __init__(
+        self, ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int], task_inputs: int = 0
+    ) -> None:
         super().__init__()
         for i, size in enumerate(hidden_sizes):
-            self.add_module(str(2 * i), EnsembleLinear(ensemble_size, in_dim, size))
+            layer = EnsembleLinear(ensemble_size, in_dim, size)
+            if i == 0:
+                layer.task_inputs = task_inputs
+            self.add_module(str(2 * i), layer)
             in_dim = size
         self.layers = tuple(self._modules.values())
+        self.task_inputs = task_inputs
 
-    def forward(self, x: Tensor) -> Tensor:
-        for layer in self.layers:
+    def forward(self, x: Tensor, task: Tensor | None = None) -> Tensor:
+        """``x: [E, B, in]``; with ``task_inputs``, as :meth:`MLP.forward`: ``x`` without the
+        one-hot task ID's columns, ``task: [B]``."""
+        first, *rest = self.layers
+        if self.task_inputs:
+            weight = first.weight
+            dense, rows = weight[:, : -self.task_inputs], weight[:, -self.task_inputs :]
+            x = ensemble_affine(first.bias, x, dense, first.fold_vmapped) + task_rows(rows, task)
+        else:
+            x = ensemble_affine(first.bias, x, first.weight, first.fold_vmapped)
+        x = torch.relu(x)
+        for layer in rest:
             x = torch.relu(ensemble_affine(layer.bias, x, layer.weight, layer.fold_vmapped))
         return x
 

@@ -117,7 +117,7 @@ class Actor(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = encoder
-        self.trunk = MLP(obs_dim + encoder.output_dim, hidden_sizes)
+        self.trunk = MLP(obs_dim + encoder.output_dim, hidden_sizes, _task_inputs(encoder))
         self.head = head
 
     def forward(
@@ -125,7 +125,7 @@ class Actor(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """``(mean, log_std)`` of the pre-tanh Gaussian, each ``[B, A]``."""
         z = self.encoder(task, history)
-        mean, log_std = self.head(self.trunk(concat_context(obs, z)), task)
+        mean, log_std = self.head(self.trunk(concat_context(obs, z), task), task)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(
@@ -171,7 +171,10 @@ class TwinCritic(nn.Module):
         self.encoder = encoder
         self.ensemble_size = ensemble_size
         self.trunk = EnsembleMLP(
-            ensemble_size, obs_dim + act_dim + encoder.output_dim, hidden_sizes
+            ensemble_size,
+            obs_dim + act_dim + encoder.output_dim,
+            hidden_sizes,
+            _task_inputs(encoder),
         )
         self.head = head
 
@@ -197,8 +200,14 @@ class TwinCritic(nn.Module):
         encoding once and reusing ``z`` saves a recurrent pass.
         """
         x = torch.cat([obs, action] if z is None else [obs, action, z], dim=-1)  # one copy
-        features = self.trunk(x.unsqueeze(0).expand(self.ensemble_size, -1, -1))
+        features = self.trunk(x.unsqueeze(0).expand(self.ensemble_size, -1, -1), task)
         return self.head(features, task)
+
+
+def _task_inputs(encoder: ContextEncoder) -> int:
+    """How many of a trunk's last inputs are a one-hot task ID that it reads as a lookup of
+    their weights (TaskID beyond ``ONE_HOT_MAX_TASKS`` tasks: its ``num_tasks``)."""
+    return encoder.num_tasks if isinstance(encoder, TaskIdEncoder) and encoder.as_rows else 0
 
 
 def _make_encoder(spec: ModelSpec, obs_dim: int, act_dim: int, num_tasks: int) -> ContextEncoder:
