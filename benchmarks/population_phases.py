@@ -94,9 +94,7 @@ def main() -> None:
     parser.add_argument("--dims", type=int, default=8, help="quadratic dims (default 8)")
     parser.add_argument("--steps", type=int, default=400, help="steps per member (400)")
     parser.add_argument("--compile", action="store_true", help="sac.compile: compiled loss")
-    parser.add_argument(
-        "--num-tasks", type=int, default=2, help="benchmark.num_tasks (default 2)"
-    )
+    parser.add_argument("--num-tasks", type=int, default=2, help="benchmark.num_tasks (default 2)")
     parser.add_argument(
         "--num-heads", type=int, default=None, help="model.num_heads (MH, TAMH; default: tasks)"
     )

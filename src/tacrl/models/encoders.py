@@ -49,10 +49,10 @@ class NoContext(ContextEncoder):
 
 
 # Up to this many tasks the trunks multiply the one-hot task ID as inputs; beyond it they add
-# the task's weight column instead (layers.task_rows), whose gather, scatter and slices cost a
-# single run more ops than a few more input columns cost its matmuls (benchmarks/README.md,
-# twentieth session).
-ONE_HOT_MAX_TASKS = 16
+# the task's weight column instead (layers.task_rows). Its gather, scatter and slices cost more
+# than a few input columns: a population of 16 ran 1.1-1.2x slower that way at 8 and 16 tasks,
+# alike at 32, faster at 64 (1.2-1.5x) and 256 (1.6x; benchmarks/README.md, twentieth session).
+ONE_HOT_MAX_TASKS = 32
 
 
 class TaskIdEncoder(ContextEncoder):
