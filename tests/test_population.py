@@ -184,11 +184,11 @@ def test_members_of_fewer_tasks_run_inside_the_population(method: str) -> None:
     """MH and TaskID members of fewer tasks than the population's (heads, one-hot columns that
     no sample of theirs reaches) agree with their single runs to float rounding, the member
     with the population's tasks bit for bit, and the padding stays exactly zero. TaskID
-    beyond ``ONE_HOT_MAX_TASKS`` tasks too (the trunks add the task's weights: 17-19 tasks)."""
+    beyond ``ONE_HOT_MAX_TASKS`` tasks too (the trunks add the task's weights: 33-35 tasks)."""
     method, _, variant = method.partition("+")
     base = ONE_HOT_MAX_TASKS + 1 - 2 if variant == "many-tasks" else 0
     configs = [
-        _config(method, 0, benchmark__num_tasks=base + 2),  # member 0: the loss runs on its own
+        _config(method, 0, benchmark__num_tasks=base + 2),  # member 0's networks run the loss
         _config(method, 1, benchmark__num_tasks=base + 4, sac__lr=1e-3),
         _config(method, 2, benchmark__num_tasks=base + 3),
     ]
