@@ -10,6 +10,8 @@ import torch
 from torch import Tensor, nn
 from torch.func import grad, vmap
 
+from tacrl.models import encoders
+from tacrl.models.encoders import ONE_HOT_MAX_TASKS
 from tacrl.models.layers import (
     MLP,
     EnsembleLinear,
@@ -23,6 +25,7 @@ from tacrl.models.layers import (
     linear,
     task_rows,
 )
+from tacrl.models.networks import ModelSpec, build_actor_critic
 
 
 def _loss(fold: bool) -> object:
@@ -384,3 +387,32 @@ def test_task_rows_give_every_member_its_own_rows_and_gradients() -> None:
         assert torch.equal(rows[k], alone), k
         (own_grad,) = torch.autograd.grad((alone * upstream[k]).sum(), own)
         assert torch.equal(through[k], own_grad), k
+
+
+@pytest.mark.parametrize("tasks", [ONE_HOT_MAX_TASKS, ONE_HOT_MAX_TASKS + 1])
+def test_a_task_id_network_reads_the_one_hot_up_to_the_threshold_and_the_lookup_beyond(
+    tasks: int,
+) -> None:
+    """TaskID actors and critics multiply the one-hot up to ``ONE_HOT_MAX_TASKS`` tasks and
+    look up the task's weights beyond; the parameters are the same either way (a checkpoint
+    of one loads into the other), and so are the actions and Q-values, to float rounding."""
+    spec = ModelSpec("taskid", "single", (16, 16))
+    torch.manual_seed(0)
+    actor, critic = build_actor_critic(spec, 3, 2, tasks)
+    assert actor.encoder.as_rows == (tasks > ONE_HOT_MAX_TASKS)
+    expected_inputs = tasks if tasks > ONE_HOT_MAX_TASKS else 0
+    assert actor.trunk.task_inputs == critic.trunk.task_inputs == expected_inputs
+    with pytest.MonkeyPatch.context() as patch:  # the other path, on the same parameters
+        patch.setattr(encoders, "ONE_HOT_MAX_TASKS", 0 if expected_inputs == 0 else 10**6)
+        other_actor, other_critic = build_actor_critic(spec, 3, 2, tasks)
+    assert other_actor.encoder.as_rows != actor.encoder.as_rows
+    other_actor.load_state_dict(actor.state_dict())
+    other_critic.load_state_dict(critic.state_dict())
+    obs, action = torch.randn(64, 3), torch.rand(64, 2) * 2 - 1
+    task = torch.randint(0, tasks, (64,))
+    with torch.no_grad():
+        torch.testing.assert_close(
+            actor(obs, task, None), other_actor(obs, task, None), rtol=1e-5, atol=1e-6
+        )
+        q, other_q = critic(obs, action, task, None), other_critic(obs, action, task, None)
+    torch.testing.assert_close(q, other_q, rtol=1e-5, atol=1e-6)
