@@ -418,15 +418,20 @@ class EnsembleMLP(nn.Module):
             self.add_module(str(2 * i), layer)
             in_dim = size
         self.layers = tuple(self._modules.values())
-        self.task_inputs = task_inputs
+
+    @property
+    def task_inputs(self) -> int:
+        """How many of the last inputs are a one-hot task ID read as a lookup (its first
+        layer's, which the fold probe reads too)."""
+        return self.layers[0].task_inputs
 
     def forward(self, x: Tensor, task: Tensor | None = None) -> Tensor:
         """``x: [E, B, in]``; with ``task_inputs``, as :meth:`MLP.forward`: ``x`` without the
         one-hot task ID's columns, ``task: [B]``."""
         first, *rest = self.layers
-        if self.task_inputs:
+        if first.task_inputs:
             weight = first.weight
-            dense, rows = weight[:, : -self.task_inputs], weight[:, -self.task_inputs :]
+            dense, rows = weight[:, : -first.task_inputs], weight[:, -first.task_inputs :]
             x = ensemble_affine(first.bias, x, dense, first.fold_vmapped) + task_rows(rows, task)
         else:
             x = ensemble_affine(first.bias, x, first.weight, first.fold_vmapped)
