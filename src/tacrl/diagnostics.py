@@ -185,10 +185,6 @@ class TrainingDiagnostics:
         self.counts = counts  # see gradient_std
         self.abs_grad_sum: Tensor | None = None
         self._agent: SAC | None = None
-        # The buffer the agent's table records the update's applied gradient into, allocated
-        # once and reused: the bookkeeping runs every step, and at [400, 400] fresh
-        # parameter-sized tensors cost more in allocation (page faults) than in arithmetic.
-        self._applied: Tensor | None = None
         self._tracking = False  # an update is under way whose movement is to be summed
         self._pending: dict[str, Tensor] | None = None
 
@@ -206,11 +202,7 @@ class TrainingDiagnostics:
             self.abs_grad_sum = None
         self._agent = agent
         if collect:
-            shape = (agent.table.rows, agent.layout.size)
-            if self._applied is None or self._applied.shape != shape:
-                # zeros: the row's alignment columns, in no part, are never written
-                self._applied = torch.zeros(shape, device=agent.device)
-            agent.table.applied = self._applied
+            agent.table.record_applied()
         self._tracking = True
         if step % self.every == 0:
             self._pending = gradient_std(agent, draws.batch(), counts=self.counts)
@@ -224,9 +216,10 @@ class TrainingDiagnostics:
             return {}
         self._tracking = False
         if moved is None:
-            assert self._applied is not None
+            applied = agent.table.applied
+            assert applied is not None, "before_update(collect=True) starts the recording"
             agent.table.applied = None
-            moved = self._applied[agent.row]
+            moved = applied[agent.row]
         if self.abs_grad_sum is None:
             self.abs_grad_sum = moved.clone()
         else:

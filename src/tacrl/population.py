@@ -272,7 +272,6 @@ class PopulationLearner:
         # None: not yet checked against the members' own passes (see act). Acting never draws
         # dropout (the transformer's applies only with gradients on), so no model is excluded.
         self._batched_acting: bool | None = None
-        self._applied: Tensor | None = None  # the buffer of update(movement=True)
 
     def replace(self, k: int, agent: SAC) -> None:
         """Member ``k`` trains ``agent`` from now on (its previous agent leaves the table)."""
@@ -373,11 +372,7 @@ class PopulationLearner:
         parameter-movement bookkeeping of every member in one buffer."""
         if not batches:
             return {}, None
-        if movement:
-            if self._applied is None:
-                # zeros: the rows' alignment columns, in no part, are never written
-                self._applied = torch.zeros_like(self.table.params)
-            self.table.applied = self._applied
+        applied = self.table.record_applied() if movement else None
         K, B = len(self.agents), self.batch_size
         data = self._stack(batches, B)
         hyper = self.table.hyper
@@ -419,10 +414,8 @@ class PopulationLearner:
                     results[k] = summarise(member, self.agents[k].config.auto_entropy)
                 else:
                     results[k] = {}
-        if not movement:
-            return results, None
         self.table.applied = None
-        return results, self._applied
+        return results, applied
 
     def _gradients(
         self,

@@ -341,9 +341,22 @@ class AgentTable:
         # The same values as Python floats: the optimiser groups rows by learning rate and
         # skips clipping when no row clips, without reading tensors back.
         self.hyper_values = {name: [0.0] * rows for name in HYPER_FIELDS}
-        # While set, a ``[N, size]`` buffer into which :meth:`step` writes the absolute gradient
-        # each step applies to its part's columns (the parameter-movement diagnostic's input).
+        # While set (record_applied), a ``[N, size]`` buffer into which :meth:`step` writes the
+        # absolute gradient each step applies to its part's columns (the parameter-movement
+        # diagnostic's input); None: not recorded.
         self.applied: Tensor | None = None
+        self._applied_buffer: Tensor | None = None
+
+    def record_applied(self) -> Tensor:
+        """Make the following steps record what they apply into :attr:`applied`, returned
+        (``applied = None`` stops it). The buffer is allocated once per table and reused: the
+        bookkeeping runs every step, and at [400, 400] fresh parameter-sized tensors cost more
+        in allocation (page faults) than in arithmetic. Zeros at first: the rows' alignment
+        columns, in no part, are never written."""
+        if self._applied_buffer is None:
+            self._applied_buffer = torch.zeros_like(self.params)
+        self.applied = self._applied_buffer
+        return self.applied
 
     def param_views(self) -> dict[str, Tensor]:
         return self.layout.views(self.params)
