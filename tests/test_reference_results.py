@@ -45,6 +45,11 @@ now) when the parameter-movement entropy began to sum the gradient the optimiser
 entropy columns moved, by at most 2.6e-7 relative (both recorded on that machine, the code
 before and after); every other number is the same bit for bit.
 
+The two transformer cases were re-recorded (same machine kind) when the front of the encoder's
+layer became a C++ kernel (:mod:`tacrl.models.fused_attention`: the same masks, its own order of
+sums): float rounding only, at most 2.3e-6 relative on the logged quantities and 3.2e-9 on
+returns.
+
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 
     TACRL_RECORD_REFERENCE=1 .venv/bin/python -m pytest tests/test_reference_results.py

@@ -46,6 +46,7 @@ _FLAG_PATHS = {
     "tx_token_embedding": "model.tx_token_embedding",
     "tx_dropout": "model.tx_dropout",
     "gru_kernel": "model.gru_kernel",
+    "tx_kernel": "model.tx_kernel",
     "compile": "sac.compile",
     "task_info": "task_info",
     "lr": "sac.lr",
@@ -105,6 +106,9 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     p.add_argument("--tx-dropout", type=float, help="transformer dropout (off at evaluation)")
     p.add_argument(
         "--gru-kernel", help="RNN recurrence: auto | fused (C++ kernel) | python (torch ops)"
+    )
+    p.add_argument(
+        "--tx-kernel", help="transformer attention: auto | fused (C++ kernel) | python (torch ops)"
     )
     p.add_argument(
         "--compile",

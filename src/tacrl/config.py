@@ -24,7 +24,7 @@ from tacrl.errors import ConfigError
 
 BENCHMARKS = ("quadratic", "gym", "cw10", "cw20", "mw20", "mt10", "metaworld")
 ENCODERS = ("none", "taskid", "rnn", "tx")
-GRU_KERNELS = ("auto", "fused", "python")  # model.gru_kernel (tacrl.models.fused_gru)
+GRU_KERNELS = ("auto", "fused", "python")  # model.gru_kernel, model.tx_kernel (fused_gru)
 HEADS = ("single", "multi", "tamh")
 STRATEGIES = ("finetuning", "er", "mtl", "independent", "er-ta")
 TASK_INFO = ("aware", "agnostic", "none")
@@ -66,7 +66,8 @@ class ModelConfig:
     ``tx_*`` configure the transformer encoder. ``gru_kernel`` picks how the RNN encoder's
     recurrence runs (same equations, rounding apart): ``fused``, the C++ kernel of
     :mod:`tacrl.models.fused_gru` (built on first use); ``python``, written-out torch ops;
-    ``auto``, fused where it builds, else python with a warning.
+    ``auto``, fused where it builds, else python with a warning. ``tx_kernel`` likewise for the
+    front of the transformer encoder's layer (:mod:`tacrl.models.fused_attention`).
     """
 
     encoder: str | None = field(default=None, metadata=_choices(*ENCODERS))
@@ -81,6 +82,7 @@ class ModelConfig:
     tx_token_embedding: str = field(default="learned", metadata=_choices("learned", "none"))
     tx_dropout: float = field(default=0.1, metadata=_range(0.0, 0.99))
     gru_kernel: str = field(default="auto", metadata=_choices(*GRU_KERNELS))
+    tx_kernel: str = field(default="auto", metadata=_choices(*GRU_KERNELS))
 
 
 @dataclass

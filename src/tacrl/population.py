@@ -122,6 +122,7 @@ SHARED_FIELDS: dict[str, str] = {
     "model.tx_token_embedding": "tx",
     "model.tx_dropout": "tx",
     "model.gru_kernel": "rnn",
+    "model.tx_kernel": "tx",
     "sac.update_order": "always",
     "sac.compile": "always",
     "device": "always",

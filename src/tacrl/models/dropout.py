@@ -28,7 +28,7 @@ from torch import Tensor
 from tacrl.models import fused_gru
 from tacrl.models.layers import kernel_applies, over_members
 
-__all__ = ["DropoutSeeds", "dropout", "hash_masks"]
+__all__ = ["DropoutSeeds", "dropout", "hash_masks", "next_seed"]
 
 _GOLDEN = 0x9E3779B97F4A7C15
 _MIX = (0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
@@ -92,16 +92,21 @@ class DropoutSeeds:
         return seed
 
 
+def next_seed(seeds: DropoutSeeds | None, like: Tensor) -> Tensor:
+    """The seed of the next dropout call: the next of ``seeds``, or (None) one drawn from the
+    global generator, on ``like``'s device."""
+    if seeds is None:
+        return torch.randint(0, 2**62, (), dtype=torch.int64, device=like.device)
+    return seeds.next()
+
+
 def dropout(x: Tensor, p: float, training: bool, seeds: DropoutSeeds | None = None) -> Tensor:
     """``x`` with each element zeroed with probability ``p`` and the others scaled by
     ``1 / (1 - p)`` when ``training`` (else ``x`` itself), its mask decided by the next seed of
     ``seeds`` (None: one seed drawn from the global generator)."""
     if not training or p == 0.0:
         return x
-    if seeds is None:
-        seed = torch.randint(0, 2**62, (), dtype=torch.int64, device=x.device)
-    else:
-        seed = seeds.next()
+    seed = next_seed(seeds, x)
     numel = x.numel()
     # Compiling: the torch ops, traced into the graph.
     if not kernel_applies(x):

@@ -19,8 +19,9 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from tacrl.models import fused_gru
-from tacrl.models.dropout import DropoutSeeds, dropout
-from tacrl.models.layers import linear
+from tacrl.models.dropout import DropoutSeeds, dropout, next_seed
+from tacrl.models.fused_attention import newest_attention
+from tacrl.models.layers import kernel_applies, linear
 
 
 class ContextEncoder(nn.Module):
@@ -245,6 +246,13 @@ class TransformerEncoder(ContextEncoder):
       last layer computes only the newest token, the only one the context reads. The
       numbers equal ``nn.TransformerEncoder``'s to float rounding (tested).
       The context is ``Linear(d_model, context_size)`` of the newest token.
+    - ``kernel`` (``model.tx_kernel``): with one layer (the paper's), ``fused`` computes the
+      front of the layer, from the window to the newest token's attention output, with the C++
+      kernel of :mod:`tacrl.models.fused_attention` (the same masks, the same numbers to
+      rounding), ``python`` with the torch ops of :meth:`_layer`; ``auto`` takes the kernel where
+      it builds. ``kernel_used`` says which runs on the CPU; more layers, other devices,
+      ``torch.compile`` and torch.func transforms other than a population's vmap (per-sample
+      gradients) take the torch ops.
     """
 
     needs_history = True
@@ -260,6 +268,7 @@ class TransformerEncoder(ContextEncoder):
         token_embedding: str = "learned",
         history_length: int = 8,
         dropout: float = 0.1,
+        kernel: str = "auto",
     ) -> None:
         super().__init__()
         if positional not in POSITIONAL:
@@ -304,6 +313,8 @@ class TransformerEncoder(ContextEncoder):
         # its forward pass is not called: see _layer. (No nested tensors: nothing to build.)
         self.layers = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.output = nn.Linear(self.d_model, context_size)
+        fused = fused_gru.resolve(kernel, "model.tx_kernel") and num_layers == 1
+        self.kernel_used = "fused" if fused else "python"
         self.member_batched = False  # see layers.batch_members_exactly
         # Set by SACNetworks.forward for one loss: its dropout calls' seeds, from the agent's
         # own generator; None: each call draws its seed from the global generator.
@@ -324,6 +335,36 @@ class TransformerEncoder(ContextEncoder):
                 f"{self.history_length}"
             )
         stochastic = self.training and torch.is_grad_enabled()
+        # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
+        positions = self.position[:length].flip(0)
+        layers = self.layers.layers
+        if (
+            self.kernel_used == "fused"
+            and not history.requires_grad  # the kernel gives the window no gradient
+            and kernel_applies(history)
+        ):
+            layer = layers[0]
+            attention = layer.self_attn
+            drop = self.dropout if stochastic else 0.0
+            # The seeds of the tokens' and the attention weights' dropout, in the torch ops' order.
+            seeds = None
+            if drop > 0.0:
+                seeds = torch.stack(
+                    [next_seed(self.dropout_seeds, history), next_seed(self.dropout_seeds, history)]
+                )
+            token, mixed = newest_attention(
+                history,
+                None if self.token is None else self.token.weight,
+                None if self.token is None else self.token.bias,
+                positions,
+                attention.in_proj_weight,
+                attention.in_proj_bias,
+                seeds,
+                drop,
+                math.sqrt(self.d_model),
+                attention.num_heads,
+            )
+            return self._linear(self._after_attention(layer, token, mixed, stochastic), self.output)
 
         # Padding = the all-zero prefix of the window; the newest step always counts as valid.
         # Whether a tuple has a nonzero (or NaN) element: the sum of its magnitudes is not 0
@@ -337,11 +378,8 @@ class TransformerEncoder(ContextEncoder):
             tokens = self._linear(history, self.token) * math.sqrt(self.d_model)
         else:
             tokens = F.pad(history, (0, self.d_model - self.tuple_dim))
-        # Slot j of the window is (L - 1 - j) steps old: positions counted from the newest.
-        tokens = tokens + self.position[:length].flip(0)
-        tokens = self._dropout(tokens, stochastic)
+        tokens = self._dropout(tokens + positions, stochastic)
         padding = ~valid
-        layers = self.layers.layers
         for i, layer in enumerate(layers):
             tokens = self._layer(
                 layer, tokens, padding, stochastic, newest_only=i == len(layers) - 1
@@ -395,7 +433,15 @@ class TransformerEncoder(ContextEncoder):
         # [B, H, n, L, 1] * [B, H, 1, L, d_head], summed over L: [B, H, n, d_head].
         mixed = (weights.unsqueeze(-1) * split_heads(value, length).unsqueeze(-3)).sum(-2)
         mixed = mixed.transpose(1, 2).reshape(batch, queries, width)
-        mixed = self._linear(mixed, attention.out_proj)
+        return self._after_attention(layer, x, mixed, stochastic)
+
+    def _after_attention(
+        self, layer: nn.TransformerEncoderLayer, x: Tensor, mixed: Tensor, stochastic: bool
+    ) -> Tensor:
+        """The rest of the layer from its tokens ``x`` and their attention output ``mixed``
+        (heads side by side, ``[..., d_model]`` each): the output projection, the residual
+        branches with their dropout, the norms and the feed-forward block."""
+        mixed = self._linear(mixed, layer.self_attn.out_proj)
         x = _layer_norm(x + self._dropout(mixed, stochastic), layer.norm1)
         hidden = self._linear(x, layer.linear1)
         hidden = self._dropout(F.gelu(hidden), stochastic)

@@ -59,7 +59,14 @@ from tacrl.config import GRU_KERNELS
 from tacrl.models.layers import in_members_vmap, over_members
 
 _SOURCES = Path(__file__).with_name("kernels")
-_SOURCE_FILES = ("gru.cpp", "gru_cells.cpp", "windows.cpp", "dropout.cpp", "heads.cpp")
+_SOURCE_FILES = (
+    "gru.cpp",
+    "gru_cells.cpp",
+    "windows.cpp",
+    "dropout.cpp",
+    "heads.cpp",
+    "attention.cpp",
+)
 
 # Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).
 _ARCH_FLAGS = {
@@ -171,29 +178,30 @@ def available() -> tuple[bool, str]:
     return (True, "") if isinstance(built, ModuleType) else (False, built)
 
 
-def resolve(kernel: str) -> bool:
-    """Whether ``model.gru_kernel = kernel`` runs the fused kernel on this machine.
+def resolve(kernel: str, field: str = "model.gru_kernel") -> bool:
+    """Whether ``field = kernel`` (``model.gru_kernel``, ``model.tx_kernel``) runs the fused
+    kernel on this machine.
 
     ``auto`` uses it where it builds and warns once where it does not; ``fused`` raises then.
     """
     if kernel not in GRU_KERNELS:
-        raise ValueError(f"model.gru_kernel: {kernel!r} is not one of {', '.join(GRU_KERNELS)}")
+        raise ValueError(f"{field}: {kernel!r} is not one of {', '.join(GRU_KERNELS)}")
     if kernel == "python":
         return False
     ok, why = available()
     if ok:
         return True
     if kernel == "fused":
-        raise RuntimeError(f"model.gru_kernel: fused: the kernel cannot be built here ({why})")
-    _warn_fallback(why)
+        raise RuntimeError(f"{field}: fused: the kernel cannot be built here ({why})")
+    _warn_fallback(field, why)
     return False
 
 
 @functools.cache
-def _warn_fallback(why: str) -> None:
+def _warn_fallback(field: str, why: str) -> None:
     warnings.warn(
-        f"model.gru_kernel auto: the fused GRU kernel cannot be built here ({why}); "
-        "using the written-out recurrence (same equations, slower)",
+        f"{field} auto: the fused kernel cannot be built here ({why}); "
+        "using the written-out torch ops (same equations, slower)",
         RuntimeWarning,
         stacklevel=3,
     )

@@ -80,6 +80,7 @@ class ModelSpec:
     tx_layers: int = 1
     num_heads: int | None = None
     gru_kernel: str = "auto"
+    tx_kernel: str = "auto"
 
     @staticmethod
     def from_config(model: ModelConfig) -> ModelSpec:
@@ -98,6 +99,7 @@ class ModelSpec:
             tx_token_embedding=model.tx_token_embedding,
             tx_dropout=model.tx_dropout,
             gru_kernel=model.gru_kernel,
+            tx_kernel=model.tx_kernel,
         )
 
     @property
@@ -228,6 +230,7 @@ def _make_encoder(spec: ModelSpec, obs_dim: int, act_dim: int, num_tasks: int) -
             token_embedding=spec.tx_token_embedding,
             history_length=spec.history_length,
             dropout=spec.tx_dropout,
+            kernel=spec.tx_kernel,
         )
     raise ValueError(f"model.encoder: unknown encoder {spec.encoder!r}")
 

@@ -13,24 +13,16 @@
 
 namespace {
 
-constexpr uint64_t kGolden = 0x9E3779B97F4A7C15ull;
-
-inline uint64_t mix(uint64_t z) {
-  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
-  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
-  return z ^ (z >> 31);
-}
-
 void fill_mask(float* out, int64_t numel, uint64_t seed, uint64_t threshold, float scale) {
-  const uint64_t key = mix(seed);
+  const uint64_t key = dropout_mix(seed);
   const int64_t words = numel / 2;
   for (int64_t j = 0; j < words; ++j) {
-    const uint64_t z = mix(key + static_cast<uint64_t>(j + 1) * kGolden);
+    const uint64_t z = dropout_word(key, j);
     out[2 * j] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
     out[2 * j + 1] = (z >> 32) >= threshold ? scale : 0.0f;
   }
   if (numel % 2) {
-    const uint64_t z = mix(key + static_cast<uint64_t>(words + 1) * kGolden);
+    const uint64_t z = dropout_word(key, words);
     out[numel - 1] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
   }
 }
@@ -44,10 +36,8 @@ at::Tensor dropout_masks(const at::Tensor& seeds, int64_t numel, double p) {
   const auto contiguous = seeds.contiguous();
   const int64_t members = contiguous.size(0);
   auto out = at::empty({members, numel}, seeds.options().dtype(at::kFloat));
-  // P(drop) = threshold / 2^32 (64 bits: p within 1.2e-10 of 1 rounds to 2^32, drop all, as
-  // the torch ops); the scale is float32's 1 / (1 - p), as F.dropout's.
-  const auto threshold = static_cast<uint64_t>(std::llround(p * 4294967296.0));
-  const float scale = 1.0f / static_cast<float>(1.0 - p);
+  const uint64_t threshold = dropout_threshold(p);
+  const float scale = dropout_scale(p);
   const int64_t* seed = contiguous.data_ptr<int64_t>();
   float* data = out.data_ptr<float>();
   for (int64_t m = 0; m < members; ++m) {

@@ -11,6 +11,7 @@
 #include <algorithm>
 #include <vector>
 
+#include "attention.h"
 #include "dropout.h"
 #include "gru_cells.h"
 #include "heads.h"
@@ -450,6 +451,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("replay_gather_members", &replay_gather_members,
         "a population's replay batches with their history windows, in one call (windows.cpp)");
   m.def("dropout_masks", &dropout_masks, "dropout masks of a counter-based hash (dropout.cpp)");
+  m.def("newest_attention_forward", &newest_attention_forward,
+        "the transformer's newest-token attention, forward (attention.cpp)");
+  m.def("newest_attention_backward", &newest_attention_backward,
+        "the transformer's newest-token attention, backward (attention.cpp)");
+  m.def("newest_attention_autograd", &newest_attention_autograd,
+        "the transformer's newest-token attention as one autograd node (attention.cpp)");
   m.def("gathered_linear", &gathered_linear,
         "per-sample heads x @ weight[index] + bias[index], one autograd node (heads.cpp)");
 }

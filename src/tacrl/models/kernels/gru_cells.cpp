@@ -140,6 +140,12 @@ void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t
   for (; i < rows; ++i) matmul_rows<1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
 }
 
+void exp_row(int64_t n, const float* in, float* out) {
+  int64_t i = 0;
+  for (; i + kLanes <= n; i += kLanes) store(out + i, vexp_saturated(load(in + i)));
+  for (; i < n; ++i) out[i] = exp_saturated(in[i]);
+}
+
 int64_t rows_matmul_block() { return kLanes * kVectors; }
 int64_t rows_matmul_lanes() { return kLanes; }
 

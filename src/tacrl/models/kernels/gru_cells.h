@@ -38,5 +38,9 @@ void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t
 int64_t rows_matmul_block();
 int64_t rows_matmul_lanes();
 
+// out[i] = e^in[i] for i < n (in == out allowed): the kernel's exp (gru_cells.cpp), saturated
+// beyond float's range, NaN-propagating; the same bits for an entry whatever its place in a row.
+void exp_row(int64_t n, const float* in, float* out);
+
 void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out);
 void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& out);
