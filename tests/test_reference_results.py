@@ -48,7 +48,8 @@ before and after); every other number is the same bit for bit.
 The two transformer cases were re-recorded (same machine kind) when the front of the encoder's
 layer became a C++ kernel (:mod:`tacrl.models.fused_attention`: the same masks, its own order of
 sums): float rounding only, at most 2.3e-6 relative on the logged quantities and 3.2e-9 on
-returns.
+returns; and again when its backward pass began to sum the weight gradients as products of rows
+(``rows_dot``): at most 2.2e-6 and 4.2e-9.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

@@ -73,8 +73,10 @@ def test_the_kernel_computes_what_the_torch_ops_compute(
     z_fused, g_fused = _loss_and_grads(fused, window, seed=11)
     z_python, g_python = _loss_and_grads(python, window, seed=11)
     torch.testing.assert_close(z_fused, z_python, atol=2e-6, rtol=1e-5)
+    # Gradients sum hundreds of products in another order: rounding to the gradient's scale.
     for (name, _), a, b in zip(fused.named_parameters(), g_fused, g_python, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4, msg=name)
+        scale = float(b.abs().max())
+        torch.testing.assert_close(a, b, atol=2e-6 * scale + 1e-6, rtol=1e-4, msg=name)
 
 
 def test_the_seeds_decide_the_dropout_masks() -> None:

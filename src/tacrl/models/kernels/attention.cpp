@@ -32,6 +32,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 
 #include "dropout.h"
@@ -47,19 +48,13 @@ struct Dims {
   int64_t M, B, L, D, W, H, dh;
   bool embed, drop;
   int64_t per_member() const { return (B + kUnit - 1) / kUnit; }
-  // The backward pass's weight-gradient accumulators have a column of ones (the bias) and are
-  // padded to whole vector registers.
-  int64_t padded(int64_t columns) const {
-    const int64_t lanes = rows_matmul_lanes();
-    return (columns + 1 + lanes - 1) / lanes * lanes;
-  }
 };
 
 // One unit's buffers, carved from its scratch: rows of n = L * w entries (or w) for its w
 // windows, feature-major. The backward pass runs its unit's forward pass again into them
-// rather than reading saved buffers back from memory: a population's update otherwise wrote
-// and read back 1.2 KB a window (5 MB a call), and its forward pass with a backward pass to
-// follow took twice the time of one without.
+// rather than reading saved buffers back from memory: they are 1.2 KB a window (5 MB a call in
+// a population of 32), and inside a population's update the forward pass that wrote them took
+// 3.4 ms a call against 1.5 ms for the same call alone.
 struct Unit {
   float *xs, *valid, *mixed, *top, *flat, *kv, *tok, *mask_tok, *q, *prob, *mask_prob;
 };
@@ -119,8 +114,7 @@ Dims dims_of(const Tensor& history, const Tensor& token_w, const Tensor& in_w, c
 }
 
 // Blocks of 16 windows: the rows a block reads stay in the L1 cache while it writes runs of 16
-// contiguous entries of each feature-major row (writing one window's row at a time, to rows
-// 2 KiB apart, took longer than the rest of the forward pass).
+// contiguous entries of each feature-major row.
 constexpr int64_t kBlock = 16;
 
 // tile[c * L * w + l * w + b] = src[(b * L + l) * C + c] for the unit's w windows: a [w, L, C]
@@ -160,6 +154,13 @@ void mask_tile(uint64_t key, uint64_t threshold, float scale, int64_t b0, int64_
   to_feature_major(flat, w, L, C, tile);
 }
 
+// out[r * out_stride] += the sum of the n entries of row r (rows a_stride apart) for r < rows:
+// a bias gradient, by rows_dot with a row of ones (its sums in vector lanes).
+void row_sums(int64_t n, int64_t rows, const float* a, int64_t a_stride, const float* ones,
+              float* out, int64_t out_stride) {
+  rows_dot(n, rows, a, a_stride, 1, ones, 0, out, out_stride);
+}
+
 struct Inputs {
   const float* history;
   int64_t stride[4];
@@ -180,23 +181,29 @@ void forward_unit(const Dims& d, const Inputs& in, int64_t m, int64_t b0, int64_
   float* mask_prob = U.mask_prob;
 
   const float* xm = in.history + m * in.stride[0] + b0 * in.stride[1];
-  for (int64_t bb = 0; bb < w; bb += kBlock) {
-    const int64_t be = std::min(w, bb + kBlock);
-    for (int64_t c = 0; c < D; ++c)
-      for (int64_t l = 0; l < L; ++l) {
-        const float* col = xm + l * in.stride[2] + c * in.stride[3];
-        float* row = xs + c * n + l * w;
-        for (int64_t b = bb; b < be; ++b) row[b] = col[b * in.stride[1]];
+  // In the window's memory order, so that the reads stream (the unit's rows it writes stay in
+  // the cache), noting which steps hold a nonzero (or NaN) element on the way.
+  for (int64_t b = 0; b < w; ++b)
+    for (int64_t l = 0; l < L; ++l) {
+      const float* src = xm + b * in.stride[1] + l * in.stride[2];
+      float* dst = xs + l * w + b;
+      // Nonzero or NaN: any bit but the sign's (an OR of the bits: a sum of the magnitudes is a
+      // chain of float additions, 4 cycles an element).
+      uint32_t bits = 0;
+      for (int64_t c = 0; c < D; ++c) {
+        const float x = src[c * in.stride[3]];
+        dst[c * n] = x;
+        uint32_t word;
+        std::memcpy(&word, &x, sizeof word);
+        bits |= word;
       }
-  }
-  for (int64_t l = 0; l < L; ++l) {
-    for (int64_t b = 0; b < w; ++b) {
-      float magnitude = 0.0f;
-      for (int64_t c = 0; c < D; ++c) magnitude += std::fabs(xs[c * n + l * w + b]);
-      const bool before = l > 0 && valid[(l - 1) * w + b] != 0.0f;
-      valid[l * w + b] = (magnitude != 0.0f || before || l == L - 1) ? 1.0f : 0.0f;
+      valid[l * w + b] = (bits & 0x7FFFFFFFu) != 0 ? 1.0f : 0.0f;
     }
-  }
+  // Valid from the first nonzero step on; the newest always.
+  for (int64_t l = 1; l < L; ++l)
+    for (int64_t b = 0; b < w; ++b)
+      valid[l * w + b] = (valid[l * w + b] != 0.0f || valid[(l - 1) * w + b] != 0.0f) ? 1.0f : 0.0f;
+  for (int64_t b = 0; b < w; ++b) valid[(L - 1) * w + b] = 1.0f;
 
   const float* pos = in.pos + m * L * W;
   if (d.embed) {
@@ -387,15 +394,16 @@ std::vector<Tensor> newest_attention_backward(const Tensor& grad_token_in,
   const Tensor grad_token = grad_token_in.defined() ? grad_token_in.contiguous() : Tensor();
   const Tensor grad_mixed = grad_mixed_in.defined() ? grad_mixed_in.contiguous() : Tensor();
   const int64_t M = d.M, B = d.B, L = d.L, D = d.D, W = d.W, H = d.H, dh = d.dh;
-  const int64_t Wp = d.padded(W), Dp = d.padded(D);
+  // The accumulators' rows: a weight row's gradient, then its bias's.
+  const int64_t Wp = W + 1, Dp = D + 1;
   const int64_t per_member = d.per_member(), units = M * per_member, G = kUnit;
   const auto options = history.options();
-  // Per unit: the incoming gradients (transposed), dL/d(k, v), dL/dq, the attention's
-  // per-step gradient rows, a row of sums, dL/dtokens, a [W, w] temporary, and the tokens and
-  // the history window by window with a column of ones (the weight gradients' right operands).
+  // Per unit: its forward pass's buffers, the incoming gradients (transposed), dL/d(k, v),
+  // dL/dq, the attention's per-step gradient rows, a row of sums, dL/dtokens and a [W, w]
+  // temporary.
   const int64_t per_forward = unit_floats(d);
   const int64_t per_scratch =
-      per_forward + (2 * W + 2 * W * L + W + L + 1 + W * L + W) * G + L * G * (Wp + Dp);
+      per_forward + (2 * W + 2 * W * L + W + L + 1 + W * L + W + L) * G;
   const int64_t per_acc = 2 * W * Wp + W * Wp + L * W + W * Dp;
   Tensor scratch = at::empty({units, per_scratch}, options);
   Tensor acc = at::empty({units, per_acc}, options);
@@ -420,8 +428,8 @@ std::vector<Tensor> newest_attention_backward(const Tensor& grad_token_in,
     float* sums = gp + L * G;                                  // [w]
     float* gtok = sums + G;                                    // [W, n]
     float* tmp = gtok + W * L * G;                             // [W, w]
-    float* tokT = tmp + W * G;                                 // [n, Wp]
-    float* xsT = tokT + L * G * Wp;                            // [n, Dp]
+    float* ones = tmp + W * G;                                 // [n]
+    std::fill(ones, ones + n, 1.0f);
     float* acc_kv = acc.data_ptr<float>() + u * per_acc;       // [2W, Wp]
     float* acc_q = acc_kv + 2 * W * Wp;                        // [W, Wp]
     float* acc_pos = acc_q + W * Wp;                           // [L, W]
@@ -482,14 +490,12 @@ std::vector<Tensor> newest_attention_backward(const Tensor& grad_token_in,
         }
       }
     }
-    // Weight gradients: dW_kv += dL/d(k, v) [tokens | 1], dW_q += dL/dq [newest token | 1].
-    std::fill(tokT, tokT + n * Wp, 0.0f);
-    for (int64_t i = 0; i < n; ++i) {
-      for (int64_t c = 0; c < W; ++c) tokT[i * Wp + c] = tok[c * n + i];
-      tokT[i * Wp + W] = 1.0f;
-    }
-    rows_matmul(Wp, 2 * W, n, gkv, n, 1, tokT, Wp, acc_kv, acc_kv);
-    rows_matmul(Wp, W, w, gq, w, 1, tokT + (L - 1) * w * Wp, Wp, acc_q, acc_q);
+    // Weight gradients, as products of feature-major rows: dW_kv += dL/d(k, v) tokens^T,
+    // dW_q += dL/dq newest^T, the biases' the rows' sums.
+    rows_dot(n, 2 * W, gkv, n, W, tok, n, acc_kv, Wp);
+    rows_dot(w, W, gq, w, W, tok + (L - 1) * w, n, acc_q, Wp);
+    row_sums(n, 2 * W, gkv, n, ones, acc_kv + W, Wp);
+    row_sums(w, W, gq, w, ones, acc_q + W, Wp);
     // dL/dtokens = W_kv^T dL/d(k, v), and at the newest step also W_q^T dL/dq + dL/dnewest.
     rows_matmul(n, W, 2 * W, iw + W * W, 1, W, gkv, n, nullptr, gtok);
     rows_matmul(w, W, W, iw, 1, W, gq, w, gx, tmp);
@@ -499,21 +505,11 @@ std::vector<Tensor> newest_attention_backward(const Tensor& grad_token_in,
     }
     if (d.drop)
       for (int64_t i = 0; i < W * n; ++i) gtok[i] *= mask_tok[i];
-    for (int64_t l = 0; l < L; ++l)
-      for (int64_t c = 0; c < W; ++c) {
-        const float* g = gtok + c * n + l * w;
-        float total = 0.0f;
-        for (int64_t b = 0; b < w; ++b) total += g[b];
-        acc_pos[l * W + c] = total;
-      }
+    for (int64_t l = 0; l < L; ++l) row_sums(w, W, gtok + l * w, n, ones, acc_pos + l * W, 1);
     if (d.embed) {
       for (int64_t i = 0; i < W * n; ++i) gtok[i] *= token_scale;
-      std::fill(xsT, xsT + n * Dp, 0.0f);
-      for (int64_t i = 0; i < n; ++i) {
-        for (int64_t c = 0; c < D; ++c) xsT[i * Dp + c] = U.xs[c * n + i];
-        xsT[i * Dp + D] = 1.0f;
-      }
-      rows_matmul(Dp, W, n, gtok, n, 1, xsT, Dp, acc_t, acc_t);
+      rows_dot(n, W, gtok, n, D, U.xs, n, acc_t, Dp);
+      row_sums(n, W, gtok, n, ones, acc_t + D, Dp);
     }
   };
   at::parallel_for(0, units, 1, [&](int64_t begin, int64_t end) {

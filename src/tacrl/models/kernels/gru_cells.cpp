@@ -140,6 +140,49 @@ void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t
   for (; i < rows; ++i) matmul_rows<1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i);
 }
 
+// RA rows of a by RB rows of b: RA * RB sums in registers, each of kLanes partial sums.
+template <int RA, int RB>
+static inline void dot_block(int64_t n, const float* a, int64_t a_stride, const float* b,
+                             int64_t b_stride, float* out, int64_t out_stride, int64_t r0,
+                             int64_t c0) {
+  vfloat acc[RA][RB];
+  for (int i = 0; i < RA; ++i)
+    for (int j = 0; j < RB; ++j) acc[i][j] = vfloat{};
+  int64_t k = 0;
+  for (; k + kLanes <= n; k += kLanes) {
+    vfloat x[RA];
+    for (int i = 0; i < RA; ++i) x[i] = load(a + (r0 + i) * a_stride + k);
+    for (int j = 0; j < RB; ++j) {
+      const vfloat y = load(b + (c0 + j) * b_stride + k);
+      for (int i = 0; i < RA; ++i) acc[i][j] += x[i] * y;
+    }
+  }
+  for (int i = 0; i < RA; ++i)
+    for (int j = 0; j < RB; ++j) {
+      float total = 0.0f;
+      for (int lane = 0; lane < kLanes; ++lane) total += acc[i][j][lane];
+      for (int64_t t = k; t < n; ++t) total += a[(r0 + i) * a_stride + t] * b[(c0 + j) * b_stride + t];
+      out[(r0 + i) * out_stride + c0 + j] += total;
+    }
+}
+
+template <int RA>
+static inline void dot_rows(int64_t n, const float* a, int64_t a_stride, int64_t rb,
+                            const float* b, int64_t b_stride, float* out, int64_t out_stride,
+                            int64_t r0) {
+  int64_t c0 = 0;
+  for (; c0 + 4 <= rb; c0 += 4)
+    dot_block<RA, 4>(n, a, a_stride, b, b_stride, out, out_stride, r0, c0);
+  for (; c0 < rb; ++c0) dot_block<RA, 1>(n, a, a_stride, b, b_stride, out, out_stride, r0, c0);
+}
+
+void rows_dot(int64_t n, int64_t ra, const float* a, int64_t a_stride, int64_t rb, const float* b,
+              int64_t b_stride, float* out, int64_t out_stride) {
+  int64_t r0 = 0;
+  for (; r0 + 4 <= ra; r0 += 4) dot_rows<4>(n, a, a_stride, rb, b, b_stride, out, out_stride, r0);
+  for (; r0 < ra; ++r0) dot_rows<1>(n, a, a_stride, rb, b, b_stride, out, out_stride, r0);
+}
+
 void exp_row(int64_t n, const float* in, float* out) {
   int64_t i = 0;
   for (; i + kLanes <= n; i += kLanes) store(out + i, vexp_saturated(load(in + i)));

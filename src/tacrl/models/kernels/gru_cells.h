@@ -38,6 +38,13 @@ void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t
 int64_t rows_matmul_block();
 int64_t rows_matmul_lanes();
 
+// out[r * out_stride + c] += sum_{i < n} a[r * a_stride + i] * b[c * b_stride + i] for r < ra and
+// c < rb: the products of rows of contiguous entries (a weight gradient from feature-major rows,
+// with no transposed copy). Each sum runs in vector lanes, then across them, in the same order
+// for every pair.
+void rows_dot(int64_t n, int64_t ra, const float* a, int64_t a_stride, int64_t rb, const float* b,
+              int64_t b_stride, float* out, int64_t out_stride);
+
 // out[i] = e^in[i] for i < n (in == out allowed): the kernel's exp (gru_cells.cpp), saturated
 // beyond float's range, NaN-propagating; the same bits for an entry whatever its place in a row.
 void exp_row(int64_t n, const float* in, float* out);
