@@ -64,6 +64,8 @@ from throughput import StepClock  # the same per-step clock as the SB3 compariso
 
 BURNIN = 100
 WIDTH_ROUNDS = 3  # interleaved rounds of the single runs across widths (their median)
+RETIME_ROUNDS = 3  # interleaved rounds of --retime's populations (the median ratio)
+WIDTHS = (8, 16, 64, 128)  # hidden widths of the single runs that price the study's steps
 MODEL_NAMES = {"er": "MLP", "3rl": "RNN", "er-tx": "TX"}  # the measured methods' models
 # The projection's groupings (by width, by total steps): tacrl sweep's default first, then
 # each with one change (--step-grouping, --no-width-grouping).
@@ -524,9 +526,9 @@ def population_row(
 
 def retime(method: str, source: Path, out: Path) -> None:
     """Re-time ``method``'s eager populations at dims 8 (each against the single run timed just
-    before it, as :func:`main`) and its single-run row, keeping every other measurement of
-    ``source`` (other methods, SB3, the single runs across widths, memory); the saved
-    projection is dropped (``--study-from out`` makes it)."""
+    before it, as :func:`main`; :data:`RETIME_ROUNDS` rounds, the median), its single-run row
+    and its single runs across widths, keeping every other measurement of ``source`` (other
+    methods, SB3, memory); the saved projection is dropped (``--study-from out`` makes it)."""
     saved = json.loads(source.read_text())
     steps = BURNIN + 300
     flops = update_flops(method, 8)
@@ -537,14 +539,28 @@ def retime(method: str, source: Path, out: Path) -> None:
     sizes = sorted(r["K"] for r in old if isinstance(r["K"], int) and not r.get("compiled"))
     if not sizes:
         raise SystemExit(f"--retime: {source} has no dims-8 populations of {method!r}")
-    rows, singles = [], []
+    # Interleaved rounds, each size's population against the single run timed just before it;
+    # per size the round of the median ratio (the machine drifts by up to 2x between minutes).
+    rounds: dict[int, list[tuple[float, float]]] = defaultdict(list)
+    singles = []
+    by_width: dict[int, list[float]] = defaultdict(list)
+    for _ in range(RETIME_ROUNDS):
+        # The single runs across widths too, so that the projection's per-step cost of this
+        # method and its population speed-ups are measured together.
+        for h in WIDTHS:
+            by_width[h].append(time_single(method, 8, steps, h))
+        for size in sizes:
+            single = time_single(method, 8, steps)
+            singles.append(single)
+            rate = time_population(method, 8, size, lockstep_steps(size, steps))
+            rounds[size].append((rate / single, rate))
+            print(f"{method} K {size}: {rate:.1f} member-steps/s, x{rate / single:.2f} its single")
+    rows = []
     for size in sizes:
-        single = time_single(method, 8, steps)
-        singles.append(single)
-        n = lockstep_steps(size, steps)
-        rate = time_population(method, 8, size, n)
-        rows.append(population_row(method, 8, size, rate, single, sb3, flops, saved["peak_flops"]))
-        print(f"{method} K {size}: {rate:.1f} member-steps/s, x{rate / single:.2f} its single run")
+        ratio, rate = sorted(rounds[size])[len(rounds[size]) // 2]
+        rows.append(
+            population_row(method, 8, size, rate, rate / ratio, sb3, flops, saved["peak_flops"])
+        )
     rows.append(
         {
             "model": MODEL_NAMES[method],
@@ -559,7 +575,9 @@ def retime(method: str, source: Path, out: Path) -> None:
         for r in saved["rows"]
         if not (r["method"] == method and r["dims"] == 8 and not r.get("compiled"))
     ]
+    widths = {str(h): float(np.median(r)) for h, r in by_width.items()}
     saved.update(rows=kept + rows, study=None)
+    saved["single_by_width"] = {**saved["single_by_width"], method: widths}
     out.write_text(json.dumps(saved, indent=2))
 
 
@@ -718,7 +736,7 @@ def main() -> None:
     rounds: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
     for _ in range(1 if args.quick else WIDTH_ROUNDS):
         for method in ("er", "3rl", "er-tx"):
-            for h in (8, 16, 64, 128):
+            for h in WIDTHS:
                 rounds[method][h].append(time_single(method, 8, steps, h))
     widths = {m: {h: float(np.median(r)) for h, r in by_h.items()} for m, by_h in rounds.items()}
     slowdowns = time_task_slowdowns(args.quick)

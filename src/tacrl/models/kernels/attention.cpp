@@ -132,25 +132,11 @@ void to_feature_major(const float* src, int64_t w, int64_t L, int64_t C, float* 
 }
 
 // tile = the dropout mask of tacrl.models.dropout for elements [b0 * L * C, (b0 + w) * L * C)
-// of a [B, L, C] tensor (the unit's windows), feature-major: the hash runs over the contiguous
-// range (two elements a word, as dropout.cpp's), then the block is transposed.
+// of a [B, L, C] tensor (the unit's windows), feature-major: dropout.cpp's hash over the
+// contiguous range, then the block transposed.
 void mask_tile(uint64_t key, uint64_t threshold, float scale, int64_t b0, int64_t w, int64_t L,
                int64_t C, float* flat, float* tile) {
-  const int64_t first = b0 * L * C, count = w * L * C;
-  int64_t i = 0;
-  if (first & 1) {  // an odd start: the high half of the word before
-    flat[0] = (dropout_word(key, first >> 1) >> 32) >= threshold ? scale : 0.0f;
-    i = 1;
-  }
-  for (; i + 1 < count; i += 2) {
-    const uint64_t z = dropout_word(key, (first + i) >> 1);
-    flat[i] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
-    flat[i + 1] = (z >> 32) >= threshold ? scale : 0.0f;
-  }
-  if (i < count) {
-    const uint64_t z = dropout_word(key, (first + i) >> 1);
-    flat[i] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
-  }
+  dropout_fill(flat, b0 * L * C, w * L * C, key, threshold, scale);
   to_feature_major(flat, w, L, C, tile);
 }
 

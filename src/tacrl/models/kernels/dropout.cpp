@@ -13,21 +13,31 @@
 
 namespace {
 
-void fill_mask(float* out, int64_t numel, uint64_t seed, uint64_t threshold, float scale) {
-  const uint64_t key = dropout_mix(seed);
-  const int64_t words = numel / 2;
-  for (int64_t j = 0; j < words; ++j) {
-    const uint64_t z = dropout_word(key, j);
-    out[2 * j] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
-    out[2 * j + 1] = (z >> 32) >= threshold ? scale : 0.0f;
-  }
-  if (numel % 2) {
-    const uint64_t z = dropout_word(key, words);
-    out[numel - 1] = uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f;
-  }
+constexpr uint64_t kGolden = 0x9E3779B97F4A7C15ull;
+
+// The 64 bits of word j, whose low half decides element 2j and high half element 2j + 1.
+inline uint64_t dropout_word(uint64_t key, int64_t j) {
+  return dropout_mix(key + static_cast<uint64_t>(j + 1) * kGolden);
 }
 
 }  // namespace
+
+void dropout_fill(float* out, int64_t first, int64_t count, uint64_t key, uint64_t threshold,
+                  float scale) {
+  auto low = [&](uint64_t z) { return uint64_t{static_cast<uint32_t>(z)} >= threshold ? scale : 0.0f; };
+  auto high = [&](uint64_t z) { return (z >> 32) >= threshold ? scale : 0.0f; };
+  int64_t i = 0;
+  if (count > 0 && (first & 1)) {  // an odd start: the high half of the word before
+    out[0] = high(dropout_word(key, first >> 1));
+    i = 1;
+  }
+  for (; i + 1 < count; i += 2) {
+    const uint64_t z = dropout_word(key, (first + i) >> 1);
+    out[i] = low(z);
+    out[i + 1] = high(z);
+  }
+  if (i < count) out[i] = low(dropout_word(key, (first + i) >> 1));
+}
 
 // seeds: [M] int64 (one mask per seed) -> [M, numel] float32 masks.
 at::Tensor dropout_masks(const at::Tensor& seeds, int64_t numel, double p) {
@@ -41,7 +51,8 @@ at::Tensor dropout_masks(const at::Tensor& seeds, int64_t numel, double p) {
   const int64_t* seed = contiguous.data_ptr<int64_t>();
   float* data = out.data_ptr<float>();
   for (int64_t m = 0; m < members; ++m) {
-    fill_mask(data + m * numel, numel, static_cast<uint64_t>(seed[m]), threshold, scale);
+    dropout_fill(data + m * numel, 0, numel, dropout_mix(static_cast<uint64_t>(seed[m])),
+                 threshold, scale);
   }
   return out;
 }
