@@ -56,30 +56,16 @@ def newest_attention(
     computed in one call.
     """
 
-    def compute(
-        history: Tensor,
-        token_weight: Tensor | None,
-        token_bias: Tensor | None,
-        positions: Tensor,
-        in_weight: Tensor,
-        in_bias: Tensor,
-        seeds: Tensor | None,
-    ) -> tuple[Tensor, Tensor]:
-        empty = history.new_empty(0)
-        operands = (
-            history,
-            empty if token_weight is None else token_weight,
-            empty if token_bias is None else token_bias,
-            positions,
-            in_weight,
-            in_bias,
-            empty.long() if seeds is None else seeds,
-        )
+    def compute(windows: Tensor, *operands: Tensor | None) -> tuple[Tensor, Tensor]:
+        # [members, ...] operands (below the vmap level); an absent one (no token embedding,
+        # no dropout) as an empty tensor, which the kernel reads as absent.
+        empty = windows.new_empty(0)
+        filled = [windows, *(empty if t is None else t for t in operands)]
         kernel = fused_gru._kernel()
         if torch.is_grad_enabled():
-            token, mixed = kernel.newest_attention_autograd(*operands, p, scale, heads)
+            token, mixed = kernel.newest_attention_autograd(*filled, p, scale, heads)
         else:  # acting and targets: no autograd node
-            token, mixed = kernel.newest_attention_forward(*operands, p, scale, heads)
+            token, mixed = kernel.newest_attention_forward(*filled, p, scale, heads)
         return token, mixed
 
     return over_members(

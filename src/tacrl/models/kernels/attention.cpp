@@ -31,6 +31,7 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstring>
 #include <limits>
@@ -59,19 +60,25 @@ struct Unit {
   float *xs, *valid, *mixed, *top, *flat, *kv, *tok, *mask_tok, *q, *prob, *mask_prob;
 };
 
+// The sizes of a unit's buffers, in Unit's order.
+std::array<int64_t, 11> unit_sizes(const Dims& d) {
+  const int64_t L = d.L, W = d.W, G = kUnit;
+  return {d.D * L * G, L * G,     W * G,     G,     L * W * G,   2 * W * L * G,
+          W * L * G,   W * L * G, W * G, d.H * L * G, d.H * L * G};
+}
+
 int64_t unit_floats(const Dims& d) {
-  const int64_t L = d.L, W = d.W;
-  return (d.D * L + L + W + 1 + L * W + 2 * L * W + 2 * W * L + W + 2 * d.H * L) * kUnit;
+  int64_t total = 0;
+  for (int64_t size : unit_sizes(d)) total += size;
+  return total;
 }
 
 Unit carve(const Dims& d, float* at) {
-  const int64_t L = d.L, W = d.W, G = kUnit;
   Unit u{};
   float** rows[] = {&u.xs, &u.valid, &u.mixed, &u.top, &u.flat, &u.kv,
                     &u.tok, &u.mask_tok, &u.q, &u.prob, &u.mask_prob};
-  const int64_t sizes[] = {d.D * L * G, L * G, W * G, G, L * W * G, 2 * W * L * G,
-                           W * L * G,   W * L * G, W * G, d.H * L * G, d.H * L * G};
-  for (int i = 0; i < 11; ++i) {
+  const std::array<int64_t, 11> sizes = unit_sizes(d);
+  for (size_t i = 0; i < sizes.size(); ++i) {
     *rows[i] = at;
     at += sizes[i];
   }
