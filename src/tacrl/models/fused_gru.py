@@ -28,12 +28,13 @@ pass is itself a Function with a ``vmap`` rule. Either way a population member r
 the arithmetic it runs alone.
 
 Building: ``torch.utils.cpp_extension.load`` compiles the sources in ``kernels/`` (the GRU
-layer, the replay window gather of :mod:`tacrl.buffers` and the dropout masks of
-:mod:`tacrl.models.dropout`) with the
-system's C++ compiler and ``ninja`` (a dependency), about 25 s once per machine, into
-``~/.cache/tacrl/kernels`` (``TACRL_KERNEL_CACHE`` to move it), keyed by the sources, the flags
-(which follow the CPU's vector extension, so a cache shared between different machines does
-not load code a CPU cannot run), torch and Python. Where it cannot be built (no C++ compiler),
+layer, the replay window gather of :mod:`tacrl.buffers`, the dropout masks of
+:mod:`tacrl.models.dropout`, the per-sample heads and the transformer's attention front of
+:mod:`tacrl.models.fused_attention`) with the system's C++ compiler and ``ninja`` (a
+dependency), about 1.5 minutes once per machine on 2 cores, into ``~/.cache/tacrl/kernels``
+(``TACRL_KERNEL_CACHE`` to move it), keyed by the sources, the flags (which follow the CPU's
+vector extension, so a cache shared between different machines does not load code a CPU
+cannot run), torch and Python. Where it cannot be built (no C++ compiler),
 :func:`available` says why and the encoder falls back to the written-out recurrence
 (``model.gru_kernel: auto``) or stops with that reason (``fused``).
 """
