@@ -746,6 +746,11 @@ def test_configs_that_cannot_share_a_population_are_refused_by_name(
     assert not (tmp_path / "a").exists()  # refused before anything is written
 
 
+def test_transformer_members_must_share_their_kernel_choice() -> None:
+    with pytest.raises(ConfigError, match=r"model\.tx_kernel"):
+        Population([_config("er-tx", 0), _config("er-tx", 1, model__tx_kernel="python")])
+
+
 def test_gru_members_must_share_their_history_length() -> None:
     """The GRU runs over a window's zero padding (the transformer masks it), so padding a
     shorter window would change what the member computes."""

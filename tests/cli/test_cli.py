@@ -88,6 +88,7 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--alpha", "0", "--auto-entropy", "on"], "sac.alpha: the initial entropy coefficient"),
         (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
         (["--method", "3rl", "--gru-kernel", "cuda"], "model.gru_kernel"),
+        (["--method", "er-tx", "--tx-kernel", "cuda"], "model.tx_kernel"),
         (["--method", "3rl", "--compile", "--seeds", "0,1"], "sac.compile: a population"),
     ],
 )
@@ -184,6 +185,21 @@ def test_gru_kernel_choice_through_the_cli(tmp_path: Path) -> None:
             main(["run", *TINY, "--method", "3rl", "--gru-kernel", kernel, "--out", str(out)]) == 0
         )
         assert f"gru_kernel: {kernel}" in (out / "config.yaml").read_text()
+        returns[kernel] = pd.read_csv(out / "metrics.csv")["global_return"].to_numpy()
+    assert len(returns["fused"]) > 1
+    assert abs(returns["fused"] - returns["python"]).max() <= 1e-4 * abs(returns["python"]).max()
+
+
+def test_tx_kernel_choice_through_the_cli(tmp_path: Path) -> None:
+    """ER-TX (dropout on, the default) with the fused attention front (the default) and with
+    the torch ops: the choice is recorded in the run's config, and both train to the same
+    numbers, rounding apart (the kernel draws the torch ops' dropout masks)."""
+    returns = {}
+    for kernel in ("fused", "python"):
+        out = tmp_path / kernel
+        args = ["run", *TINY, "--method", "er-tx", "--tx-kernel", kernel, "--out", str(out)]
+        assert main(args) == 0
+        assert f"tx_kernel: {kernel}" in (out / "config.yaml").read_text()
         returns[kernel] = pd.read_csv(out / "metrics.csv")["global_return"].to_numpy()
     assert len(returns["fused"]) > 1
     assert abs(returns["fused"] - returns["python"]).max() <= 1e-4 * abs(returns["python"]).max()
