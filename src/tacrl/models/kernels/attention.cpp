@@ -317,13 +317,7 @@ Inputs inputs_of(const Dims& d, const Tensor& history, const Tensor& token_w, co
   return in;
 }
 
-}  // namespace
-
-// history [M, B, L, D] (any strides), token_w [M, W, D] and token_b [M, W] (empty: no token
-// embedding), pos [M, L, W] (the positional rows of the window's slots), in_w [M, 3W, W] and
-// in_b [M, 3W] (the attention's packed q, k, v projections), seeds [M, 2] (the tokens' and the
-// attention weights' dropout seeds; read only when p > 0), scale: the tokens' scale. Returns the
-// newest token [M, B, W] and the attention output [M, B, W].
+// The operands checked and made contiguous (kept alive here), and their raw pointers.
 struct Operands {
   Dims d;
   Tensor token_w, token_b, pos, in_w, in_b, seeds;
@@ -347,6 +341,13 @@ Operands operands_of(const Tensor& history, const Tensor& token_w, const Tensor&
   return o;
 }
 
+}  // namespace
+
+// history [M, B, L, D] (any strides), token_w [M, W, D] and token_b [M, W] (empty: no token
+// embedding), pos [M, L, W] (the positional rows of the window's slots), in_w [M, 3W, W] and
+// in_b [M, 3W] (the attention's packed q, k, v projections), seeds [M, 2] (the tokens' and the
+// attention weights' dropout seeds; read only when p > 0), scale: the tokens' scale. Returns the
+// newest token [M, B, W] and the attention output [M, B, W].
 std::vector<Tensor> newest_attention_forward(const Tensor& history, const Tensor& token_w,
                                              const Tensor& token_b, const Tensor& pos,
                                              const Tensor& in_w, const Tensor& in_b,
