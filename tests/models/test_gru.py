@@ -213,6 +213,45 @@ def test_fused_kernel_passes_without_gradients_and_strided_windows_give_the_same
     assert states_left_out.numel() == 0 and torch.equal(only_last, last)
 
 
+@pytest.mark.parametrize("batch", [16, 32, 48, 80, 112])
+def test_fused_kernel_gives_each_sum_the_same_bits_whatever_register_block_holds_it(
+    batch: int,
+) -> None:
+    """The kernel's matmul covers a row's entries in blocks of 4, 3, 2 and 1 vector registers
+    and a scalar tail; an entry's sum is the same whichever block holds it. A window's states
+    and input gradient are those it gets among 16 windows (one register's block), and zero features
+    added to the windows (the weight gradients' products 32 columns wide, then 48 and 64)
+    leave the other weights' gradients exactly as they were. (The scalar tail, which a single
+    window takes when acting, may contract its multiply-adds otherwise.)"""
+    g = torch.Generator().manual_seed(batch)
+    H, T, D = 30, 5, 11
+    x = torch.randn(1, batch, T, D, generator=g)
+    w_ih = torch.randn(1, 3 * H, D, generator=g) * 0.3
+    w_hh = torch.randn(1, 3 * H, H, generator=g) * 0.3
+    b_ih, b_hh = (torch.randn(1, 3 * H, generator=g) * 0.1 for _ in range(2))
+    grad_last = torch.randn(1, batch, H, generator=g)
+    kernel = fused_gru._kernel()
+
+    def run(x: torch.Tensor, w_ih: torch.Tensor, grad_last: torch.Tensor) -> tuple:
+        states, saved, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
+        return last, kernel.backward(None, grad_last, w_ih, w_hh, states, saved, x, True)
+
+    last, (dx, dw_ih, *rest) = run(x, w_ih, grad_last)
+    for b in (0, batch // 2, batch - 1):
+        s = min(b, batch - 16)  # the 16 windows from s hold window b
+        few_last, (few_dx, *_) = run(x[:, s : s + 16], w_ih, grad_last[:, s : s + 16])
+        assert torch.equal(few_last[:, b - s], last[:, b])
+        assert torch.equal(few_dx[:, b - s], dx[:, b])
+    for extra in (22, 38):  # D + 1 padded to 48, then to 64 columns (32 before)
+        wide_x = torch.cat([x, torch.zeros(1, batch, T, extra)], dim=-1)
+        wide_w = torch.cat([w_ih, torch.randn(1, 3 * H, extra, generator=g)], dim=-1)
+        wide_last, (_, wide_dw_ih, *wide_rest) = run(wide_x, wide_w, grad_last)
+        assert torch.equal(wide_last, last)
+        assert torch.equal(wide_dw_ih[..., :D], dw_ih)
+        for ours, theirs in zip(wide_rest, rest, strict=True):
+            assert torch.equal(ours, theirs)
+
+
 def test_fused_kernel_per_sample_gradients_inside_a_population() -> None:
     """vmap over samples inside vmap over members (the gradient-conflict analysis of a
     population): each sample's gradient equals its gradient computed alone."""

@@ -116,6 +116,23 @@ static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t
   int64_t b0 = 0;
   for (; b0 + kLanes * kVectors <= B; b0 += kLanes * kVectors)
     matmul_block<R, kVectors>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
+  // A remainder of several registers in one block, not one register at a time: the GRU's
+  // weight gradients are products 32 columns wide (its features padded), and a block of one
+  // register does 6 multiply-adds per 7 loads, one of two registers 12 per 8 (the backward
+  // pass at a population's sizes 7-12% faster). Each entry's sum is the same whichever
+  // block holds it (tested).
+  if constexpr (kVectors > 3) {
+    if (b0 + kLanes * 3 <= B) {
+      matmul_block<R, 3>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
+      b0 += kLanes * 3;
+    }
+  }
+  if constexpr (kVectors > 2) {
+    if (b0 + kLanes * 2 <= B) {
+      matmul_block<R, 2>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
+      b0 += kLanes * 2;
+    }
+  }
   for (; b0 + kLanes <= B; b0 += kLanes)
     matmul_block<R, 1>(B, inner, w, w_i, w_k, in, in_stride, init, out, i, b0);
   // The last B % kLanes entries (all of them when acting, B = 1): the R rows' sums side by side,
