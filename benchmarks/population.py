@@ -53,6 +53,7 @@ from tacrl.batch import Batch
 from tacrl.config import RunConfig
 from tacrl.envs.base import Benchmark
 from tacrl.envs.quadratic import ENV_ID, register_quadratic_env
+from tacrl.io import write_json
 from tacrl.models.networks import ModelSpec
 from tacrl.population import Population
 from tacrl.registry import resolve
@@ -297,7 +298,7 @@ _UPDATE_FLOPS: dict[tuple, float] = {}
 
 
 def project_study(
-    speedups: dict[tuple[str, int], dict[int, float]],
+    rates: dict[tuple[str, int], dict[int, float]],
     by_width_rates: dict[str, dict[int, float]],
     runs: int,
     max_size: int,
@@ -313,19 +314,25 @@ def project_study(
     groups them (:func:`tacrl.sweep.plan.group_units`: at most ``max_size`` members, the replay
     memory budget of a sweep with one worker per core of this machine), each costed.
 
-    Cost model, from measurements (``speedups``: each population size's rate over the single
-    run's, from the K sweep at dims 8; ``by_width_rates``:
-    single-run rates at hidden widths 8 to 128, batch 128): a single run's step costs
-    ``c0 + c1 * f`` seconds, ``f`` its update's matmul FLOPs (``c0``, ``c1`` fitted per family,
-    on the width measurements: small networks cost far more than their FLOPs say). The
+    Cost model, from measurements (``rates``: each population size's member-steps/s, from the
+    K sweep at dims 8, keyed by method and dims; ``by_width_rates``: single-run rates at
+    hidden widths 8 to 128, batch 128): a single run's step costs ``c0 + c1 * f`` seconds,
+    ``f`` its update's matmul FLOPs (``c0``, ``c1`` fitted per family, on the width
+    measurements: small networks cost far more than their FLOPs say), and a population's
+    speed-up ``speedup(K)`` is its rate over the fitted single run's at the sweep's shape
+    (hidden 64): at that shape a population is priced at exactly its measured rate. (Until the
+    twenty-second session it was the rate over the single run timed just before it, which
+    brought that run's minute-to-minute noise, 1.3-2x on this machine, into the projection a
+    second time: the twenty-first and twenty-second sessions' measurements projected 575 and
+    616 core-days that way, 542 and 554 this way; ``benchmarks/README.md``.) The
     families are the models without a history (measured with ER), the GRU (3RL) and the
     transformer (ER-TX; a TX step costs about 2.4x a 3RL step, so charging TX runs at the
     GRU's rates, as measurements without ER-TX have to, undercounts them: the returned
     ``tx_costed_as`` says which was used); a population of K members costs
     ``K * (c0 + c1 * f_padded) / speedup(K)`` per lockstep step, ``f_padded`` at its widest
-    width, largest batch and longest window and ``speedup(K)`` the measured population
-    speed-up of the family (interpolated in log K between the measured
-    sizes that train as populations, :func:`population_sizes`); units under the family's
+    width, largest batch and longest window and ``speedup(K)`` the family's (interpolated in
+    log K between the measured sizes that train as populations, :func:`population_sizes`);
+    units under the family's
     ``MIN_POPULATION`` runs train one after another (speed-up 1). Models whose networks grow
     with the number of tasks (TaskID, MH, TAMH) cost ``task_slowdown`` times more at their
     unit's number of tasks (its largest: fewer are padded), interpolated in log tasks (None:
@@ -341,14 +348,16 @@ def project_study(
     units = group_units(planned, list(configs.values()), max_size, memory, by_width, by_steps)
     step_cost, speedup = {}, {}
     families = {"mlp": "er", "rnn": "3rl", "tx": "er-tx"}
-    if "er-tx" not in by_width_rates or ("er-tx", 8) not in speedups:
+    if "er-tx" not in by_width_rates or ("er-tx", 8) not in rates:
         families["tx"] = "3rl"  # measurements from before ER-TX was measured
     for family, method in families.items():
         widths = sorted(by_width_rates[method])
         flops = [update_flops(method, 8, (h, h), 128, 8) for h in widths]
         c1, c0 = np.polyfit(flops, [1 / by_width_rates[method][h] for h in widths], 1)
-        step_cost[family] = (max(c0, 0.0), max(c1, 0.0))
-        ratios = speedups[(method, 8)]
+        c0, c1 = max(c0, 0.0), max(c1, 0.0)
+        step_cost[family] = (c0, c1)
+        alone = c0 + c1 * update_flops(method, 8)  # the fitted single run's step at hidden 64
+        ratios = {k: rate * alone for k, rate in rates[(method, 8)].items()}
         sizes = population_sizes(ratios, MIN_POPULATION[family])
         speedup[family] = (np.log(sizes), np.array([ratios[k] for k in sizes]))
     total_seconds, padded, useful, longest = 0.0, 0.0, 0.0, 0.0
@@ -578,7 +587,7 @@ def retime(method: str, source: Path, out: Path) -> None:
     widths = {str(h): float(np.median(r)) for h, r in by_width.items()}
     saved.update(rows=kept + rows, study=None)
     saved["single_by_width"] = {**saved["single_by_width"], method: widths}
-    out.write_text(json.dumps(saved, indent=2))
+    write_json(out, saved)
 
 
 def add_task_costs(source: Path, out: Path, kinds: Sequence[str]) -> None:
@@ -593,7 +602,7 @@ def add_task_costs(source: Path, out: Path, kinds: Sequence[str]) -> None:
     saved = json.loads(source.read_text())
     slowdowns = {**saved.get("task_slowdown", {}), **time_task_slowdowns(kinds=kinds)}
     saved.update(task_slowdown=slowdowns, study=None)
-    out.write_text(json.dumps(saved, indent=2))
+    write_json(out, saved)
 
 
 def main() -> None:
@@ -640,26 +649,17 @@ def main() -> None:
         return
     if args.study_from:
         saved = json.loads(args.study_from.read_text())
-        singles = {
-            (row["method"], row["dims"]): row["member_steps_per_s"]
-            for row in saved["rows"]
-            if row["K"] == "single run"
-        }
-        speedups: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+        rates: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
         for row in saved["rows"]:
-            # The projection is of the eager default. Since the thirteenth session each
-            # population's row has the single run timed just before it (the machine drifts).
-            if isinstance(row["K"], int) and not row.get("compiled"):
-                key = (row["method"], row["dims"])
-                single = row.get("adjacent_single_steps_per_s", singles[key])
-                speedups[key][row["K"]] = row["member_steps_per_s"] / single
+            if isinstance(row["K"], int) and not row.get("compiled"):  # the eager default's
+                rates[(row["method"], row["dims"])][row["K"]] = row["member_steps_per_s"]
         widths = {m: {int(h): r for h, r in v.items()} for m, v in saved["single_by_width"].items()}
         slowdowns = saved.get("task_slowdown")
         if slowdowns is not None:  # JSON keys are strings
             slowdowns = {kind: {int(t): x for t, x in v.items()} for kind, v in slowdowns.items()}
         for by_width, by_steps in GROUPINGS:
             study = project_study(
-                speedups,
+                rates,
                 widths,
                 args.study_runs,
                 32,
@@ -680,7 +680,7 @@ def main() -> None:
 
     peak = matmul_peak()
     rows: list[dict[str, Any]] = []
-    speedups: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+    rates: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
     for dims in dims_list:
         sb3 = time_sb3(dims, steps)
         for method in ("er", "3rl", "er-tx") if dims == 8 else ("er", "3rl"):
@@ -690,12 +690,12 @@ def main() -> None:
             for size in swept if method != "er-tx" else [k for k in swept if k <= 32]:
                 # Each population against the single run timed just before it: this shared
                 # machine drifts by up to 1.6x within minutes (twelfth session), a single run
-                # takes seconds, and the ratio is what the projection uses.
+                # takes seconds, and the ratio is the table's speed-up.
                 single = time_single(method, dims, steps)
                 singles.append(single)
                 n = lockstep_steps(size, steps)
                 rate = time_population(method, dims, size, n)
-                speedups[(method, dims)][size] = rate / single
+                rates[(method, dims)][size] = rate
                 rows.append(population_row(method, dims, size, rate, single, sb3, flops, peak))
             single = float(np.median(singles))
             rows.append(
@@ -744,7 +744,7 @@ def main() -> None:
         None
         if args.quick
         else [
-            project_study(speedups, widths, 82_160, 32, 0, w, by_steps=t, task_slowdown=slowdowns)
+            project_study(rates, widths, 82_160, 32, 0, w, by_steps=t, task_slowdown=slowdowns)
             for w, t in GROUPINGS
         ]
     )
@@ -773,18 +773,16 @@ def main() -> None:
     if study is not None:
         print("paper's synthetic study:", json.dumps(study, indent=2))
     if args.out:
-        args.out.write_text(
-            json.dumps(
-                {
-                    "peak_flops": peak,
-                    "rows": rows,
-                    "memory": memory,
-                    "single_by_width": widths,
-                    "task_slowdown": slowdowns,
-                    "study": study,
-                },
-                indent=2,
-            )
+        write_json(
+            args.out,
+            {
+                "peak_flops": peak,
+                "rows": rows,
+                "memory": memory,
+                "single_by_width": widths,
+                "task_slowdown": slowdowns,
+                "study": study,
+            },
         )
 
 

@@ -33,6 +33,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from tacrl.health import training_health
+from tacrl.io import atomic_write_text
 
 COLLAPSE = -500.0  # a final global return below this is a collapse (the threshold)
 
@@ -402,7 +403,7 @@ def report(rows: pd.DataFrame, out: Path) -> str:
             )
         lines.append(f"| uniformly random | | {randoms[setting]:.1f} | | |")
     text = "\n".join(lines) + "\n"
-    (out / "ablation.md").write_text(text)
+    atomic_write_text(out / "ablation.md", text)
     return text
 
 
@@ -459,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
     rows = pd.DataFrame([_row(job) for job in jobs if _done(job["out"])])
     args.out.mkdir(parents=True, exist_ok=True)
-    rows.to_csv(args.out / "results.csv", index=False)
+    atomic_write_text(args.out / "results.csv", rows.to_csv(index=False))
     print(report(rows, args.out))
     return 0
 

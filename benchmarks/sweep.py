@@ -18,7 +18,6 @@ to the baseline measured in the same invocation; also how the runs were grouped.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -28,6 +27,7 @@ from typing import Any
 import torch
 
 from tacrl.config import RunConfig
+from tacrl.io import write_json
 from tacrl.runner import Runner
 from tacrl.sweep.execute import SweepOptions, plan_units, start_sweep
 from tacrl.sweep.spec import load_spec
@@ -111,9 +111,7 @@ def main() -> None:
         )
         print(" | ".join(str(row[h]) for h in header) + f" | {grouping}")
     if args.out:
-        args.out.write_text(
-            json.dumps({"args": vars(args) | {"out": str(args.out)}, "rows": rows}, indent=2)
-        )
+        write_json(args.out, {"args": vars(args) | {"out": str(args.out)}, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tacrl.io import atomic_write_text
+
 METHODS = "3rl,3rl-ta,er,er-ta"
 PAIRS = (("3rl-ta", "3rl"), ("er-ta", "er"))
 
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         if "final_global_success" in results:
             sections.append(_table(name, results, "final_global_success", rng))
     text = "\n".join(sections) + "\n"
-    (args.out / "boundary-knowledge.md").write_text(text)
+    atomic_write_text(args.out / "boundary-knowledge.md", text)
     print(text)
     return 0
 

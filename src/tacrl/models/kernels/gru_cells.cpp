@@ -119,7 +119,7 @@ static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t
   // A remainder of several registers in one block, not one register at a time: the GRU's
   // weight gradients are products 32 columns wide (its features padded), and a block of one
   // register does 6 multiply-adds per 7 loads, one of two registers 12 per 8 (the backward
-  // pass at a population's sizes 7-12% faster). Each entry's sum is the same whichever
+  // pass at a population's sizes 7-13% faster). Each entry's sum is the same whichever
   // block holds it (tested).
   if constexpr (kVectors > 3) {
     if (b0 + kLanes * 3 <= B) {
