@@ -26,6 +26,18 @@ def _population_gradients(
     return vmap(grad(loss))(stacked, windows)
 
 
+def _random_layer(
+    g: torch.Generator, members: int, batch: int, steps: int, inputs: int, units: int = 30
+) -> tuple[torch.Tensor, ...]:
+    """Windows ``[M, B, T, D]`` and a GRU layer's weights and biases ``[M, ...]``, drawn from
+    ``g`` in that order, for the kernel's own entry points."""
+    x = torch.randn(members, batch, steps, inputs, generator=g)
+    w_ih = torch.randn(members, 3 * units, inputs, generator=g) * 0.3
+    w_hh = torch.randn(members, 3 * units, units, generator=g) * 0.3
+    b_ih, b_hh = (torch.randn(members, 3 * units, generator=g) * 0.1 for _ in range(2))
+    return x, w_ih, w_hh, b_ih, b_hh
+
+
 @pytest.mark.parametrize("layers", [1, 2])
 def test_gru_encoder_matches_nn_gru_outputs_and_gradients(layers: int) -> None:
     torch.manual_seed(0)
@@ -116,11 +128,8 @@ def test_fused_kernel_gives_the_same_bits_on_one_thread_and_on_two(
     it. At these sizes the kernel's ATen matmuls run on one thread either way, so every output
     and gradient, of the windows too, must be the same bits."""
     g = torch.Generator().manual_seed(batch + members)
-    H, T, D = 30, 8, 5
-    x = torch.randn(members, batch, T, D, generator=g)
-    w_ih = torch.randn(members, 3 * H, D, generator=g) * 0.3
-    w_hh = torch.randn(members, 3 * H, H, generator=g) * 0.3
-    b_ih, b_hh = (torch.randn(members, 3 * H, generator=g) * 0.1 for _ in range(2))
+    H, T = 30, 8
+    x, w_ih, w_hh, b_ih, b_hh = _random_layer(g, members, batch, T, 5, H)
     grad_states = torch.randn(members, H, T, batch, generator=g)
     grad_last = torch.randn(members, batch, H, generator=g)
     kernel = fused_gru._kernel()
@@ -190,11 +199,8 @@ def test_fused_kernel_passes_without_gradients_and_strided_windows_give_the_same
     numbers (the batch of a Meta-World update, 1028, splits into column chunks and 17 backward
     units, the last one of 4 windows)."""
     g = torch.Generator().manual_seed(batch)
-    H, T, D = 30, 6, 11
-    x = torch.randn(1, batch, T, D, generator=g)
-    w_ih = torch.randn(1, 3 * H, D, generator=g) * 0.3
-    w_hh = torch.randn(1, 3 * H, H, generator=g) * 0.3
-    b_ih, b_hh = (torch.randn(1, 3 * H, generator=g) * 0.1 for _ in range(2))
+    H = 30
+    x, w_ih, w_hh, b_ih, b_hh = _random_layer(g, 1, batch, 6, 11, H)
     kernel = fused_gru._kernel()
     states, saved, last = kernel.forward(x, w_ih, w_hh, b_ih, b_hh, True, True)
     grad_last = torch.randn(1, batch, H, generator=g)
@@ -225,10 +231,7 @@ def test_fused_kernel_gives_each_sum_the_same_bits_whatever_register_block_holds
     window takes when acting, may contract its multiply-adds otherwise.)"""
     g = torch.Generator().manual_seed(batch)
     H, T, D = 30, 5, 11
-    x = torch.randn(1, batch, T, D, generator=g)
-    w_ih = torch.randn(1, 3 * H, D, generator=g) * 0.3
-    w_hh = torch.randn(1, 3 * H, H, generator=g) * 0.3
-    b_ih, b_hh = (torch.randn(1, 3 * H, generator=g) * 0.1 for _ in range(2))
+    x, w_ih, w_hh, b_ih, b_hh = _random_layer(g, 1, batch, T, D, H)
     grad_last = torch.randn(1, batch, H, generator=g)
     kernel = fused_gru._kernel()
 
