@@ -332,11 +332,11 @@ def project_study(
     ``K * (c0 + c1 * f_padded) / speedup(K)`` per lockstep step, ``f_padded`` at its widest
     width, largest batch and longest window and ``speedup(K)`` the family's (interpolated in
     log K between the measured sizes that train as populations, :func:`population_sizes`);
-    units under the family's
-    ``MIN_POPULATION`` runs train one after another (speed-up 1). Models whose networks grow
-    with the number of tasks (TaskID, MH, TAMH) cost ``task_slowdown`` times more at their
-    unit's number of tasks (its largest: fewer are padded), interpolated in log tasks (None:
-    measurements from before it was measured; every unit is then priced at 2 tasks). An
+    units under the family's ``MIN_POPULATION`` runs train one after another (speed-up 1).
+    Models whose networks grow with the number of tasks (TaskID, MH, TAMH) cost
+    ``task_slowdown`` times more at their unit's number of tasks (its largest: fewer are
+    padded), interpolated in log tasks (None: measurements from before it was measured;
+    every unit is then priced at 2 tasks). An
     estimate: it takes the speed-up to be the same at every width, the task slowdown of a
     population of 16 to hold at every size and alone, and leaves out evaluation (see
     docs/sweeps.md).
