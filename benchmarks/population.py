@@ -27,6 +27,8 @@ of tasks (``--task-costs``).
     # one method's rows again (after a change to it), the others kept; then its projection
     .venv/bin/python benchmarks/population.py --retime er-tx --rows-from OLD.json --out NEW.json
     .venv/bin/python benchmarks/population.py --study-from NEW.json
+    # the K = 32 comparison alone: SB3, the ER single run and ER's population of 32 in turn
+    .venv/bin/python benchmarks/population.py --against-sb3 3
     # how populations slow with their number of tasks (TaskID, MH, TAMH; or one kind, as
     # --task-costs tamh), the rest kept
     .venv/bin/python benchmarks/population.py --task-costs --rows-from OLD.json --out NEW.json
@@ -605,6 +607,27 @@ def add_task_costs(source: Path, out: Path, kinds: Sequence[str]) -> None:
     write_json(out, saved)
 
 
+def against_sb3(rounds: int, size: int = 32) -> None:
+    """Print ``rounds`` interleaved rounds of SB3, the ER single run and an ER population of
+    ``size`` (dims 8, each timed right after the other), each round's ratios and their
+    medians: the issue's K = 32 comparison without the rest of the tables."""
+    steps = BURNIN + 300
+    ratios: list[tuple[float, float]] = []
+    for r in range(rounds):
+        sb3 = time_sb3(8, steps)
+        single = time_single("er", 8, steps)
+        rate = time_population("er", 8, size, steps)
+        ratios.append((rate / sb3, rate / single))
+        print(
+            f"round {r + 1}: SB3 {sb3:.1f}, single run {single:.1f}, population of {size} "
+            f"{rate:.1f} member-steps/s: {rate / sb3:.2f}x SB3, {rate / single:.2f}x the single "
+            "run",
+            flush=True,
+        )
+    x_sb3, x_single = (float(np.median(column)) for column in zip(*ratios, strict=True))
+    print(f"median: {x_sb3:.2f}x SB3, {x_single:.2f}x the single run")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
@@ -638,7 +661,18 @@ def main() -> None:
     parser.add_argument(
         "--rows-from", type=Path, help="the earlier --out JSON (--retime, --task-costs)"
     )
+    parser.add_argument(
+        "--against-sb3",
+        type=int,
+        metavar="ROUNDS",
+        help="only ROUNDS interleaved rounds of SB3, the ER single run and ER's population of 32",
+    )
     args = parser.parse_args()
+    if args.against_sb3 is not None:
+        if args.against_sb3 < 1:
+            parser.error(f"--against-sb3: must be >= 1 round, got {args.against_sb3}")
+        against_sb3(args.against_sb3)
+        return
     if args.retime or args.task_costs:
         if args.rows_from is None or args.out is None:
             parser.error("--retime and --task-costs need --rows-from and --out")
