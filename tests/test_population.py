@@ -121,7 +121,14 @@ METHODS = [
 
 @pytest.mark.parametrize(
     "method",
-    [*METHODS, "er-tx+dropout", "er-tamh+many-heads", "er-mh+many-heads", "er-taskid+many-tasks"],
+    [
+        *METHODS,
+        "er-tx+dropout",
+        "er-tamh+many-heads",
+        "er-mh+many-heads",
+        "er-taskid+many-tasks",
+        "er+python-trunk",
+    ],
 )
 def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     """Members differing in seed, learning rate, tau, gamma, entropy settings, warm-up,
@@ -131,9 +138,14 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
     with it (the default 0.1: each member's masks seeded from its own generator); MH and TAMH
     with more heads than ``layers.COMPUTE_ALL_MAX_HEADS`` too (the chosen heads gathered by the
     kernel, every member in one call); TaskID with more tasks than
-    ``encoders.ONE_HOT_MAX_TASKS`` (the task's weights gathered)."""
+    ``encoders.ONE_HOT_MAX_TASKS`` (the task's weights gathered). The trunks run the fused
+    kernel (one call for every member) by default; with ``model.trunk_kernel: python``,
+    torch's batched matmuls (``layers._BatchedLinear``, and folded where they round
+    otherwise)."""
     method, _, variant = method.partition("+")
     model: dict[str, Any] = {}
+    if variant == "python-trunk":
+        model["model__trunk_kernel"] = "python"
     if method.endswith("tx") and variant != "dropout":
         model["model__tx_dropout"] = 0.0
     if variant == "many-heads":
@@ -146,7 +158,9 @@ def test_members_are_bit_identical_to_single_runs(method: str) -> None:
         _config(method, 2, sac__gamma=0.9, sac__auto_entropy=True, sac__warmup_steps=50, **model),
     ]
     if method == "er":
-        configs.append(_config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100))
+        configs.append(
+            _config(method, 3, strategy__replay_cap=0.5, strategy__buffer_size=100, **model)
+        )
     results, decisions = _run_recording_acting(configs)
     assert decisions.count(True) > 0 and False not in decisions  # decided, and batched
     for cfg, result in zip(configs, results, strict=True):
@@ -749,6 +763,11 @@ def test_configs_that_cannot_share_a_population_are_refused_by_name(
 def test_transformer_members_must_share_their_kernel_choice() -> None:
     with pytest.raises(ConfigError, match=r"model\.tx_kernel"):
         Population([_config("er-tx", 0), _config("er-tx", 1, model__tx_kernel="python")])
+
+
+def test_members_must_share_their_trunk_kernel_choice() -> None:
+    with pytest.raises(ConfigError, match=r"model\.trunk_kernel"):
+        Population([_config("er", 0), _config("er", 1, model__trunk_kernel="python")])
 
 
 def test_gru_members_must_share_their_history_length() -> None:

@@ -51,6 +51,12 @@ sums): float rounding only, at most 2.3e-6 relative on the logged quantities and
 returns; and again when its backward pass began to sum the weight gradients as products of rows
 (``rows_dot``): at most 2.2e-6 and 4.2e-9.
 
+Every case was re-recorded (same machine kind) when the actor's and critics' trunk MLPs became a
+C++ kernel (``layers.fused_trunk``, ``model.trunk_kernel: auto``; its own order of sums): float
+rounding only, at most 4.2e-6 relative on the logged quantities and 8.9e-8 on returns. The new
+``er-python-trunk`` case keeps the torch ops: its numbers are the ``er`` case's from before,
+bit for bit.
+
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 
     TACRL_RECORD_REFERENCE=1 .venv/bin/python -m pytest tests/test_reference_results.py
@@ -86,6 +92,8 @@ RECORD = os.environ.get("TACRL_RECORD_REFERENCE", "")
 CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "finetuning": ("finetuning", {}),
     "er": ("er", {}),
+    # the torch ops of the trunks (the default runs the fused trunk kernel)
+    "er-python-trunk": ("er", {"model.trunk_kernel": "python"}),
     "er-sequential-clipped": ("er", {"sac.update_order": "sequential", "sac.max_grad_norm": 1.0}),
     "er-mh": ("er-mh", {}),
     "er-tamh": ("er-tamh", {}),

@@ -47,6 +47,7 @@ _FLAG_PATHS = {
     "tx_dropout": "model.tx_dropout",
     "gru_kernel": "model.gru_kernel",
     "tx_kernel": "model.tx_kernel",
+    "trunk_kernel": "model.trunk_kernel",
     "compile": "sac.compile",
     "task_info": "task_info",
     "lr": "sac.lr",
@@ -109,6 +110,9 @@ def _add_config_flags(p: argparse.ArgumentParser, multi_method: bool) -> None:
     )
     p.add_argument(
         "--tx-kernel", help="transformer attention: auto | fused (C++ kernel) | python (torch ops)"
+    )
+    p.add_argument(
+        "--trunk-kernel", help="trunk MLPs: auto | fused (C++ kernel) | python (torch ops)"
     )
     p.add_argument(
         "--compile",

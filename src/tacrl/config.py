@@ -67,7 +67,10 @@ class ModelConfig:
     recurrence runs (same equations, rounding apart): ``fused``, the C++ kernel of
     :mod:`tacrl.models.fused_gru` (built on first use); ``python``, written-out torch ops;
     ``auto``, fused where it builds, else python with a warning. ``tx_kernel`` likewise for the
-    front of the transformer encoder's layer (:mod:`tacrl.models.fused_attention`).
+    front of the transformer encoder's layer (:mod:`tacrl.models.fused_attention`), and
+    ``trunk_kernel`` for the actor's and critics' trunk MLPs
+    (:func:`tacrl.models.layers.fused_trunk`; a TaskID trunk of more than
+    ``ONE_HOT_MAX_TASKS`` tasks, which adds its task's weights, keeps the torch ops).
     """
 
     encoder: str | None = field(default=None, metadata=_choices(*ENCODERS))
@@ -83,6 +86,7 @@ class ModelConfig:
     tx_dropout: float = field(default=0.1, metadata=_range(0.0, 0.99))
     gru_kernel: str = field(default="auto", metadata=_choices(*GRU_KERNELS))
     tx_kernel: str = field(default="auto", metadata=_choices(*GRU_KERNELS))
+    trunk_kernel: str = field(default="auto", metadata=_choices(*GRU_KERNELS))
 
 
 @dataclass

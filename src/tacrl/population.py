@@ -123,6 +123,7 @@ SHARED_FIELDS: dict[str, str] = {
     "model.tx_dropout": "tx",
     "model.gru_kernel": "rnn",
     "model.tx_kernel": "tx",
+    "model.trunk_kernel": "always",
     "sac.update_order": "always",
     "sac.compile": "always",
     "device": "always",

@@ -89,6 +89,7 @@ def test_list_shows_every_method(capsys: pytest.CaptureFixture[str]) -> None:
         (["--alpha", "0", "--benchmark", "gym", "--tasks", "Pendulum-v1"], "sac.alpha"),
         (["--method", "3rl", "--gru-kernel", "cuda"], "model.gru_kernel"),
         (["--method", "er-tx", "--tx-kernel", "cuda"], "model.tx_kernel"),
+        (["--trunk-kernel", "cuda"], "model.trunk_kernel"),
         (["--method", "3rl", "--compile", "--seeds", "0,1"], "sac.compile: a population"),
     ],
 )

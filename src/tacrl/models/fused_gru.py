@@ -67,6 +67,7 @@ _SOURCE_FILES = (
     "dropout.cpp",
     "heads.cpp",
     "attention.cpp",
+    "trunk.cpp",
 )
 
 # Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).

@@ -29,7 +29,13 @@ class MLP(nn.Module):
     initialisation order, so parameters, layouts and checkpoints are unchanged.
     """
 
-    def __init__(self, in_dim: int, hidden_sizes: Sequence[int], task_inputs: int = 0) -> None:
+    def __init__(
+        self,
+        in_dim: int,
+        hidden_sizes: Sequence[int],
+        task_inputs: int = 0,
+        kernel: str = "python",
+    ) -> None:
         super().__init__()
         for i, size in enumerate(hidden_sizes):
             self.add_module(str(2 * i), nn.Linear(in_dim, size))
@@ -37,12 +43,18 @@ class MLP(nn.Module):
         self.layers = tuple(self._modules.values())
         self.task_inputs = task_inputs  # see forward
         self.member_batched = False  # see batch_members_exactly
+        self.fused = resolve_trunk_kernel(kernel)  # see fused_trunk
 
     def forward(self, x: Tensor, task: Tensor | None = None) -> Tensor:
         """``x: [B, in_dim]``; with ``task_inputs`` (``T``), the last ``T`` inputs are a
         one-hot task ID: ``x`` then holds the other ``in_dim - T`` columns, ``task: [B]``
         (long) the task, and the first layer adds the task's weight column (:func:`task_rows`)
-        instead of multiplying the one-hot."""
+        instead of multiplying the one-hot.
+
+        With the fused kernel (``model.trunk_kernel``), one node of :func:`fused_trunk`."""
+        if self.fused and not self.task_inputs and x.dim() == 2 and kernel_applies(x):
+            weights = [layer.weight for layer in self.layers]
+            return over_members(_actor_trunk, x, *weights, *(layer.bias for layer in self.layers))
         first, *rest = self.layers
         if self.task_inputs:
             weight = first.weight
@@ -58,6 +70,52 @@ class MLP(nn.Module):
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
         return self.get_submodule(str(index))
+
+
+def resolve_trunk_kernel(kernel: str) -> bool:
+    """Whether ``model.trunk_kernel = kernel`` runs the trunks through :func:`fused_trunk`
+    (``auto``: where the kernels build; see :func:`tacrl.models.fused_gru.resolve`)."""
+    from tacrl.models import fused_gru  # imports this module
+
+    return fused_gru.resolve(kernel, "model.trunk_kernel")
+
+
+def fused_trunk(x: Tensor, weights: Sequence[Tensor], biases: Sequence[Tensor]) -> Tensor:
+    """``relu(... relu(x @ weights[0] + biases[0]) ...)`` for ``M`` weight sets of ``E``
+    ensemble members, as one autograd node of the compiled kernel (``kernels/trunk.cpp``):
+    ``x: [M, 1 or E, B, in]`` (1: one input for the whole ensemble, as a critic's), ``weights[l]:
+    [M, E, in, out]`` (any strides: an actor's ``nn.Linear`` weights pass transposed),
+    ``biases[l]: [M, E, out]``; returns ``[M, E, B, out]``.
+
+    Why: a trunk's torch ops are, per layer, a matmul, a bias, a ReLU and their backward
+    nodes, each a pass over activations that at a population's sizes exceed the cache; the
+    kernel runs a unit's layers on activations that stay in it: 1.7-3.0x faster forward and
+    forward with backward, one member or 128, on one thread or two
+    (``benchmarks/trunk_kernel.py``; ``benchmarks/README.md``, twenty-third session). Each output
+    is its own sum in a fixed order, whatever the other members or the threads run: a
+    member computes the same bits alone and in a population. It rounds otherwise than torch's
+    matmuls (about 1e-7 relative); ``model.trunk_kernel: python`` keeps the torch ops."""
+    from tacrl.models import fused_gru  # imports this module
+
+    return fused_gru._kernel().mlp_trunk(x, list(weights), list(biases))
+
+
+def _actor_trunk(x: Tensor, *params: Tensor) -> Tensor:
+    """:class:`MLP`'s fused forward pass on operands with the members in front: ``x: [M, B,
+    in]``, then its ``nn.Linear`` weights ``[M, out, in]`` and biases ``[M, out]``."""
+    layers = len(params) // 2
+    weights = [w.transpose(-1, -2).unsqueeze(1) for w in params[:layers]]
+    biases = [b.unsqueeze(1) for b in params[layers:]]
+    return fused_trunk(x.unsqueeze(1), weights, biases).squeeze(1)
+
+
+def _critic_trunk(x: Tensor, *params: Tensor) -> Tensor:
+    """:class:`EnsembleMLP`'s fused forward pass on operands with the members in front: ``x:
+    [M, B, in]`` (one input for the ensemble), then its weights ``[M, E, in, out]`` and biases
+    ``[M, E, 1, out]``."""
+    layers = len(params) // 2
+    biases = [b.squeeze(-2) for b in params[layers:]]
+    return fused_trunk(x.unsqueeze(1), params[:layers], biases)
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None, member_batched: bool) -> Tensor:
@@ -408,9 +466,15 @@ class EnsembleMLP(nn.Module):
     ``baddbmm`` and one ReLU per layer, with ``nn.Sequential``'s parameter names."""
 
     def __init__(
-        self, ensemble_size: int, in_dim: int, hidden_sizes: Sequence[int], task_inputs: int = 0
+        self,
+        ensemble_size: int,
+        in_dim: int,
+        hidden_sizes: Sequence[int],
+        task_inputs: int = 0,
+        kernel: str = "python",
     ) -> None:
         super().__init__()
+        self.ensemble_size = ensemble_size
         for i, size in enumerate(hidden_sizes):
             layer = EnsembleLinear(ensemble_size, in_dim, size)
             if i == 0:
@@ -418,6 +482,7 @@ class EnsembleMLP(nn.Module):
             self.add_module(str(2 * i), layer)
             in_dim = size
         self.layers = tuple(self._modules.values())
+        self.fused = resolve_trunk_kernel(kernel)  # see fused_trunk
 
     @property
     def task_inputs(self) -> int:
@@ -426,8 +491,16 @@ class EnsembleMLP(nn.Module):
         return self.layers[0].task_inputs
 
     def forward(self, x: Tensor, task: Tensor | None = None) -> Tensor:
-        """``x: [E, B, in]``; with ``task_inputs``, as :meth:`MLP.forward`: ``x`` without the
-        one-hot task ID's columns, ``task: [B]``."""
+        """``x: [E, B, in]``, or ``[B, in]``: one input for every member (a critic's ``(s,
+        a)``); with ``task_inputs``, as :meth:`MLP.forward`: ``x`` without the one-hot task
+        ID's columns, ``task: [B]``. With the fused kernel (``model.trunk_kernel``), one node
+        of :func:`fused_trunk`."""
+        if x.dim() == 2:
+            if self.fused and not self.task_inputs and kernel_applies(x):
+                weights = [layer.weight for layer in self.layers]
+                biases = [layer.bias for layer in self.layers]
+                return over_members(_critic_trunk, x, *weights, *biases)
+            x = x.unsqueeze(0).expand(self.ensemble_size, -1, -1)
         first, *rest = self.layers
         if first.task_inputs:
             weight = first.weight

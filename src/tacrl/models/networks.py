@@ -81,6 +81,7 @@ class ModelSpec:
     num_heads: int | None = None
     gru_kernel: str = "auto"
     tx_kernel: str = "auto"
+    trunk_kernel: str = "auto"
 
     @staticmethod
     def from_config(model: ModelConfig) -> ModelSpec:
@@ -100,6 +101,7 @@ class ModelSpec:
             tx_dropout=model.tx_dropout,
             gru_kernel=model.gru_kernel,
             tx_kernel=model.tx_kernel,
+            trunk_kernel=model.trunk_kernel,
         )
 
     @property
@@ -115,11 +117,18 @@ class Actor(nn.Module):
     """Tanh-Gaussian policy ``pi(a | s, z)``."""
 
     def __init__(
-        self, obs_dim: int, encoder: ContextEncoder, hidden_sizes: Sequence[int], head: ActorHead
+        self,
+        obs_dim: int,
+        encoder: ContextEncoder,
+        hidden_sizes: Sequence[int],
+        head: ActorHead,
+        trunk_kernel: str = "python",
     ) -> None:
         super().__init__()
         self.encoder = encoder
-        self.trunk = MLP(obs_dim + encoder.output_dim, hidden_sizes, _task_inputs(encoder))
+        self.trunk = MLP(
+            obs_dim + encoder.output_dim, hidden_sizes, _task_inputs(encoder), trunk_kernel
+        )
         self.head = head
 
     def forward(
@@ -168,6 +177,7 @@ class TwinCritic(nn.Module):
         hidden_sizes: Sequence[int],
         head: CriticHead,
         ensemble_size: int = 2,
+        trunk_kernel: str = "python",
     ) -> None:
         super().__init__()
         self.encoder = encoder
@@ -177,6 +187,7 @@ class TwinCritic(nn.Module):
             obs_dim + act_dim + encoder.output_dim,
             hidden_sizes,
             _task_inputs(encoder),
+            trunk_kernel,
         )
         self.head = head
 
@@ -202,7 +213,7 @@ class TwinCritic(nn.Module):
         encoding once and reusing ``z`` saves a recurrent pass.
         """
         x = torch.cat([obs, action] if z is None else [obs, action, z], dim=-1)  # one copy
-        features = self.trunk(x.unsqueeze(0).expand(self.ensemble_size, -1, -1), task)
+        features = self.trunk(x, task)  # one input for the ensemble
         return self.head(features, task)
 
 
@@ -273,6 +284,7 @@ def build_actor_critic(
         _make_encoder(spec, obs_dim, act_dim, num_tasks),
         spec.hidden_sizes,
         actor_head,
+        spec.trunk_kernel,
     )
     critic = TwinCritic(
         obs_dim,
@@ -281,6 +293,7 @@ def build_actor_critic(
         spec.hidden_sizes,
         critic_head,
         ensemble_size,
+        spec.trunk_kernel,
     )
     return actor, critic
 

@@ -15,6 +15,7 @@
 #include "dropout.h"
 #include "gru_cells.h"
 #include "heads.h"
+#include "trunk.h"
 #include "windows.h"
 
 using at::Tensor;
@@ -459,4 +460,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "the transformer's newest-token attention as one autograd node (attention.cpp)");
   m.def("gathered_linear", &gathered_linear,
         "per-sample heads x @ weight[index] + bias[index], one autograd node (heads.cpp)");
+  m.def("mlp_trunk", &mlp_trunk,
+        "an MLP trunk (linear layers, ReLU after each) of M x E units, one autograd node "
+        "(trunk.cpp)");
 }

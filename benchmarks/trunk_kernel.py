@@ -1,0 +1,122 @@
+"""The fused trunk kernel against torch's ops: a critic trunk's forward and backward pass.
+
+Times ``layers.fused_trunk`` (``kernels/trunk.cpp``) and the torch ops a population's critic
+trunk runs without it (per layer a ``baddbmm`` over the members' ensembles and a ReLU, the
+input shared by the ensemble), forward alone (without gradients, as the target critic runs)
+and forward with the backward pass of every weight and bias (the critic loss), on random
+inputs and weights, alternately in one process. By default at the sizes of the population
+benchmark, and at a few others: members x 2 critics x 128 samples, 16 inputs (dims 8:
+observation and action), hidden [64, 64]. The minimum over rounds of one call each::
+
+    .venv/bin/python benchmarks/trunk_kernel.py
+    .venv/bin/python benchmarks/trunk_kernel.py --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from tacrl.models import fused_gru
+from tacrl.models.layers import fused_trunk
+
+# (members, ensemble, samples, [inputs, hidden...]): a population of 32 ER members, a single
+# run, a population's actors, a population of 128, wider layers.
+CASES = [
+    (32, 2, 128, [16, 64, 64]),
+    (1, 2, 128, [16, 64, 64]),
+    (32, 1, 128, [8, 64, 64]),
+    (128, 2, 128, [16, 64, 64]),
+    (32, 2, 128, [40, 128, 128]),
+]
+
+
+def torch_trunk(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
+    """The torch ops: ``x: [M, 1, B, in]`` shared by the ensemble, ``weights[l]: [M, E, in,
+    out]``, ``biases[l]: [M, E, out]``."""
+    members, ensemble = weights[0].shape[:2]
+    a = x.expand(-1, ensemble, -1, -1).reshape(members * ensemble, *x.shape[2:])
+    for w, b in zip(weights, biases, strict=True):
+        flat_bias = b.reshape(members * ensemble, 1, -1)
+        a = torch.relu(torch.baddbmm(flat_bias, a, w.reshape(members * ensemble, *w.shape[2:])))
+    return a.view(members, ensemble, *a.shape[1:])
+
+
+def best_ms(call: Callable[[], object], rounds: int) -> float:
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.perf_counter()
+        call()
+        best = min(best, time.perf_counter() - start)
+    return best * 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    parser.add_argument("--rounds", type=int, default=40, help="rounds, the minimum kept (40)")
+    args = parser.parse_args()
+    available, why = fused_gru.available()
+    if not available:
+        raise SystemExit(f"the kernels do not build here: {why}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch threads: {torch.get_num_threads()}; ms, the minimum of {args.rounds} rounds")
+    print("members  E  samples  sizes            forward torch / kernel    fwd+bwd torch / kernel")
+    generator = torch.Generator().manual_seed(0)
+    for members, ensemble, samples, sizes in CASES:
+        times = time_case(members, ensemble, samples, sizes, args.rounds, generator)
+        print(
+            f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
+            f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
+            f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
+        )
+
+
+def time_case(
+    members: int,
+    ensemble: int,
+    samples: int,
+    sizes: list[int],
+    rounds: int,
+    generator: torch.Generator,
+) -> list[float]:
+    """ms of the torch ops' and the kernel's forward pass, then of both with the backward."""
+    x = torch.randn(members, 1, samples, sizes[0], generator=generator)
+    pairs = list(itertools.pairwise(sizes))
+    weights = [
+        (torch.randn(members, ensemble, i, o, generator=generator) / i**0.5).requires_grad_()
+        for i, o in pairs
+    ]
+    biases = [
+        (torch.randn(members, ensemble, o, generator=generator) * 0.1).requires_grad_()
+        for _, o in pairs
+    ]
+    leaves = [*weights, *biases]
+    upstream = torch.randn(members, ensemble, samples, sizes[-1], generator=generator)
+
+    def forward(trunk: Callable[..., Tensor]) -> Callable[[], object]:
+        def call() -> object:
+            with torch.no_grad():
+                return trunk(x, weights, biases)
+
+        return call
+
+    def backward(trunk: Callable[..., Tensor]) -> Callable[[], object]:
+        return lambda: torch.autograd.grad(trunk(x, weights, biases), leaves, upstream)
+
+    calls = [forward(torch_trunk), forward(fused_trunk)]
+    calls += [backward(torch_trunk), backward(fused_trunk)]
+    times = [float("inf")] * 4
+    for _ in range(2):  # alternately, twice: the machine drifts
+        times = [min(t, best_ms(c, rounds // 2)) for t, c in zip(times, calls, strict=True)]
+    return times
+
+
+if __name__ == "__main__":
+    main()
