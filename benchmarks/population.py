@@ -183,8 +183,10 @@ def update_flops(
     **model: Any,
 ) -> float:
     """Matmul FLOPs of one SAC update (forward and backward) of one agent. Counted with the
-    written-out GRU: the counter sees torch's matmuls, not those inside the fused kernel,
-    which does the same arithmetic."""
+    torch ops of every layer (the written-out GRU, the transformer's attention and the trunks'
+    matmuls): the counter sees torch's matmuls, not those inside the compiled kernels, which
+    do the same arithmetic. (Until the twenty-third session the transformer's attention front
+    was counted through its kernel, i.e. not at all.)"""
     from torch.utils.flop_counter import FlopCounterMode
 
     cfg = resolve(config(method, dims, 0, 1000))
@@ -193,7 +195,7 @@ def update_flops(
         head=cfg.model.head,
         hidden_sizes=hidden,
         history_length=history,
-        **{"gru_kernel": "python", **model},
+        **{"gru_kernel": "python", "tx_kernel": "python", "trunk_kernel": "python", **model},
     )
     agent = SAC(dims, dims, spec, cfg.sac, 2)
     windows = torch.randn(batch, history, 2 * dims + 1) if spec.needs_history else None
