@@ -50,32 +50,40 @@ struct Shapes {
   std::vector<int64_t> in, out;
 };
 
-Shapes check(const Tensor& x, at::TensorList weights, at::TensorList biases) {
-  TORCH_CHECK(x.dim() == 4, "mlp trunk: x [M, Ex, B, I] expected");
-  TORCH_CHECK(!weights.empty() && weights.size() == biases.size(),
-              "mlp trunk: one bias per weight, at least one layer");
+// The sizes of checked operands (the backward pass reads them from its saved tensors).
+Shapes shapes_of(const Tensor& x, at::TensorList weights) {
   Shapes s{x.size(0), weights[0].size(1), x.size(2), static_cast<int64_t>(weights.size()),
            x.size(1) == 1, {}, {}};
-  TORCH_CHECK(x.size(1) == 1 || x.size(1) == s.E, "mlp trunk: x's ensemble size must be 1 or E");
+  for (const Tensor& w : weights) {
+    s.in.push_back(w.size(2));
+    s.out.push_back(w.size(3));
+  }
+  return s;
+}
+
+Shapes check(const Tensor& x, at::TensorList weights, at::TensorList biases) {
+  TORCH_CHECK(x.dim() == 4, "mlp trunk: x [M, Ex, B, I] expected");
+  TORCH_CHECK(x.scalar_type() == at::kFloat && x.device().is_cpu(),
+              "mlp trunk: float32 CPU tensors only");
+  TORCH_CHECK(!weights.empty() && weights.size() == biases.size(),
+              "mlp trunk: one bias per weight, at least one layer");
+  const int64_t M = x.size(0), E = weights[0].size(1);
+  TORCH_CHECK(x.size(1) == 1 || x.size(1) == E, "mlp trunk: x's ensemble size must be 1 or E");
   int64_t width = x.size(3);
-  for (int64_t l = 0; l < s.L; ++l) {
+  for (size_t l = 0; l < weights.size(); ++l) {
     const Tensor& w = weights[l];
     const Tensor& b = biases[l];
     for (const Tensor* t : {&w, &b}) {
       TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(),
                   "mlp trunk: float32 CPU tensors only");
     }
-    TORCH_CHECK(w.dim() == 4 && w.size(0) == s.M && w.size(1) == s.E && w.size(2) == width,
+    TORCH_CHECK(w.dim() == 4 && w.size(0) == M && w.size(1) == E && w.size(2) == width,
                 "mlp trunk: weight ", l, " must be [M, E, in, out] with in = ", width);
-    TORCH_CHECK(b.dim() == 3 && b.size(0) == s.M && b.size(1) == s.E && b.size(2) == w.size(3),
+    TORCH_CHECK(b.dim() == 3 && b.size(0) == M && b.size(1) == E && b.size(2) == w.size(3),
                 "mlp trunk: bias ", l, " must be [M, E, out]");
-    s.in.push_back(width);
-    s.out.push_back(w.size(3));
     width = w.size(3);
   }
-  TORCH_CHECK(x.scalar_type() == at::kFloat && x.device().is_cpu(),
-              "mlp trunk: float32 CPU tensors only");
-  return s;
+  return shapes_of(x, weights);
 }
 
 // Last dimension contiguous (any other strides), as the kernel reads rows.
@@ -232,12 +240,7 @@ struct MlpTrunk : public torch::autograd::Function<MlpTrunk> {
     const std::vector<Tensor> acts(saved.begin() + 1 + L, saved.end());
     std::vector<bool> need(1 + 2 * L);
     for (int64_t i = 0; i < 1 + 2 * L; ++i) need[i] = ctx->needs_input_grad(i);
-    Shapes s{x.size(0), weights[0].size(1), x.size(2), L, x.size(1) == 1, {}, {}};
-    for (const Tensor& w : weights) {
-      s.in.push_back(w.size(2));
-      s.out.push_back(w.size(3));
-    }
-    return trunk_backward(grads[0], x, weights, acts, s, need);
+    return trunk_backward(grads[0], x, weights, acts, shapes_of(x, weights), need);
   }
 };
 
