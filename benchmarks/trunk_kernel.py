@@ -6,7 +6,9 @@ input shared by the ensemble), forward alone (without gradients, as the target c
 and forward with the backward pass of every weight and bias (the critic loss), on random
 inputs and weights, alternately in one process. By default at the sizes of the population
 benchmark, and at a few others: members x 2 critics x 128 samples, 16 inputs (dims 8:
-observation and action), hidden [64, 64]. The minimum over rounds of one call each::
+observation and action), hidden [64, 64]. Then the twin critic's Q-value layer: after the
+trunk kernel as its own torch ops, or as the kernel's last layer (``relu_last=False``, what
+``EnsembleMLP.forward_with_output`` runs). The minimum over rounds of one call each::
 
     .venv/bin/python benchmarks/trunk_kernel.py
     .venv/bin/python benchmarks/trunk_kernel.py --threads 1
@@ -76,9 +78,41 @@ def main() -> None:
             f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
             f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
         )
+    print()
+    print("with the critic's Q-value layer: the trunk kernel then the layer's torch ops /")
+    print("the layer in the kernel (relu_last=False)")
+    print(
+        "members  E  samples  sizes            forward separate / in it  fwd+bwd separate / in it"
+    )
+    for members, ensemble, samples, sizes in OUTPUT_CASES:
+        times = time_output_case(members, ensemble, samples, sizes, args.rounds, generator)
+        print(
+            f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
+            f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
+            f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
+        )
 
 
-def time_case(
+# The twin critic's trunk and Q-value layer (the last size, 1): a population of 32, a single
+# run, a population of 128.
+OUTPUT_CASES = [
+    (32, 2, 128, [16, 64, 64, 1]),
+    (1, 2, 128, [16, 64, 64, 1]),
+    (128, 2, 128, [16, 64, 64, 1]),
+]
+
+
+def separate_output(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
+    """The trunk kernel, then the one-unit layer as ``EnsembleScalarLinear`` computes it."""
+    features = fused_trunk(x, weights[:-1], biases[:-1])
+    return (features * weights[-1].mT).sum(-1) + biases[-1]
+
+
+def output_in_kernel(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
+    return fused_trunk(x, weights, biases, relu_last=False).squeeze(-1)
+
+
+def time_output_case(
     members: int,
     ensemble: int,
     samples: int,
@@ -86,7 +120,20 @@ def time_case(
     rounds: int,
     generator: torch.Generator,
 ) -> list[float]:
-    """ms of the torch ops' and the kernel's forward pass, then of both with the backward."""
+    """ms of the separate layer's and the fused one's forward pass, then of both with the
+    backward pass of every parameter (the critic loss)."""
+    x, weights, biases = operands(members, ensemble, samples, sizes, generator)
+    leaves = [*weights, *biases]
+    upstream = torch.randn(members, ensemble, samples, generator=generator)
+    return alternate(
+        [separate_output, output_in_kernel], x, weights, biases, leaves, upstream, rounds
+    )
+
+
+def operands(
+    members: int, ensemble: int, samples: int, sizes: list[int], generator: torch.Generator
+) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+    """Random inputs ``[M, 1, B, in]`` and weights and biases that train."""
     x = torch.randn(members, 1, samples, sizes[0], generator=generator)
     pairs = list(itertools.pairwise(sizes))
     weights = [
@@ -97,8 +144,19 @@ def time_case(
         (torch.randn(members, ensemble, o, generator=generator) * 0.1).requires_grad_()
         for _, o in pairs
     ]
-    leaves = [*weights, *biases]
-    upstream = torch.randn(members, ensemble, samples, sizes[-1], generator=generator)
+    return x, weights, biases
+
+
+def alternate(
+    trunks: list[Callable[..., Tensor]],
+    x: Tensor,
+    weights: list[Tensor],
+    biases: list[Tensor],
+    leaves: list[Tensor],
+    upstream: Tensor,
+    rounds: int,
+) -> list[float]:
+    """ms of each of the two ``trunks``' forward pass, then of each with the backward."""
 
     def forward(trunk: Callable[..., Tensor]) -> Callable[[], object]:
         def call() -> object:
@@ -110,12 +168,26 @@ def time_case(
     def backward(trunk: Callable[..., Tensor]) -> Callable[[], object]:
         return lambda: torch.autograd.grad(trunk(x, weights, biases), leaves, upstream)
 
-    calls = [forward(torch_trunk), forward(fused_trunk)]
-    calls += [backward(torch_trunk), backward(fused_trunk)]
+    calls = [forward(t) for t in trunks] + [backward(t) for t in trunks]
     times = [float("inf")] * 4
     for _ in range(2):  # alternately, twice: the machine drifts
         times = [min(t, best_ms(c, rounds // 2)) for t, c in zip(times, calls, strict=True)]
     return times
+
+
+def time_case(
+    members: int,
+    ensemble: int,
+    samples: int,
+    sizes: list[int],
+    rounds: int,
+    generator: torch.Generator,
+) -> list[float]:
+    """ms of the torch ops' and the kernel's forward pass, then of both with the backward."""
+    x, weights, biases = operands(members, ensemble, samples, sizes, generator)
+    leaves = [*weights, *biases]
+    upstream = torch.randn(members, ensemble, samples, sizes[-1], generator=generator)
+    return alternate([torch_trunk, fused_trunk], x, weights, biases, leaves, upstream, rounds)
 
 
 if __name__ == "__main__":

@@ -64,13 +64,16 @@ def _solo(cfg: RunConfig) -> tuple[pd.DataFrame, pd.DataFrame]:
     return result.metrics, result.train
 
 
-def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0) -> None:
+def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0, rtol: float = 1e-7) -> None:
     assert list(a.columns) == list(b.columns)
     if atol == 0.0:
         pd.testing.assert_frame_equal(a, b, check_exact=True)
     else:
         np.testing.assert_allclose(
-            a.select_dtypes("number").to_numpy(), b.select_dtypes("number").to_numpy(), atol=atol
+            a.select_dtypes("number").to_numpy(),
+            b.select_dtypes("number").to_numpy(),
+            rtol=rtol,
+            atol=atol,
         )
 
 
@@ -176,7 +179,11 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
 ) -> None:
     """Members with a smaller batch (zero-weight samples) or narrower layers (zero-padded
     units) agree with their single runs to float rounding (sums over padding associate
-    differently), and the padded units stay exactly zero."""
+    differently; a narrower layer's products take the kernels' vector tails, which round
+    otherwise), and the padded units stay exactly zero. Training amplifies rounding, most at
+    kinks (a Q-value minimum that picks the other critic, a ReLU's edge): the first five
+    logged updates agree to 1e-5 (a padding error would show at the first), later ones to
+    2%, the returns (about 80) to 0.1."""
     wide = _config(method, 0, model__hidden_sizes=[32, 16])
     small_batch = _config(method, 1, sac__batch_size=8)
     narrow = _config(method, 2, model__hidden_sizes=[8, 16])
@@ -184,8 +191,9 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
     results = population.run()
     for index, cfg in ((1, small_batch), (2, narrow)):
         metrics, train = _solo(cfg)
-        _assert_same(results[index].metrics, metrics, atol=1e-2)
-        _assert_same(results[index].train, train, atol=1e-2)
+        _assert_same(results[index].metrics, metrics, atol=1e-2, rtol=1e-3)
+        _assert_same(results[index].train[:5], train[:5], atol=1e-6, rtol=1e-5)
+        _assert_same(results[index].train, train, atol=1e-2, rtol=2e-2)
     # The padded units of the narrow member are still exactly zero after training.
     agent = population.runners[2].strategy.agent
     first_layer = agent.actor.trunk[0].weight  # [32, in]: units 8.. are padding

@@ -55,7 +55,11 @@ Every case was re-recorded (same machine kind) when the actor's and critics' tru
 C++ kernel (``layers.fused_trunk``, ``model.trunk_kernel: auto``; its own order of sums): float
 rounding only, at most 4.2e-6 relative on the logged quantities and 8.9e-8 on returns. The new
 ``er-python-trunk`` case keeps the torch ops: its numbers are the ``er`` case's from before,
-bit for bit.
+bit for bit. Every case but the three that keep the torch trunks or heads (``er-python-trunk``,
+``er-mh``, ``er-tamh``) was re-recorded (same machine kind) when the heads' linear layers (the
+actor's mean and log-std, the twin critic's Q-values) became the trunk kernel's last layer
+(``forward_with_output``): float rounding only, at most 3.3e-6 relative on the logged
+quantities and 2.0e-7 on returns.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

@@ -12,7 +12,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
 from tacrl.models import fused_gru
-from tacrl.models.layers import MLP, EnsembleMLP, fused_trunk
+from tacrl.models.layers import MLP, EnsembleMLP, EnsembleScalarLinear, fused_trunk
 
 pytestmark = pytest.mark.skipif(not fused_gru.available()[0], reason="the kernels do not build")
 
@@ -59,6 +59,38 @@ def test_fused_trunks_compute_the_torch_trunks(
         assert torch.equal(fused(x), ours[0])
 
 
+@pytest.mark.parametrize("kind", ["actor", "critic"])
+@pytest.mark.parametrize(("batch", "inputs", "hidden"), SHAPES)
+def test_fused_output_layers_compute_the_torch_layers(
+    kind: str, batch: int, inputs: int, hidden: list[int]
+) -> None:
+    """A trunk with its head's layer as the node's last one, without a ReLU
+    (``forward_with_output``: an actor's mean and log-std, a twin critic's Q-values): outputs
+    (negative ones too) and every gradient, to rounding, against the torch trunk and layer."""
+    fused, plain = _pair(kind, inputs, hidden, seed=batch + 1)
+    torch.manual_seed(batch)
+    output = nn.Linear(hidden[-1], 6) if kind == "actor" else EnsembleScalarLinear(2, hidden[-1])
+    generator = torch.Generator().manual_seed(7)
+    x = torch.randn(batch, inputs, generator=generator)
+
+    def run(trunk: nn.Module) -> tuple[Tensor, ...]:
+        leaf = x.clone().requires_grad_()
+        args = (False,) if kind == "actor" else ()
+        out = trunk.forward_with_output(leaf, None, output, *args)
+        leaves = [leaf, *trunk.parameters(), *output.parameters()]
+        upstream = torch.randn(out.shape, generator=torch.Generator().manual_seed(8))
+        return (out, *torch.autograd.grad(out, leaves, upstream))
+
+    ours, want = run(fused), run(plain)
+    assert ours[0].shape == ((batch, 6) if kind == "actor" else (2, batch))
+    assert want[0].numel() < 12 or (want[0] < 0).any()  # no ReLU on the output
+    for a, b in zip(ours, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        args = (False,) if kind == "actor" else ()
+        assert torch.equal(fused.forward_with_output(x, None, output, *args), ours[0])
+
+
 def test_a_frozen_critic_passes_the_gradient_of_its_input_alone() -> None:
     """The actor loss's critic (detached parameters): only the action's gradient, the same
     bits as with the parameters trained."""
@@ -82,26 +114,33 @@ def _members(count: int, batch: int, sizes: list[int], seed: int) -> list[Tensor
     return [t.requires_grad_() for t in (x, *weights, *biases)]
 
 
-def _kernel_pass(leaves: list[Tensor], upstream: Tensor) -> tuple[Tensor, ...]:
+def _kernel_pass(
+    leaves: list[Tensor], upstream: Tensor, relu_last: bool = True
+) -> tuple[Tensor, ...]:
     layers = (len(leaves) - 1) // 2
-    out = fused_trunk(leaves[0], leaves[1 : 1 + layers], leaves[1 + layers :])
+    out = fused_trunk(leaves[0], leaves[1 : 1 + layers], leaves[1 + layers :], relu_last)
     return (out, *torch.autograd.grad(out, leaves, upstream))
 
 
 @pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize(
+    ("sizes", "relu_last"), [([17, 64, 64], True), ([17, 64, 64, 1], False), ([17, 64, 12], False)]
+)
 def test_a_member_computes_the_same_bits_alone_among_members_and_on_any_thread_count(
-    threads: int,
+    threads: int, sizes: list[int], relu_last: bool
 ) -> None:
     """Member 1 of three, and member 1 alone, forward and backward: bit for bit, on one
-    thread or two (a population's members against their single runs)."""
-    sizes = [17, 64, 64]
+    thread or two (a population's members against their single runs); a trunk, and one
+    whose last layer is a linear output (a Q-value, an actor's head)."""
     leaves = _members(3, 128, sizes, seed=3)
-    upstream = torch.randn(3, 2, 128, 64, generator=torch.Generator().manual_seed(4))
+    upstream = torch.randn(3, 2, 128, sizes[-1], generator=torch.Generator().manual_seed(4))
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        together = _kernel_pass(leaves, upstream)
-        alone = _kernel_pass([t[1:2].detach().requires_grad_() for t in leaves], upstream[1:2])
+        together = _kernel_pass(leaves, upstream, relu_last)
+        alone = _kernel_pass(
+            [t[1:2].detach().requires_grad_() for t in leaves], upstream[1:2], relu_last
+        )
     finally:
         torch.set_num_threads(before)
     for a, b in zip(together, alone, strict=True):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import torch
@@ -52,9 +53,14 @@ class MLP(nn.Module):
         instead of multiplying the one-hot.
 
         With the fused kernel (``model.trunk_kernel``), one node of :func:`fused_trunk`."""
-        if self.fused and not self.task_inputs and x.dim() == 2 and kernel_applies(x):
-            weights = [layer.weight for layer in self.layers]
-            return over_members(_actor_trunk, x, *weights, *(layer.bias for layer in self.layers))
+        if self._fuses(x):
+            layers = self.layers
+            return over_members(
+                partial(_actor_trunk, True),
+                x,
+                *(la.weight for la in layers),
+                *(la.bias for la in layers),
+            )
         first, *rest = self.layers
         if self.task_inputs:
             weight = first.weight
@@ -66,6 +72,27 @@ class MLP(nn.Module):
         for layer in rest:
             x = torch.relu(linear(x, layer.weight, layer.bias, self.member_batched))
         return x
+
+    def forward_with_output(
+        self, x: Tensor, task: Tensor | None, output: nn.Linear, output_batched: bool
+    ) -> Tensor:
+        """``output(forward(x, task))``: the trunk and a linear output layer (an actor's
+        head; ``output_batched``: the head's ``member_batched``). With the fused kernel, the
+        output layer is the node's last layer, without a ReLU: its products run on the trunk's
+        features while they are in cache, and its backward pass is part of the node's."""
+        if self._fuses(x):
+            layers = (*self.layers, output)
+            return over_members(
+                partial(_actor_trunk, False),
+                x,
+                *(la.weight for la in layers),
+                *(la.bias for la in layers),
+            )
+        return linear(self(x, task), output.weight, output.bias, output_batched)
+
+    def _fuses(self, x: Tensor) -> bool:
+        """Whether :func:`fused_trunk` computes this trunk on ``x``."""
+        return self.fused and not self.task_inputs and x.dim() == 2 and kernel_applies(x)
 
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
@@ -80,9 +107,12 @@ def resolve_trunk_kernel(kernel: str) -> bool:
     return fused_gru.resolve(kernel, "model.trunk_kernel")
 
 
-def fused_trunk(x: Tensor, weights: Sequence[Tensor], biases: Sequence[Tensor]) -> Tensor:
+def fused_trunk(
+    x: Tensor, weights: Sequence[Tensor], biases: Sequence[Tensor], relu_last: bool = True
+) -> Tensor:
     """``relu(... relu(x @ weights[0] + biases[0]) ...)`` for ``M`` weight sets of ``E``
-    ensemble members, as one autograd node of the compiled kernel (``kernels/trunk.cpp``):
+    ensemble members (``relu_last=False``: no ReLU after the last layer, a linear output layer
+    such as a head's), as one autograd node of the compiled kernel (``kernels/trunk.cpp``):
     ``x: [M, 1 or E, B, in]`` (1: one input for the whole ensemble, as a critic's), ``weights[l]:
     [M, E, in, out]`` (any strides: an actor's ``nn.Linear`` weights pass transposed),
     ``biases[l]: [M, E, out]``; returns ``[M, E, B, out]``.
@@ -97,25 +127,27 @@ def fused_trunk(x: Tensor, weights: Sequence[Tensor], biases: Sequence[Tensor]) 
     matmuls (about 1e-7 relative); ``model.trunk_kernel: python`` keeps the torch ops."""
     from tacrl.models import fused_gru  # imports this module
 
-    return fused_gru._kernel().mlp_trunk(x, list(weights), list(biases))
+    return fused_gru._kernel().mlp_trunk(x, list(weights), list(biases), relu_last)
 
 
-def _actor_trunk(x: Tensor, *params: Tensor) -> Tensor:
+def _actor_trunk(relu_last: bool, x: Tensor, *params: Tensor) -> Tensor:
     """:class:`MLP`'s fused forward pass on operands with the members in front: ``x: [M, B,
     in]``, then its ``nn.Linear`` weights ``[M, out, in]`` and biases ``[M, out]``."""
     layers = len(params) // 2
     weights = [w.transpose(-1, -2).unsqueeze(1) for w in params[:layers]]
     biases = [b.unsqueeze(1) for b in params[layers:]]
-    return fused_trunk(x.unsqueeze(1), weights, biases).squeeze(1)
+    return fused_trunk(x.unsqueeze(1), weights, biases, relu_last).squeeze(1)
 
 
-def _critic_trunk(x: Tensor, *params: Tensor) -> Tensor:
+def _critic_trunk(relu_last: bool, x: Tensor, *params: Tensor) -> Tensor:
     """:class:`EnsembleMLP`'s fused forward pass on operands with the members in front: ``x:
     [M, B, in]`` (one input for the ensemble), then its weights ``[M, E, in, out]`` and biases
-    ``[M, E, 1, out]``."""
+    ``[M, E, 1, out]``; ``relu_last=False``: the last layer is a one-unit output layer
+    (:class:`EnsembleScalarLinear`), whose ``[M, E, B]`` outputs come back."""
     layers = len(params) // 2
     biases = [b.squeeze(-2) for b in params[layers:]]
-    return fused_trunk(x.unsqueeze(1), params[:layers], biases)
+    out = fused_trunk(x.unsqueeze(1), params[:layers], biases, relu_last)
+    return out if relu_last else out.squeeze(-1)
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None, member_batched: bool) -> Tensor:
@@ -496,10 +528,14 @@ class EnsembleMLP(nn.Module):
         ID's columns, ``task: [B]``. With the fused kernel (``model.trunk_kernel``), one node
         of :func:`fused_trunk`."""
         if x.dim() == 2:
-            if self.fused and not self.task_inputs and kernel_applies(x):
-                weights = [layer.weight for layer in self.layers]
-                biases = [layer.bias for layer in self.layers]
-                return over_members(_critic_trunk, x, *weights, *biases)
+            if self._fuses(x):
+                layers = self.layers
+                return over_members(
+                    partial(_critic_trunk, True),
+                    x,
+                    *(la.weight for la in layers),
+                    *(la.bias for la in layers),
+                )
             x = x.unsqueeze(0).expand(self.ensemble_size, -1, -1)
         first, *rest = self.layers
         if first.task_inputs:
@@ -512,6 +548,29 @@ class EnsembleMLP(nn.Module):
         for layer in rest:
             x = torch.relu(ensemble_affine(layer.bias, x, layer.weight, layer.fold_vmapped))
         return x
+
+    def forward_with_output(
+        self, x: Tensor, task: Tensor | None, output: EnsembleScalarLinear
+    ) -> Tensor:
+        """``output(forward(x, task))``, ``[E, B]``: the trunk and a one-unit output layer (a
+        twin critic's Q-values). With the fused kernel, the output layer is the node's last
+        layer, without a ReLU: a dot product per sample on the trunk's features while they are
+        in cache, its backward pass part of the node's (the elementwise products and sums of
+        :class:`EnsembleScalarLinear` and their backward pass were about 2 ms of a 32-member
+        update's 15; ``benchmarks/README.md``, twenty-fourth session)."""
+        if x.dim() == 2 and self._fuses(x):
+            layers = (*self.layers, output)
+            return over_members(
+                partial(_critic_trunk, False),
+                x,
+                *(la.weight for la in layers),
+                *(la.bias for la in layers),
+            )
+        return output(self(x, task))
+
+    def _fuses(self, x: Tensor) -> bool:
+        """Whether :func:`fused_trunk` computes this trunk on ``x`` (``[B, in]``)."""
+        return self.fused and not self.task_inputs and kernel_applies(x)
 
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""

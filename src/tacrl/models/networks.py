@@ -136,7 +136,14 @@ class Actor(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """``(mean, log_std)`` of the pre-tanh Gaussian, each ``[B, A]``."""
         z = self.encoder(task, history)
-        mean, log_std = self.head(self.trunk(concat_context(obs, z), task), task)
+        x = concat_context(obs, z)
+        if isinstance(self.head, SingleActorHead):  # the head's layer in the trunk's kernel
+            out = self.trunk.forward_with_output(
+                x, task, self.head.linear, self.head.member_batched
+            )
+            mean, log_std = out.chunk(2, dim=-1)
+        else:
+            mean, log_std = self.head(self.trunk(x, task), task)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(
@@ -213,8 +220,10 @@ class TwinCritic(nn.Module):
         encoding once and reusing ``z`` saves a recurrent pass.
         """
         x = torch.cat([obs, action] if z is None else [obs, action, z], dim=-1)  # one copy
-        features = self.trunk(x, task)  # one input for the ensemble
-        return self.head(features, task)
+        # one input for the ensemble
+        if isinstance(self.head, SingleCriticHead):  # the head's layer in the trunk's kernel
+            return self.trunk.forward_with_output(x, task, self.head.linear)
+        return self.head(self.trunk(x, task), task)
 
 
 def _task_inputs(encoder: ContextEncoder) -> int:

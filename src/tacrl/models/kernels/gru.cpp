@@ -461,6 +461,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gathered_linear", &gathered_linear,
         "per-sample heads x @ weight[index] + bias[index], one autograd node (heads.cpp)");
   m.def("mlp_trunk", &mlp_trunk,
-        "an MLP trunk (linear layers, ReLU after each) of M x E units, one autograd node "
-        "(trunk.cpp)");
+        "an MLP trunk (linear layers, ReLU after each; after the last one too if relu_last) "
+        "of M x E units, one autograd node (trunk.cpp)");
 }

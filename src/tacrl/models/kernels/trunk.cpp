@@ -46,14 +46,15 @@ struct Rows {
 
 struct Shapes {
   int64_t M, E, B, L;
-  bool shared;  // one input row set for the whole ensemble (x's Ex = 1)
+  bool shared;     // one input row set for the whole ensemble (x's Ex = 1)
+  bool relu_last;  // a ReLU after the last layer too (else it is a linear output layer)
   std::vector<int64_t> in, out;
 };
 
 // The sizes of checked operands (the backward pass reads them from its saved tensors).
-Shapes shapes_of(const Tensor& x, at::TensorList weights) {
+Shapes shapes_of(const Tensor& x, at::TensorList weights, bool relu_last) {
   Shapes s{x.size(0), weights[0].size(1), x.size(2), static_cast<int64_t>(weights.size()),
-           x.size(1) == 1, {}, {}};
+           x.size(1) == 1, relu_last, {}, {}};
   for (const Tensor& w : weights) {
     s.in.push_back(w.size(2));
     s.out.push_back(w.size(3));
@@ -61,7 +62,7 @@ Shapes shapes_of(const Tensor& x, at::TensorList weights) {
   return s;
 }
 
-Shapes check(const Tensor& x, at::TensorList weights, at::TensorList biases) {
+Shapes check(const Tensor& x, at::TensorList weights, at::TensorList biases, bool relu_last) {
   TORCH_CHECK(x.dim() == 4, "mlp trunk: x [M, Ex, B, I] expected");
   TORCH_CHECK(x.scalar_type() == at::kFloat && x.device().is_cpu(),
               "mlp trunk: float32 CPU tensors only");
@@ -83,7 +84,7 @@ Shapes check(const Tensor& x, at::TensorList weights, at::TensorList biases) {
                 "mlp trunk: bias ", l, " must be [M, E, out]");
     width = w.size(3);
   }
-  return shapes_of(x, weights);
+  return shapes_of(x, weights, relu_last);
 }
 
 // Last dimension contiguous (any other strides), as the kernel reads rows.
@@ -111,7 +112,8 @@ Rows weight_rows(const Tensor& w, int64_t m, int64_t e, bool transposed,
   return {scratch.data(), cols};
 }
 
-// The layers' outputs after the ReLU, [M, E, B, out_l] each (the last is the trunk's output).
+// The layers' outputs after their ReLU (the last one's without, unless s.relu_last), [M, E, B,
+// out_l] each (the last is the node's output).
 std::vector<Tensor> trunk_forward(const Tensor& x_in, at::TensorList weights,
                                   at::TensorList biases, const Shapes& s) {
   const Tensor x = rows_contiguous(x_in);
@@ -131,10 +133,17 @@ std::vector<Tensor> trunk_forward(const Tensor& x_in, at::TensorList weights,
         float* a = acts[l].data_ptr<float>() + u * s.B * out;
         const float* b = unit_ptr(bias[l], m, e);
         for (int64_t r = 0; r < s.B; ++r) std::copy(b, b + out, a + r * out);
-        const Rows w = weight_rows(weights[l], m, e, false, scratch);
-        rows_matmul(out, s.B, s.in[l], prev.p, prev.stride, 1, w.p, w.stride, a, a);
-        // relu that keeps a NaN (the divergence guard reads it), as torch.relu does
-        for (int64_t k = 0; k < s.B * out; ++k) a[k] = a[k] < 0.0f ? 0.0f : a[k];
+        if (out == 1) {  // a Q-value: one dot product per sample, in vector lanes
+          const Rows w = weight_rows(weights[l], m, e, true, scratch);  // [1, in]
+          rows_dot(s.in[l], s.B, prev.p, prev.stride, 1, w.p, w.stride, a, 1);
+        } else {
+          const Rows w = weight_rows(weights[l], m, e, false, scratch);
+          rows_matmul(out, s.B, s.in[l], prev.p, prev.stride, 1, w.p, w.stride, a, a);
+        }
+        if (l + 1 < s.L || s.relu_last) {
+          // relu that keeps a NaN (the divergence guard reads it), as torch.relu does
+          for (int64_t k = 0; k < s.B * out; ++k) a[k] = a[k] < 0.0f ? 0.0f : a[k];
+        }
         prev = {a, out};
       }
     }
@@ -172,7 +181,11 @@ variable_list trunk_backward(const Tensor& grad_in, const Tensor& x_in, at::Tens
         const int64_t out = s.out[s.L - 1];
         const float* a = acts[s.L - 1].data_ptr<float>() + u * s.B * out;
         const float* go = grad.data_ptr<float>() + u * s.B * out;
-        for (int64_t k = 0; k < s.B * out; ++k) g[k] = a[k] <= 0.0f ? 0.0f : go[k];
+        if (s.relu_last) {
+          for (int64_t k = 0; k < s.B * out; ++k) g[k] = a[k] <= 0.0f ? 0.0f : go[k];
+        } else {
+          std::copy(go, go + s.B * out, g.begin());
+        }
       }
       for (int64_t l = s.L - 1; l >= lowest; --l) {
         const int64_t in = s.in[l], out = s.out[l];
@@ -186,7 +199,11 @@ variable_list trunk_backward(const Tensor& grad_in, const Tensor& x_in, at::Tens
         }
         if (grads[1 + l].defined()) {  // dW[i, :] = sum_b prev[b, i] g[b, :]
           float* dw = grads[1 + l].data_ptr<float>() + u * in * out;
-          rows_matmul(out, in, s.B, prev.p, 1, prev.stride, g.data(), out, nullptr, dw);
+          if (out == 1) {  // dW^T [1, in] = g^T prev: vectors along the inputs
+            rows_matmul(in, 1, s.B, g.data(), 0, 1, prev.p, prev.stride, nullptr, dw);
+          } else {
+            rows_matmul(out, in, s.B, prev.p, 1, prev.stride, g.data(), out, nullptr, dw);
+          }
         }
         if (l == 0 && !need_dx) break;
         const Rows wt = weight_rows(weights[l], m, e, true, scratch);  // [out, in]
@@ -221,14 +238,15 @@ variable_list trunk_backward(const Tensor& grad_in, const Tensor& x_in, at::Tens
 
 struct MlpTrunk : public torch::autograd::Function<MlpTrunk> {
   static Tensor forward(AutogradContext* ctx, const Tensor& x, at::TensorList weights,
-                        at::TensorList biases) {
-    const Shapes s = check(x, weights, biases);
+                        at::TensorList biases, bool relu_last) {
+    const Shapes s = check(x, weights, biases, relu_last);
     std::vector<Tensor> acts = trunk_forward(x, weights, biases, s);
     variable_list saved{x};
     saved.insert(saved.end(), weights.begin(), weights.end());
     saved.insert(saved.end(), acts.begin(), acts.end());
     ctx->save_for_backward(saved);
     ctx->saved_data["layers"] = s.L;
+    ctx->saved_data["relu_last"] = relu_last;
     return acts.back();
   }
 
@@ -238,21 +256,25 @@ struct MlpTrunk : public torch::autograd::Function<MlpTrunk> {
     const Tensor& x = saved[0];
     const std::vector<Tensor> weights(saved.begin() + 1, saved.begin() + 1 + L);
     const std::vector<Tensor> acts(saved.begin() + 1 + L, saved.end());
+    const bool relu_last = ctx->saved_data["relu_last"].toBool();
     std::vector<bool> need(1 + 2 * L);
     for (int64_t i = 0; i < 1 + 2 * L; ++i) need[i] = ctx->needs_input_grad(i);
-    return trunk_backward(grads[0], x, weights, acts, shapes_of(x, weights), need);
+    variable_list out =
+        trunk_backward(grads[0], x, weights, acts, shapes_of(x, weights, relu_last), need);
+    out.emplace_back();  // relu_last
+    return out;
   }
 };
 
 }  // namespace
 
 Tensor mlp_trunk(const Tensor& x, const std::vector<Tensor>& weights,
-                 const std::vector<Tensor>& biases) {
+                 const std::vector<Tensor>& biases, bool relu_last) {
   bool wants_grad = x.requires_grad();
   for (const Tensor& t : weights) wants_grad = wants_grad || t.requires_grad();
   for (const Tensor& t : biases) wants_grad = wants_grad || t.requires_grad();
   if (at::GradMode::is_enabled() && wants_grad) {
-    return MlpTrunk::apply(x, at::TensorList(weights), at::TensorList(biases));
+    return MlpTrunk::apply(x, at::TensorList(weights), at::TensorList(biases), relu_last);
   }
-  return trunk_forward(x, weights, biases, check(x, weights, biases)).back();
+  return trunk_forward(x, weights, biases, check(x, weights, biases, relu_last)).back();
 }
