@@ -59,7 +59,10 @@ bit for bit. Every case but the three that keep the torch trunks or heads (``er-
 ``er-mh``, ``er-tamh``) was re-recorded (same machine kind) when the heads' linear layers (the
 actor's mean and log-std, the twin critic's Q-values) became the trunk kernel's last layer
 (``forward_with_output``): float rounding only, at most 3.3e-6 relative on the logged
-quantities and 2.0e-7 on returns.
+quantities and 2.0e-7 on returns. Every case but ``er-python-trunk`` was re-recorded (same
+machine kind) when the actor's tanh-Gaussian sample became a C++ kernel
+(``kernels/sample.cpp``, with ``model.trunk_kernel``; its own exp, log and tanh): float
+rounding only, at most 2.4e-6 relative on the logged quantities and 1.8e-7 on returns.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

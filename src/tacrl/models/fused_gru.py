@@ -68,6 +68,7 @@ _SOURCE_FILES = (
     "heads.cpp",
     "attention.cpp",
     "trunk.cpp",
+    "sample.cpp",
 )
 
 # Compiler flags per torch CPU capability (what torch itself dispatches to on this CPU).

@@ -36,7 +36,7 @@ from tacrl.models.heads import (
     TAMHCriticHead,
 )
 from tacrl.models.history import tuple_dim
-from tacrl.models.layers import MLP, EnsembleMLP
+from tacrl.models.layers import MLP, EnsembleMLP, kernel_applies, over_members
 
 __all__ = [
     "ENCODERS",
@@ -135,6 +135,13 @@ class Actor(nn.Module):
         self, obs: Tensor, task: Tensor | None, history: Tensor | None
     ) -> tuple[Tensor, Tensor]:
         """``(mean, log_std)`` of the pre-tanh Gaussian, each ``[B, A]``."""
+        mean, log_std = self._gaussian(obs, task, history)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _gaussian(
+        self, obs: Tensor, task: Tensor | None, history: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`forward`'s mean and log-std, the log-std not yet clamped."""
         z = self.encoder(task, history)
         x = concat_context(obs, z)
         if isinstance(self.head, SingleActorHead):  # the head's layer in the trunk's kernel
@@ -142,9 +149,8 @@ class Actor(nn.Module):
                 x, task, self.head.linear, self.head.member_batched
             )
             mean, log_std = out.chunk(2, dim=-1)
-        else:
-            mean, log_std = self.head(self.trunk(x, task), task)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+            return mean, log_std
+        return self.head(self.trunk(x, task), task)
 
     def sample(
         self, obs: Tensor, task: Tensor | None, history: Tensor | None, noise: Tensor
@@ -154,7 +160,11 @@ class Actor(nn.Module):
         ``noise: [B, A]`` is the standard normal draw; the caller draws it from the run's own
         generator, so that an agent's random stream is the same alone and in a population.
         """
-        mean, log_std = self(obs, task, history)
+        mean, log_std = self._gaussian(obs, task, history)
+        if self.trunk.fused and mean.dim() == 2 and kernel_applies(mean):  # model.trunk_kernel
+            action, log_prob = over_members(_squashed_sample, mean, log_std, noise)
+            return action, log_prob
+        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         pre_tanh = mean + log_std.exp() * noise
         action = torch.tanh(pre_tanh)
         gaussian_log_prob = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
@@ -224,6 +234,21 @@ class TwinCritic(nn.Module):
         if isinstance(self.head, SingleCriticHead):  # the head's layer in the trunk's kernel
             return self.trunk.forward_with_output(x, task, self.head.linear)
         return self.head(self.trunk(x, task), task)
+
+
+def _squashed_sample(mean: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+    """:meth:`Actor.sample`'s action and log-probability from the unclamped log-std, for the
+    members in front (``[M, B, A]`` each), as one node of the compiled kernel
+    (``kernels/sample.cpp``): one pass over the entries forward and one backward, where the
+    torch ops are about twenty elementwise passes each way (at a population's sizes about
+    0.6 ms of an update; ``benchmarks/README.md``, twenty-fourth session). It rounds
+    otherwise than torch's ops (its own exp, log and tanh: about 1e-7 absolute)."""
+    from tacrl.models import fused_gru  # imports this module's dependencies
+
+    action, log_prob = fused_gru._kernel().squashed_sample(
+        mean, log_std, noise, LOG_STD_MIN, LOG_STD_MAX
+    )
+    return action, log_prob
 
 
 def _task_inputs(encoder: ContextEncoder) -> int:

@@ -15,6 +15,7 @@
 #include "dropout.h"
 #include "gru_cells.h"
 #include "heads.h"
+#include "sample.h"
 #include "trunk.h"
 #include "windows.h"
 
@@ -463,4 +464,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("mlp_trunk", &mlp_trunk,
         "an MLP trunk (linear layers, ReLU after each; after the last one too if relu_last) "
         "of M x E units, one autograd node (trunk.cpp)");
+  m.def("squashed_sample", &squashed_sample,
+        "the tanh-Gaussian policy's action and log-probability, one autograd node (sample.cpp)");
 }

@@ -206,6 +206,118 @@ void exp_row(int64_t n, const float* in, float* out) {
   for (; i < n; ++i) out[i] = exp_saturated(in[i]);
 }
 
+// ln x for a positive normal float x (and garbage, never a trap, otherwise: the callers' NaN
+// comes through another term): Cephes' logf, x = m 2^e with m in [sqrt(1/2), sqrt(2)), a
+// polynomial in m - 1; about 1 ulp.
+static inline vfloat vlog_normal(vfloat x) {
+  vint bits;
+  memcpy(&bits, &x, sizeof bits);
+  vint e = ((bits >> 23) & 0xff) - 126;  // x = m 2^e, m in [1/2, 1)
+  bits = (bits & 0x807fffff) | 0x3f000000;
+  vfloat m;
+  memcpy(&m, &bits, sizeof m);
+  const vint small = m < 0.707106781186547524f;  // -1 where true
+  e += small;
+  m = small ? m + m - 1.0f : m - 1.0f;
+  const vfloat z = m * m;
+  vfloat y = vfloat{} + 7.0376836292e-2f;
+  y = y * m - 1.1514610310e-1f;
+  y = y * m + 1.1676998740e-1f;
+  y = y * m - 1.2420140846e-1f;
+  y = y * m + 1.4249322787e-1f;
+  y = y * m - 1.6668057665e-1f;
+  y = y * m + 2.0000714765e-1f;
+  y = y * m - 2.4999993993e-1f;
+  y = y * m + 3.3333331174e-1f;
+  y = y * m * z;
+  const vfloat fe = __builtin_convertvector(e, vfloat);
+  y += fe * -2.12194440e-4f;
+  y += z * -0.5f;
+  return (m + y) + fe * 0.693359375f;
+}
+
+// ln(1 + y) for y in [0, 1]: Kahan's ln(w) y / (w - 1) with w = 1 + y rounded (the rounding of w
+// cancels), y itself where w rounds to 1.
+static inline vfloat vlog1p_unit(vfloat y) {
+  const vfloat w = 1.0f + y;
+  const vfloat d = w - 1.0f;
+  return d == 0.0f ? y : vlog_normal(w) * (y / d);
+}
+
+static inline vfloat vclamp(vfloat x, float lo, float hi) {
+  x = x < lo ? vfloat{} + lo : x;  // a NaN fails both comparisons and passes through
+  return x > hi ? vfloat{} + hi : x;
+}
+
+constexpr float kLn2 = 0.693147180559945309f;
+constexpr float kHalfLog2Pi = 0.918938533204672742f;
+
+// One register of squash_forward's entries.
+static inline void squash_block(vfloat mean, vfloat log_std, vfloat noise, float lo, float hi,
+                                vfloat& action, vfloat& log_prob) {
+  const vfloat l = vclamp(log_std, lo, hi);
+  const vfloat u = mean + vexp_saturated(l) * noise;
+  const vfloat a = u < 0.0f ? -u : u;
+  const vfloat y = vexp_saturated(-2.0f * a);  // e^{-2|u|}, in (0, 1]
+  const vfloat t = (1.0f - y) / (1.0f + y);    // tanh |u|
+  action = u < 0.0f ? -t : t;
+  const vfloat minus_2u = -2.0f * u;
+  // softplus(-2u) = max(-2u, 0) + ln(1 + e^{-2|u|})
+  const vfloat softplus = (minus_2u > 0.0f ? minus_2u : vfloat{}) + vlog1p_unit(y);
+  const vfloat squash = 2.0f * ((kLn2 - u) - softplus);  // ln(1 - tanh(u)^2)
+  log_prob = ((-0.5f * noise * noise - l) - kHalfLog2Pi) - squash;
+}
+
+void squash_forward(int64_t n, const float* mean, const float* log_std, const float* noise,
+                    float lo, float hi, float* action, float* log_prob) {
+  int64_t i = 0;
+  vfloat act, lp;
+  for (; i + kLanes <= n; i += kLanes) {
+    squash_block(load(mean + i), load(log_std + i), load(noise + i), lo, hi, act, lp);
+    store(action + i, act);
+    store(log_prob + i, lp);
+  }
+  if (i < n) {  // the last n % kLanes entries: a padded register, the same operations
+    float m[kLanes] = {}, ls[kLanes] = {}, nz[kLanes] = {};
+    for (int64_t k = i; k < n; ++k) m[k - i] = mean[k], ls[k - i] = log_std[k], nz[k - i] = noise[k];
+    squash_block(load(m), load(ls), load(nz), lo, hi, act, lp);
+    for (int64_t k = i; k < n; ++k) action[k] = act[k - i], log_prob[k] = lp[k - i];
+  }
+}
+
+// One register of squash_backward's entries.
+static inline void squash_grad_block(vfloat log_std, vfloat noise, vfloat action, vfloat g_action,
+                                     vfloat g_log_prob, float lo, float hi, vfloat& g_mean,
+                                     vfloat& g_log_std) {
+  // d tanh(u) / du = 1 - tanh(u)^2; d ln-prob / du = -d squash / du = 2 tanh(u)
+  const vfloat g_u = g_action * (1.0f - action * action) + 2.0f * g_log_prob * action;
+  g_mean = g_u;
+  const vfloat g = g_u * vexp_saturated(vclamp(log_std, lo, hi)) * noise - g_log_prob;
+  g_log_std = (log_std >= lo) & (log_std <= hi) ? g : vfloat{};  // clamp's: where inside
+}
+
+void squash_backward(int64_t n, const float* log_std, const float* noise, const float* action,
+                     const float* g_action, const float* g_log_prob, float lo, float hi,
+                     float* g_mean, float* g_log_std) {
+  int64_t i = 0;
+  vfloat gm, gl;
+  for (; i + kLanes <= n; i += kLanes) {
+    squash_grad_block(load(log_std + i), load(noise + i), load(action + i), load(g_action + i),
+                      load(g_log_prob + i), lo, hi, gm, gl);
+    store(g_mean + i, gm);
+    store(g_log_std + i, gl);
+  }
+  if (i < n) {
+    float ls[kLanes] = {}, nz[kLanes] = {}, a[kLanes] = {}, ga[kLanes] = {}, gp[kLanes] = {};
+    for (int64_t k = i; k < n; ++k) {
+      ls[k - i] = log_std[k], nz[k - i] = noise[k], a[k - i] = action[k];
+      ga[k - i] = g_action[k], gp[k - i] = g_log_prob[k];
+    }
+    squash_grad_block(load(ls), load(nz), load(a), load(ga), load(gp), lo, hi, gm, gl);
+    for (int64_t k = i; k < n; ++k) g_mean[k] = gm[k - i], g_log_std[k] = gl[k - i];
+  }
+}
+
 int64_t rows_matmul_block() { return kLanes * kVectors; }
 int64_t rows_matmul_lanes() { return kLanes; }
 

@@ -49,5 +49,16 @@ void rows_dot(int64_t n, int64_t ra, const float* a, int64_t a_stride, int64_t r
 // beyond float's range, NaN-propagating; the same bits for an entry whatever its place in a row.
 void exp_row(int64_t n, const float* in, float* out);
 
+// The tanh-Gaussian policy's sample (kernels/sample.cpp) over n contiguous entries: l =
+// clamp(log_std, lo, hi), u = mean + e^l noise; action = tanh u, log_prob (per entry, summed
+// over a sample's action by the caller) = -noise^2 / 2 - l - ln(2 pi) / 2 - ln(1 - tanh(u)^2).
+void squash_forward(int64_t n, const float* mean, const float* log_std, const float* noise,
+                    float lo, float hi, float* action, float* log_prob);
+// Its backward pass: the gradients of mean and log_std from those of action and log_prob (each
+// entry's log_prob gradient is its sample's).
+void squash_backward(int64_t n, const float* log_std, const float* noise, const float* action,
+                     const float* g_action, const float* g_log_prob, float lo, float hi,
+                     float* g_mean, float* g_log_std);
+
 void gru_row_forward(int64_t B, const GruRowIn& in, const GruRowOut& out);
 void gru_row_backward(int64_t B, const GruRowGradIn& in, const GruRowGradOut& out);
