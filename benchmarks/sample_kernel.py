@@ -14,41 +14,15 @@ and 128 members::
 
 from __future__ import annotations
 
-import argparse
-import math
 from collections.abc import Callable
 
 import torch
 from torch import Tensor
-from torch.nn import functional as F
 
-from tacrl.models import fused_gru
-from tacrl.models.networks import LOG_STD_MAX, LOG_STD_MIN, _squashed_sample
+from tacrl.models.networks import _squashed_sample, squashed_sample_ops
+from trunk_kernel import best_ms, prepare
 
 CASES = [(32, 128, 8), (1, 128, 8), (128, 128, 8)]  # members, samples, actions
-
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
-
-
-def torch_sample(mean: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
-    """``Actor.sample``'s torch ops."""
-    log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-    pre_tanh = mean + log_std.exp() * noise
-    action = torch.tanh(pre_tanh)
-    gaussian = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
-    squash = (2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
-    return action, gaussian - squash
-
-
-def best_ms(call: Callable[[], object], rounds: int) -> float:
-    from time import perf_counter
-
-    best = float("inf")
-    for _ in range(rounds):
-        start = perf_counter()
-        call()
-        best = min(best, perf_counter() - start)
-    return best * 1e3
 
 
 def time_case(members: int, samples: int, actions: int, rounds: int) -> list[float]:
@@ -72,7 +46,7 @@ def time_case(members: int, samples: int, actions: int, rounds: int) -> list[flo
 
         return call
 
-    samplers = [torch_sample, _squashed_sample]
+    samplers = [squashed_sample_ops, _squashed_sample]
     calls = [forward(s) for s in samplers] + [backward(s) for s in samplers]
     times = [float("inf")] * 4
     for _ in range(2):  # alternately, twice: the machine drifts
@@ -81,16 +55,7 @@ def time_case(members: int, samples: int, actions: int, rounds: int) -> list[flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
-    parser.add_argument("--rounds", type=int, default=40, help="rounds, the minimum kept (40)")
-    args = parser.parse_args()
-    available, why = fused_gru.available()
-    if not available:
-        raise SystemExit(f"the kernels do not build here: {why}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    print(f"torch threads: {torch.get_num_threads()}; ms, the minimum of {args.rounds} rounds")
+    args = prepare(__doc__.splitlines()[0])
     print("members  samples  actions   forward torch / kernel    fwd+bwd torch / kernel")
     for members, samples, actions in CASES:
         t = time_case(members, samples, actions, args.rounds)

@@ -58,8 +58,10 @@ def best_ms(call: Callable[[], object], rounds: int) -> float:
     return best * 1e3
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def prepare(description: str) -> argparse.Namespace:
+    """A kernel benchmark's arguments (``--threads``, ``--rounds``), its torch threads set and
+    the kernels built (or the reason they do not build, as the exit message)."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--rounds", type=int, default=40, help="rounds, the minimum kept (40)")
     args = parser.parse_args()
@@ -69,10 +71,17 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch threads: {torch.get_num_threads()}; ms, the minimum of {args.rounds} rounds")
+    return args
+
+
+def main() -> None:
+    args = prepare(__doc__.splitlines()[0])
     print("members  E  samples  sizes            forward torch / kernel    fwd+bwd torch / kernel")
     generator = torch.Generator().manual_seed(0)
     for members, ensemble, samples, sizes in CASES:
-        times = time_case(members, ensemble, samples, sizes, args.rounds, generator)
+        times = time_case(
+            [torch_trunk, fused_trunk], members, ensemble, samples, sizes, args.rounds, generator
+        )
         print(
             f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
             f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
@@ -85,7 +94,15 @@ def main() -> None:
         "members  E  samples  sizes            forward separate / in it  fwd+bwd separate / in it"
     )
     for members, ensemble, samples, sizes in OUTPUT_CASES:
-        times = time_output_case(members, ensemble, samples, sizes, args.rounds, generator)
+        times = time_case(
+            [separate_output, output_in_kernel],
+            members,
+            ensemble,
+            samples,
+            sizes,
+            args.rounds,
+            generator,
+        )
         print(
             f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
             f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
@@ -110,24 +127,6 @@ def separate_output(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> T
 
 def output_in_kernel(x: Tensor, weights: list[Tensor], biases: list[Tensor]) -> Tensor:
     return fused_trunk(x, weights, biases, relu_last=False).squeeze(-1)
-
-
-def time_output_case(
-    members: int,
-    ensemble: int,
-    samples: int,
-    sizes: list[int],
-    rounds: int,
-    generator: torch.Generator,
-) -> list[float]:
-    """ms of the separate layer's and the fused one's forward pass, then of both with the
-    backward pass of every parameter (the critic loss)."""
-    x, weights, biases = operands(members, ensemble, samples, sizes, generator)
-    leaves = [*weights, *biases]
-    upstream = torch.randn(members, ensemble, samples, generator=generator)
-    return alternate(
-        [separate_output, output_in_kernel], x, weights, biases, leaves, upstream, rounds
-    )
 
 
 def operands(
@@ -176,6 +175,7 @@ def alternate(
 
 
 def time_case(
+    trunks: list[Callable[..., Tensor]],
     members: int,
     ensemble: int,
     samples: int,
@@ -183,11 +183,14 @@ def time_case(
     rounds: int,
     generator: torch.Generator,
 ) -> list[float]:
-    """ms of the torch ops' and the kernel's forward pass, then of both with the backward."""
+    """ms of the two ``trunks``' forward pass (without gradients, as the target critic runs),
+    then of both with the backward pass of every weight and bias (the critic loss)."""
     x, weights, biases = operands(members, ensemble, samples, sizes, generator)
     leaves = [*weights, *biases]
-    upstream = torch.randn(members, ensemble, samples, sizes[-1], generator=generator)
-    return alternate([torch_trunk, fused_trunk], x, weights, biases, leaves, upstream, rounds)
+    with torch.no_grad():
+        shape = trunks[0](x, weights, biases).shape
+    upstream = torch.randn(shape, generator=generator)
+    return alternate(trunks, x, weights, biases, leaves, upstream, rounds)
 
 
 if __name__ == "__main__":

@@ -164,13 +164,7 @@ class Actor(nn.Module):
         if self.trunk.fused and mean.dim() == 2 and kernel_applies(mean):  # model.trunk_kernel
             action, log_prob = over_members(_squashed_sample, mean, log_std, noise)
             return action, log_prob
-        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        pre_tanh = mean + log_std.exp() * noise
-        action = torch.tanh(pre_tanh)
-        gaussian_log_prob = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
-        # log(1 - tanh(u)^2), written stably: 2 * (log 2 - u - softplus(-2u)).
-        squash_correction = (2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
-        return action, gaussian_log_prob - squash_correction
+        return squashed_sample_ops(mean, log_std, noise)
 
     def act(
         self, obs: Tensor, task: Tensor | None, history: Tensor | None, noise: Tensor | None
@@ -234,6 +228,19 @@ class TwinCritic(nn.Module):
         if isinstance(self.head, SingleCriticHead):  # the head's layer in the trunk's kernel
             return self.trunk.forward_with_output(x, task, self.head.linear)
         return self.head(self.trunk(x, task), task)
+
+
+def squashed_sample_ops(mean: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+    """:meth:`Actor.sample`'s action and log-probability as torch ops, from the mean and the
+    unclamped log-std (without the kernel, or under transforms other than a population's
+    ``vmap``)."""
+    log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    pre_tanh = mean + log_std.exp() * noise
+    action = torch.tanh(pre_tanh)
+    gaussian_log_prob = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
+    # log(1 - tanh(u)^2), written stably: 2 * (log 2 - u - softplus(-2u)).
+    squash_correction = (2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
+    return action, gaussian_log_prob - squash_correction
 
 
 def _squashed_sample(mean: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
