@@ -54,13 +54,7 @@ class MLP(nn.Module):
 
         With the fused kernel (``model.trunk_kernel``), one node of :func:`fused_trunk`."""
         if self._fuses(x):
-            layers = self.layers
-            return over_members(
-                partial(_actor_trunk, True),
-                x,
-                *(la.weight for la in layers),
-                *(la.bias for la in layers),
-            )
+            return self._fused(x, self.layers, relu_last=True)
         first, *rest = self.layers
         if self.task_inputs:
             weight = first.weight
@@ -81,18 +75,18 @@ class MLP(nn.Module):
         output layer is the node's last layer, without a ReLU: its products run on the trunk's
         features while they are in cache, and its backward pass is part of the node's."""
         if self._fuses(x):
-            layers = (*self.layers, output)
-            return over_members(
-                partial(_actor_trunk, False),
-                x,
-                *(la.weight for la in layers),
-                *(la.bias for la in layers),
-            )
+            return self._fused(x, (*self.layers, output), relu_last=False)
         return linear(self(x, task), output.weight, output.bias, output_batched)
 
     def _fuses(self, x: Tensor) -> bool:
         """Whether :func:`fused_trunk` computes this trunk on ``x``."""
         return self.fused and not self.task_inputs and x.dim() == 2 and kernel_applies(x)
+
+    @staticmethod
+    def _fused(x: Tensor, layers: Sequence[nn.Linear], relu_last: bool) -> Tensor:
+        """``layers`` on ``x`` as one node of :func:`fused_trunk`, every member at once."""
+        weights, biases = (la.weight for la in layers), (la.bias for la in layers)
+        return over_members(partial(_actor_trunk, relu_last), x, *weights, *biases)
 
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""
@@ -529,13 +523,7 @@ class EnsembleMLP(nn.Module):
         of :func:`fused_trunk`."""
         if x.dim() == 2:
             if self._fuses(x):
-                layers = self.layers
-                return over_members(
-                    partial(_critic_trunk, True),
-                    x,
-                    *(la.weight for la in layers),
-                    *(la.bias for la in layers),
-                )
+                return self._fused(x, self.layers, relu_last=True)
             x = x.unsqueeze(0).expand(self.ensemble_size, -1, -1)
         first, *rest = self.layers
         if first.task_inputs:
@@ -555,22 +543,24 @@ class EnsembleMLP(nn.Module):
         """``output(forward(x, task))``, ``[E, B]``: the trunk and a one-unit output layer (a
         twin critic's Q-values). With the fused kernel, the output layer is the node's last
         layer, without a ReLU: a dot product per sample on the trunk's features while they are
-        in cache, its backward pass part of the node's (the elementwise products and sums of
-        :class:`EnsembleScalarLinear` and their backward pass were about 2 ms of a 32-member
-        update's 15; ``benchmarks/README.md``, twenty-fourth session)."""
+        in cache, its backward pass part of the node's (32 members' critics forward and
+        backward: 1.98 ms against 2.54 with :class:`EnsembleScalarLinear`'s products and sums
+        after the trunk's node, ``benchmarks/trunk_kernel.py``; ``benchmarks/README.md``,
+        twenty-fourth session)."""
         if x.dim() == 2 and self._fuses(x):
-            layers = (*self.layers, output)
-            return over_members(
-                partial(_critic_trunk, False),
-                x,
-                *(la.weight for la in layers),
-                *(la.bias for la in layers),
-            )
+            return self._fused(x, (*self.layers, output), relu_last=False)
         return output(self(x, task))
 
     def _fuses(self, x: Tensor) -> bool:
         """Whether :func:`fused_trunk` computes this trunk on ``x`` (``[B, in]``)."""
         return self.fused and not self.task_inputs and kernel_applies(x)
+
+    @staticmethod
+    def _fused(x: Tensor, layers: Sequence[EnsembleLinear], relu_last: bool) -> Tensor:
+        """``layers`` on ``x`` (one input for the ensemble) as one node of
+        :func:`fused_trunk`, every member at once."""
+        weights, biases = (la.weight for la in layers), (la.bias for la in layers)
+        return over_members(partial(_critic_trunk, relu_last), x, *weights, *biases)
 
     def __getitem__(self, index: int) -> nn.Module:
         """Layer by its ``nn.Sequential`` index (``trunk[0]``, ``trunk[2]``, ...)."""

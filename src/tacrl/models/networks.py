@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from tacrl.config import ModelConfig
+from tacrl.models import fused_gru
 from tacrl.models.encoders import (
     ContextEncoder,
     GRUEncoder,
@@ -223,8 +224,8 @@ class TwinCritic(nn.Module):
         SAC evaluates the critic on the same windows for the data action and the policy action;
         encoding once and reusing ``z`` saves a recurrent pass.
         """
-        x = torch.cat([obs, action] if z is None else [obs, action, z], dim=-1)  # one copy
-        # one input for the ensemble
+        # one copy, one input for the whole ensemble
+        x = torch.cat([obs, action] if z is None else [obs, action, z], dim=-1)
         if isinstance(self.head, SingleCriticHead):  # the head's layer in the trunk's kernel
             return self.trunk.forward_with_output(x, task, self.head.linear)
         return self.head(self.trunk(x, task), task)
@@ -247,11 +248,10 @@ def _squashed_sample(mean: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tens
     """:meth:`Actor.sample`'s action and log-probability from the unclamped log-std, for the
     members in front (``[M, B, A]`` each), as one node of the compiled kernel
     (``kernels/sample.cpp``): one pass over the entries forward and one backward, where the
-    torch ops are about twenty elementwise passes each way (at a population's sizes about
-    0.6 ms of an update; ``benchmarks/README.md``, twenty-fourth session). It rounds
+    torch ops are about twenty elementwise passes each way (32 members' samples forward and
+    backward: 0.43 ms against 0.75, ``benchmarks/sample_kernel.py``; ``benchmarks/README.md``,
+    twenty-fourth session). It rounds
     otherwise than torch's ops (its own exp, log and tanh: about 1e-7 absolute)."""
-    from tacrl.models import fused_gru  # imports this module's dependencies
-
     action, log_prob = fused_gru._kernel().squashed_sample(
         mean, log_std, noise, LOG_STD_MIN, LOG_STD_MAX
     )
