@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from typing import Any
@@ -35,6 +34,7 @@ import torch
 from population import BURNIN, config
 from tacrl.models import layers, networks
 from tacrl.population import Population, PopulationLearner
+from trunk_kernel import best_ms
 
 
 def first_update(method: str, size: int, dims: int) -> tuple[PopulationLearner, tuple[Any, ...]]:
@@ -93,15 +93,6 @@ def torch_mlps(learner: PopulationLearner) -> Iterator[None]:
     finally:
         for m, was in zip(trunks, fused, strict=True):
             m.fused = was
-
-
-def best_ms(call: Callable[[], object], calls: int) -> float:
-    best = float("inf")
-    for _ in range(calls):
-        start = time.perf_counter()
-        call()
-        best = min(best, time.perf_counter() - start)
-    return best * 1e3
 
 
 def main() -> None:
