@@ -1,5 +1,6 @@
 // The MLP trunks of the actor and of the twin critic (tacrl.models.layers.MLP, EnsembleMLP):
-// L linear layers with a ReLU after each, for M weight sets (M = 1 for a single run, the
+// L linear layers with a ReLU after each (or, with relu_last false, none after the last: the
+// head's layer, forward_with_output), for M weight sets (M = 1 for a single run, the
 // population size under vmap) of E ensemble members (the twin critic's 2; the actor's 1) at
 // once, as one autograd node.
 //
