@@ -8,7 +8,8 @@ inputs and weights, alternately in one process. By default at the sizes of the p
 benchmark, and at a few others: members x 2 critics x 128 samples, 16 inputs (dims 8:
 observation and action), hidden [64, 64]. Then the twin critic's Q-value layer: after the
 trunk kernel as its own torch ops, or as the kernel's last layer (``relu_last=False``, what
-``EnsembleMLP.forward_with_output`` runs). The minimum over rounds of one call each::
+``EnsembleMLP.forward_with_output`` runs). Then trunks whose widths are not a multiple of a
+vector register, with the input's gradient too. The minimum over rounds of one call each::
 
     .venv/bin/python benchmarks/trunk_kernel.py
     .venv/bin/python benchmarks/trunk_kernel.py --threads 1
@@ -108,6 +109,36 @@ def main() -> None:
             f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
             f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
         )
+    print()
+    print("widths off the vector register, with the input's gradient: torch / kernel")
+    print("members  E  samples  sizes            forward torch / kernel    fwd+bwd torch / kernel")
+    for members, ensemble, samples, sizes in REMAINDER_CASES:
+        times = time_case(
+            [torch_trunk, fused_trunk],
+            members,
+            ensemble,
+            samples,
+            sizes,
+            args.rounds,
+            generator,
+            input_gradient=True,
+        )
+        print(
+            f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
+            f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
+            f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
+        )
+
+
+# Widths that are not a multiple of a vector register (16 floats with AVX-512, 8 with AVX2):
+# 3RL's and ER-TX's critic trunk (observation 8, action 8 and a 30-wide context: 46 inputs,
+# whose gradient reaches the encoder) and actor trunk (38), and a narrow sweep member (dims 2,
+# hidden 24). The kernel's products run a row's last entries in one masked register.
+REMAINDER_CASES = [
+    (32, 2, 128, [46, 64, 64]),
+    (32, 1, 128, [38, 64, 64]),
+    (32, 2, 128, [4, 24, 24]),
+]
 
 
 # The twin critic's trunk and Q-value layer (the last size, 1): a population of 32, a single
@@ -182,11 +213,16 @@ def time_case(
     sizes: list[int],
     rounds: int,
     generator: torch.Generator,
+    input_gradient: bool = False,
 ) -> list[float]:
     """ms of the two ``trunks``' forward pass (without gradients, as the target critic runs),
-    then of both with the backward pass of every weight and bias (the critic loss)."""
+    then of both with the backward pass of every weight and bias (the critic loss), and with
+    ``input_gradient`` of the input too (a context's, which reaches the encoder)."""
     x, weights, biases = operands(members, ensemble, samples, sizes, generator)
     leaves = [*weights, *biases]
+    if input_gradient:
+        x.requires_grad_()
+        leaves.append(x)
     with torch.no_grad():
         shape = trunks[0](x, weights, biases).shape
     upstream = torch.randn(shape, generator=generator)

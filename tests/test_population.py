@@ -23,12 +23,14 @@ import pytest
 import torch
 
 from tacrl import buffers
+from tacrl.agents.sac import SAC
 from tacrl.analysis.representations import collect_contexts
 from tacrl.batch import Batch
 from tacrl.cli import main
 from tacrl.config import RunConfig
 from tacrl.errors import ConfigError, DivergenceError
 from tacrl.models.encoders import ONE_HOT_MAX_TASKS
+from tacrl.models.layers import MLP, EnsembleMLP
 from tacrl.population import (
     Population,
     PopulationLearner,
@@ -75,6 +77,14 @@ def _assert_same(a: pd.DataFrame, b: pd.DataFrame, atol: float = 0.0, rtol: floa
             rtol=rtol,
             atol=atol,
         )
+
+
+def _kernels_mask_lanes(agent: SAC) -> bool:
+    """Whether ``agent``'s trunks run the kernels, built with masked vector registers (AVX,
+    AVX-512): then a padded layer's entries get the bits of the unpadded one's."""
+    trunks = [m for m in agent.nets.modules() if isinstance(m, MLP | EnsembleMLP)]
+    capability = torch.backends.cpu.get_cpu_capability()
+    return all(m.fused for m in trunks) and capability in ("AVX2", "AVX512")
 
 
 def _run_padded(configs: list[RunConfig], exact: int) -> Population:
@@ -178,19 +188,26 @@ def test_smaller_batches_and_narrower_layers_run_exactly_inside_the_population(
     method: str,
 ) -> None:
     """Members with a smaller batch (zero-weight samples) or narrower layers (zero-padded
-    units) agree with their single runs to float rounding (sums over padding associate
-    differently; a narrower layer's products take the kernels' vector tails, which round
-    otherwise), and the padded units stay exactly zero. Training amplifies rounding, most at
-    kinks (a Q-value minimum that picks the other critic, a ReLU's edge): the first five
-    logged updates agree to 1e-5 (a padding error would show at the first), later ones to
-    2%, the returns (about 80) to 0.1."""
+    units) give their single runs' numbers bit for bit, and the padded units stay exactly
+    zero. Padding adds zeros at the end of every sum, and the kernels' matmul computes an
+    entry alike wherever it sits in a row: in a full vector register or, fewer than a register
+    at a row's end, in a masked one (AVX, AVX-512). Without masked registers (the kernels'
+    scalar tail, or the torch ops) a narrower layer's products round otherwise, which
+    training amplifies, most at kinks (a Q-value minimum that picks the other critic, a ReLU's
+    edge): then the first five logged updates agree to 1e-5 (a padding error would show at the
+    first), later ones to 2%, the returns (about 80) to 0.1."""
     wide = _config(method, 0, model__hidden_sizes=[32, 16])
     small_batch = _config(method, 1, sac__batch_size=8)
     narrow = _config(method, 2, model__hidden_sizes=[8, 16])
     population = Population([wide, small_batch, narrow], progress=False)
     results = population.run()
+    exact = _kernels_mask_lanes(population.runners[0].strategy.agent)
     for index, cfg in ((1, small_batch), (2, narrow)):
         metrics, train = _solo(cfg)
+        if exact:
+            _assert_same(results[index].metrics, metrics)
+            _assert_same(results[index].train, train)
+            continue
         _assert_same(results[index].metrics, metrics, atol=1e-2, rtol=1e-3)
         _assert_same(results[index].train[:5], train[:5], atol=1e-6, rtol=1e-5)
         _assert_same(results[index].train, train, atol=1e-2, rtol=2e-2)

@@ -62,7 +62,12 @@ actor's mean and log-std, the twin critic's Q-values) became the trunk kernel's 
 quantities and 2.0e-7 on returns. Every case but ``er-python-trunk`` was re-recorded (same
 machine kind) when the actor's tanh-Gaussian sample became a C++ kernel
 (``kernels/sample.cpp``, with ``model.trunk_kernel``; its own exp, log and tanh): float
-rounding only, at most 2.4e-6 relative on the logged quantities and 1.8e-7 on returns.
+rounding only, at most 2.4e-6 relative on the logged quantities and 1.8e-7 on returns. Every
+case but ``er-python-trunk`` was re-recorded (same machine kind) when the kernels' matmul
+(``rows_matmul`` in ``kernels/gru_cells.cpp``) began to compute a row's last entries, fewer
+than a vector register, in one masked register instead of one at a time (which rounded their
+multiply-adds otherwise): float rounding only, at most 3.2e-6 relative on the logged
+quantities and 2.1e-7 on returns.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

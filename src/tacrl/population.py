@@ -41,10 +41,13 @@ backward pass uses a single run's formulas (:func:`~tacrl.models.layers.batch_me
 autograd of the batched matmul would compute a weight gradient in another layout, which BLAS
 rounds differently at some sizes), and acting is batched only
 where a probe finds it exact (:meth:`PopulationLearner.act`; ``docs/population.md``). Members
-with a smaller batch, narrower layers or a shorter window differ by float rounding (sums over
-padded zeros are associated differently), which is tested to stay within a stated tolerance
-over a short run. The transformer's dropout masks come from each member's own generator too
-(one base seed per update, :meth:`~tacrl.agents.sac.SAC.draw_dropout_seed`, and a hashed
+with a smaller batch or narrower layers are bit-identical too where the kernels run with
+masked vector registers (AVX, AVX-512: padding adds zeros at the end of every sum, and a
+row's last entries are computed as in a full register); members with a shorter transformer
+window (and, elsewhere, narrower layers) differ by float rounding (softmax and attention sums
+run over the padding), which is tested to stay within a stated tolerance over a short run.
+The transformer's dropout masks come from each member's own generator too (one base seed per
+update, :meth:`~tacrl.agents.sac.SAC.draw_dropout_seed`, and a hashed
 counter: :mod:`tacrl.models.dropout`), so TX members with ``tx_dropout > 0`` are bit-identical
 to their single runs as well. With
 ``sac.compile`` (every member or none) the population compiles ``vmap(grad(loss))``:

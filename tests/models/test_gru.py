@@ -219,16 +219,18 @@ def test_fused_kernel_passes_without_gradients_and_strided_windows_give_the_same
     assert states_left_out.numel() == 0 and torch.equal(only_last, last)
 
 
-@pytest.mark.parametrize("batch", [16, 32, 48, 80, 112])
+@pytest.mark.parametrize("batch", [16, 32, 48, 80, 112, 21, 45])
 def test_fused_kernel_gives_each_sum_the_same_bits_whatever_register_block_holds_it(
     batch: int,
 ) -> None:
     """The kernel's matmul covers a row's entries in blocks of 4, 3, 2 and 1 vector registers
-    and a scalar tail; an entry's sum is the same whichever block holds it. A window's states
-    and input gradient are those it gets among 16 windows (one register's block), and zero features
-    added to the windows (the weight gradients' products 32 columns wide, then 48 and 64)
-    leave the other weights' gradients exactly as they were. (The scalar tail, which a single
-    window takes when acting, may contract its multiply-adds otherwise.)"""
+    and a tail of fewer entries than a register (a masked register with AVX and AVX-512, else
+    scalars); an entry's sum is the same whichever block holds it. A window's states and input
+    gradient are those it gets among 16 windows (one register's block, or the tail of a batch
+    of 21 or 45) and, with masked registers, alone (as when acting); zero features added to the
+    windows (the weight gradients' products 32 columns wide, then 48 and 64) leave the other
+    weights' gradients exactly as they were. (A scalar tail may contract its multiply-adds
+    otherwise.)"""
     g = torch.Generator().manual_seed(batch)
     H, T, D = 30, 5, 11
     x, w_ih, w_hh, b_ih, b_hh = _random_layer(g, 1, batch, T, D, H)
@@ -245,6 +247,10 @@ def test_fused_kernel_gives_each_sum_the_same_bits_whatever_register_block_holds
         few_last, (few_dx, *_) = run(x[:, s : s + 16], w_ih, grad_last[:, s : s + 16])
         assert torch.equal(few_last[:, b - s], last[:, b])
         assert torch.equal(few_dx[:, b - s], dx[:, b])
+        if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+            alone_last, (alone_dx, *_) = run(x[:, b : b + 1], w_ih, grad_last[:, b : b + 1])
+            assert torch.equal(alone_last[:, 0], last[:, b])
+            assert torch.equal(alone_dx[:, 0], dx[:, b])
     for extra in (22, 38):  # D + 1 padded to 48, then to 64 columns (32 before)
         wide_x = torch.cat([x, torch.zeros(1, batch, T, extra)], dim=-1)
         wide_w = torch.cat([w_ih, torch.randn(1, 3 * H, extra, generator=g)], dim=-1)

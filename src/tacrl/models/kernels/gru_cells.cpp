@@ -6,6 +6,7 @@
 // divergence guard relies on it) and arguments beyond float's range saturate instead of
 // overflowing. Arrays are feature-major rows: the B entries of one feature are contiguous,
 // which keeps the inner loop long and free of remainders.
+#include <immintrin.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -64,6 +65,37 @@ static inline vfloat load(const float* p) { return *reinterpret_cast<const vfloa
 static inline void store(float* p, vfloat v) { *reinterpret_cast<vfloat_u*>(p) = v; }
 
 typedef int32_t vint __attribute__((vector_size(4 * kLanes)));
+
+// The first n < kLanes entries of a register's width, loaded (the others zero) and stored (the
+// others untouched) through a lane mask: a row's remainder in one register, with no read or
+// write past its end. Each lane's arithmetic is a scalar's, so a remainder entry gets the bits
+// the scalar loop gave it.
+#if defined(__AVX512F__)
+typedef __mmask16 lane_mask;
+static inline lane_mask first_lanes(int64_t n) {
+  return static_cast<__mmask16>((1u << n) - 1u);
+}
+static inline vfloat load_first(const float* p, lane_mask m) {
+  return (vfloat)_mm512_maskz_loadu_ps(m, p);
+}
+static inline void store_first(float* p, vfloat v, lane_mask m) {
+  _mm512_mask_storeu_ps(p, m, (__m512)v);
+}
+#define TACRL_MASKED_LANES 1
+#elif defined(__AVX__)
+typedef __m256i lane_mask;
+static inline lane_mask first_lanes(int64_t n) {
+  static const int32_t kOnes[2 * kLanes] = {-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0};
+  return _mm256_loadu_si256(reinterpret_cast<const __m256i*>(kOnes + kLanes - n));
+}
+static inline vfloat load_first(const float* p, lane_mask m) {
+  return (vfloat)_mm256_maskload_ps(p, m);
+}
+static inline void store_first(float* p, vfloat v, lane_mask m) {
+  _mm256_maskstore_ps(p, m, (__m256)v);
+}
+#define TACRL_MASKED_LANES 1
+#endif
 
 // exp_saturated on a register of lanes: the same operations in the same order (so the same
 // bits, tested), written for the vector unit. gcc's if-conversion of the scalar version's
@@ -138,6 +170,20 @@ static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t
   // The last B % kLanes entries (all of them when acting, B = 1): the R rows' sums side by side,
   // as R independent chains of multiply-adds (one row after another, each waited on the last
   // one's latency: an acting step's hidden projection took 4x as long); each sum keeps its order.
+#ifdef TACRL_MASKED_LANES
+  // In one masked register a row: a trunk's input gradient of 46 features (obs, action and a
+  // 30-wide context) spent most of its time on its last 14 entries one at a time.
+  if (b0 < B) {
+    const lane_mask m = first_lanes(B - b0);
+    vfloat acc[R];
+    for (int r = 0; r < R; ++r) acc[r] = init ? load_first(init + (i + r) * B + b0, m) : vfloat{};
+    for (int64_t k = 0; k < inner; ++k) {
+      const vfloat x = load_first(in + k * in_stride + b0, m);
+      for (int r = 0; r < R; ++r) acc[r] += w[(i + r) * w_i + k * w_k] * x;
+    }
+    for (int r = 0; r < R; ++r) store_first(out + (i + r) * B + b0, acc[r], m);
+  }
+#else
   for (int64_t b = b0; b < B; ++b) {
     float acc[R];
     for (int r = 0; r < R; ++r) acc[r] = init ? init[(i + r) * B + b] : 0.0f;
@@ -147,6 +193,7 @@ static inline void matmul_rows(int64_t B, int64_t inner, const float* w, int64_t
     }
     for (int r = 0; r < R; ++r) out[(i + r) * B + b] = acc[r];
   }
+#endif
 }
 
 void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
