@@ -147,6 +147,60 @@ def test_a_member_computes_the_same_bits_alone_among_members_and_on_any_thread_c
         assert torch.equal(a[1:2], b)
 
 
+def _padded(leaves: list[Tensor], sizes: list[int], wide: list[int]) -> list[Tensor]:
+    """A trunk's operands embedded in the leading units and inputs of wider layers, zeros
+    elsewhere (a narrower member inside a population's padded layers)."""
+    layers = len(sizes) - 1
+    x = torch.zeros(*leaves[0].shape[:3], wide[0])
+    x[..., : sizes[0]] = leaves[0].detach()
+    weights, biases = [], []
+    for w, i, o, wi, wo in zip(
+        leaves[1 : 1 + layers], sizes[:-1], sizes[1:], wide[:-1], wide[1:], strict=True
+    ):
+        padded = torch.zeros(*w.shape[:2], wi, wo)
+        padded[..., :i, :o] = w.detach()
+        weights.append(padded)
+    for b, o, wo in zip(leaves[1 + layers :], sizes[1:], wide[1:], strict=True):
+        padded = torch.zeros(*b.shape[:2], wo)
+        padded[..., :o] = b.detach()
+        biases.append(padded)
+    return [t.requires_grad_() for t in (x, *weights, *biases)]
+
+
+@pytest.mark.skipif(
+    torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"),
+    reason="a row's last entries take masked vector registers with AVX and AVX-512 only",
+)
+@pytest.mark.parametrize(
+    ("sizes", "wide", "relu_last"),
+    [
+        ([5, 24, 24, 1], [16, 64, 64, 1], False),  # a Q-value of a 24-wide layer (rows_dot)
+        ([46, 40, 12], [64, 64, 16], False),  # an actor head, a 3RL critic's 46 inputs
+        ([3, 8, 8], [9, 48, 32], True),
+    ],
+)
+def test_a_narrower_trunk_computes_its_bits_inside_zero_padded_layers(
+    sizes: list[int], wide: list[int], relu_last: bool
+) -> None:
+    """A trunk, forward and backward, gives the same bits embedded in wider layers (its units
+    and inputs first, zeros after): a population pads a narrower member so. Every sum adds
+    the padding's zeros at its end, and an entry in a row's last, partial register is computed
+    as in a full one."""
+    leaves = _members(2, 37, sizes, seed=5)
+    upstream = torch.randn(2, 2, 37, sizes[-1], generator=torch.Generator().manual_seed(6))
+    wide_upstream = torch.zeros(2, 2, 37, wide[-1])
+    wide_upstream[..., : sizes[-1]] = upstream
+    own = _kernel_pass(leaves, upstream, relu_last)
+    padded = _kernel_pass(_padded(leaves, sizes, wide), wide_upstream, relu_last)
+    layers = len(sizes) - 1
+    assert torch.equal(padded[0][..., : sizes[-1]], own[0])
+    assert torch.equal(padded[1][..., : sizes[0]], own[1])  # the input's gradient
+    for layer in range(layers):
+        i, o = sizes[layer], sizes[layer + 1]
+        assert torch.equal(padded[2 + layer][..., :i, :o], own[2 + layer])
+        assert torch.equal(padded[2 + layers + layer][..., :o], own[2 + layers + layer])
+
+
 def test_a_nan_reaches_the_output() -> None:
     """The divergence guard reads non-finite outputs: the kernel's ReLU keeps a NaN, as
     ``torch.relu`` does."""

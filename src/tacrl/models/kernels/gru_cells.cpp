@@ -221,6 +221,21 @@ static inline void dot_block(int64_t n, const float* a, int64_t a_stride, const 
       for (int i = 0; i < RA; ++i) acc[i][j] += x[i] * y;
     }
   }
+#ifdef TACRL_MASKED_LANES
+  // The last n % kLanes entries in one masked register (zeros in the other lanes): entry t
+  // lands in lane t % kLanes as in a longer row, so a row's sum is the one it gets with zeros
+  // appended (a narrower member's in a population's padded layer).
+  if (k < n) {
+    const lane_mask m = first_lanes(n - k);
+    vfloat x[RA];
+    for (int i = 0; i < RA; ++i) x[i] = load_first(a + (r0 + i) * a_stride + k, m);
+    for (int j = 0; j < RB; ++j) {
+      const vfloat y = load_first(b + (c0 + j) * b_stride + k, m);
+      for (int i = 0; i < RA; ++i) acc[i][j] += x[i] * y;
+    }
+    k = n;
+  }
+#endif
   for (int i = 0; i < RA; ++i)
     for (int j = 0; j < RB; ++j) {
       float total = 0.0f;

@@ -30,7 +30,9 @@ struct GruRowGradOut {
 
 // out[i, :] = (init ? init[i, :] : 0) + sum_k w[i * w_i + k * w_k] * in[k, :] for i < rows, over
 // rows of B contiguous entries (in: row stride in_stride; out, init: contiguous rows). The hidden
-// projection of one time step, a [rows x inner] by [inner x B] product.
+// projection of one time step, a [rows x inner] by [inner x B] product. Each entry is its own
+// chain of multiply-adds over k in order, the same bits wherever it sits in its row (with AVX
+// and AVX-512 a row's last B % lanes entries run in one masked register).
 void rows_matmul(int64_t B, int64_t rows, int64_t inner, const float* w, int64_t w_i, int64_t w_k,
                  const float* in, int64_t in_stride, const float* init, float* out);
 // The batch entries rows_matmul's widest register block covers (16 with AVX2, 64 with AVX-512),
@@ -41,7 +43,8 @@ int64_t rows_matmul_lanes();
 // out[r * out_stride + c] += sum_{i < n} a[r * a_stride + i] * b[c * b_stride + i] for r < ra and
 // c < rb: the products of rows of contiguous entries (a weight gradient from feature-major rows,
 // with no transposed copy). Each sum runs in vector lanes, then across them, in the same order
-// for every pair.
+// for every pair; with AVX and AVX-512 the last n % lanes products go to the lanes they would
+// take in a longer row, so zeros appended to both rows leave the sum as it was.
 void rows_dot(int64_t n, int64_t ra, const float* a, int64_t a_stride, int64_t rb, const float* b,
               int64_t b_stride, float* out, int64_t out_stride);
 
