@@ -67,7 +67,10 @@ case but ``er-python-trunk`` was re-recorded (same machine kind) when the kernel
 (``rows_matmul`` in ``kernels/gru_cells.cpp``) began to compute a row's last entries, fewer
 than a vector register, in one masked register instead of one at a time (which rounded their
 multiply-adds otherwise): float rounding only, at most 3.2e-6 relative on the logged
-quantities and 2.1e-7 on returns.
+quantities and 2.1e-7 on returns. The two transformer cases were re-recorded (same machine
+kind) when the linear layers after the encoder's fused front (the output projection, the
+feed-forward block, the context) became the trunk kernel's (``layers.fused_linear``): float
+rounding only, at most 5.9e-6 relative on the logged quantities and 3.5e-9 on returns.
 
 Re-record (only for a deliberate change of numerics, stated in the commit)::
 

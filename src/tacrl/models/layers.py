@@ -124,6 +124,16 @@ def fused_trunk(
     return fused_gru._kernel().mlp_trunk(x, list(weights), list(biases), relu_last)
 
 
+def fused_linear(x: Tensor, layer: nn.Linear) -> Tensor:
+    """``layer`` on rows ``x: [B, in]`` as the trunk kernel's one linear layer (no ReLU), every
+    member of a population at once (:func:`over_members`); for callers that checked
+    :func:`kernel_applies`. Why: the transformer's small layers after its fused front (16 x 16
+    at its defaults) cost more in torch's per-member matmuls than in the kernel, and the
+    kernel computes a member's bits alone as among members (``benchmarks/README.md``,
+    twenty-fifth session)."""
+    return over_members(partial(_actor_trunk, False), x, layer.weight, layer.bias)
+
+
 def _actor_trunk(relu_last: bool, x: Tensor, *params: Tensor) -> Tensor:
     """:class:`MLP`'s fused forward pass on operands with the members in front: ``x: [M, B,
     in]``, then its ``nn.Linear`` weights ``[M, out, in]`` and biases ``[M, out]``."""
