@@ -79,49 +79,33 @@ def main() -> None:
     args = prepare(__doc__.splitlines()[0])
     print("members  E  samples  sizes            forward torch / kernel    fwd+bwd torch / kernel")
     generator = torch.Generator().manual_seed(0)
-    for members, ensemble, samples, sizes in CASES:
-        times = time_case(
-            [torch_trunk, fused_trunk], members, ensemble, samples, sizes, args.rounds, generator
-        )
-        print(
-            f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
-            f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
-            f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
-        )
+    print_rows([torch_trunk, fused_trunk], CASES, args.rounds, generator)
     print()
     print("with the critic's Q-value layer: the trunk kernel then the layer's torch ops /")
     print("the layer in the kernel (relu_last=False)")
     print(
         "members  E  samples  sizes            forward separate / in it  fwd+bwd separate / in it"
     )
-    for members, ensemble, samples, sizes in OUTPUT_CASES:
-        times = time_case(
-            [separate_output, output_in_kernel],
-            members,
-            ensemble,
-            samples,
-            sizes,
-            args.rounds,
-            generator,
-        )
-        print(
-            f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
-            f"{times[0]:7.3f} / {times[1]:7.3f} ({times[0] / times[1]:.2f}x)  "
-            f"{times[2]:7.3f} / {times[3]:7.3f} ({times[2] / times[3]:.2f}x)"
-        )
+    print_rows([separate_output, output_in_kernel], OUTPUT_CASES, args.rounds, generator)
     print()
     print("widths off the vector register, with the input's gradient: torch / kernel")
     print("members  E  samples  sizes            forward torch / kernel    fwd+bwd torch / kernel")
-    for members, ensemble, samples, sizes in REMAINDER_CASES:
+    print_rows(
+        [torch_trunk, fused_trunk], REMAINDER_CASES, args.rounds, generator, input_gradient=True
+    )
+
+
+def print_rows(
+    trunks: list[Callable[..., Tensor]],
+    cases: list[tuple[int, int, int, list[int]]],
+    rounds: int,
+    generator: torch.Generator,
+    input_gradient: bool = False,
+) -> None:
+    """One row of :func:`time_case`'s times and ratios for each case of a table."""
+    for members, ensemble, samples, sizes in cases:
         times = time_case(
-            [torch_trunk, fused_trunk],
-            members,
-            ensemble,
-            samples,
-            sizes,
-            args.rounds,
-            generator,
-            input_gradient=True,
+            trunks, members, ensemble, samples, sizes, rounds, generator, input_gradient
         )
         print(
             f"{members:7d} {ensemble:2d} {samples:8d}  {sizes!s:15s}  "
