@@ -131,7 +131,7 @@ def fused_linear(x: Tensor, layer: nn.Linear) -> Tensor:
     at its defaults) cost more in torch's per-member matmuls than in the kernel, and the
     kernel computes a member's bits alone as among members (``benchmarks/README.md``,
     twenty-fifth session)."""
-    return over_members(partial(_actor_trunk, False), x, layer.weight, layer.bias)
+    return MLP._fused(x, (layer,), relu_last=False)
 
 
 def _actor_trunk(relu_last: bool, x: Tensor, *params: Tensor) -> Tensor:

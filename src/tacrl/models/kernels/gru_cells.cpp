@@ -68,8 +68,8 @@ typedef int32_t vint __attribute__((vector_size(4 * kLanes)));
 
 // The first n < kLanes entries of a register's width, loaded (the others zero) and stored (the
 // others untouched) through a lane mask: a row's remainder in one register, with no read or
-// write past its end. Each lane's arithmetic is a scalar's, so a remainder entry gets the bits
-// the scalar loop gave it.
+// write past its end. Its lanes compute as the full registers' do, so an entry gets the same
+// bits wherever it sits in a row (the scalar loop, compiled otherwise, could round differently).
 #if defined(__AVX512F__)
 typedef __mmask16 lane_mask;
 static inline lane_mask first_lanes(int64_t n) {
